@@ -1,0 +1,438 @@
+"""Executors: run an episode function over specs serially, in local processes or on Ray (DESIGN §8).
+
+All three share one interface, :meth:`Executor.map_unordered`, which yields results as episodes
+finish. An exception inside the episode function is caught where the episode ran and becomes an
+``EpisodeResult.failed`` carrying its traceback, so one bad episode never stops a run; a worker
+process that dies outright (segfault, OOM kill, ``os._exit``) fails only the episode it was running.
+
+``fn`` (and ``initializer``) must be picklable module-level callables: the process and Ray
+executors send them to other interpreters by reference.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import multiprocessing
+import multiprocessing.connection
+import os
+import pickle
+import signal
+import time
+import traceback
+from abc import ABC, abstractmethod
+from collections import deque
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Iterator
+
+from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
+
+EXECUTORS = ("serial", "process", "ray")
+
+RunFn = Callable[[EpisodeSpec], EpisodeResult]
+Initializer = Callable[..., Any]
+
+_THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+class WorkerInitError(RuntimeError):
+    """A worker could not start (its initializer raised, or it died during start-up)."""
+
+
+def _safe_call(fn: RunFn, spec: EpisodeSpec) -> EpisodeResult:
+    """Run ``fn(spec)``, turning an exception or a malformed return value into a failed result."""
+    start = time.perf_counter()
+    try:
+        result = fn(spec)
+    except Exception:
+        return EpisodeResult.failed(spec, traceback.format_exc(), {"wall_s": time.perf_counter() - start})
+    if not isinstance(result, EpisodeResult) or result.spec != spec:
+        got = f"a result for {result.spec.episode_id}" if isinstance(result, EpisodeResult) else type(result).__name__
+        return EpisodeResult.failed(
+            spec,
+            f"{getattr(fn, '__qualname__', fn)!s} returned {got}, not an EpisodeResult for {spec.episode_id}",
+            {"wall_s": time.perf_counter() - start},
+        )
+    return result
+
+
+def _init_worker(initializer: Initializer | None, initargs: tuple[Any, ...]) -> None:
+    """Per-worker set-up: one torch thread (workers already fill the cores), then ``initializer``."""
+    if importlib.util.find_spec("torch") is not None:
+        import torch
+
+        torch.set_num_threads(1)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def _check_picklable(obj: object, what: str) -> None:
+    try:
+        pickle.dumps(obj)
+    except Exception as exc:
+        raise TypeError(f"{what} must be a picklable module-level callable, got {obj!r} ({exc})") from None
+
+
+def _describe_exit(code: int | None) -> str:
+    if code is None:
+        return "unknown exit code"
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
+def default_workers() -> int:
+    """CPUs this process may use (respects affinity masks and container CPU sets)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+class Executor(ABC):
+    """Runs an episode function over specs; see the module docstring for the guarantees."""
+
+    name: str
+
+    @abstractmethod
+    def map_unordered(self, fn: RunFn, specs: Iterable[EpisodeSpec]) -> Iterator[EpisodeResult]:
+        """Yield one result per spec, in completion order."""
+
+
+class SerialExecutor(Executor):
+    """Runs episodes one after another in this process (debugging, tests, one-core machines)."""
+
+    name = "serial"
+
+    def __init__(self, initializer: Initializer | None = None, initargs: tuple[Any, ...] = ()) -> None:
+        self.initializer = initializer
+        self.initargs = tuple(initargs)
+        self._initialized = False
+
+    def map_unordered(self, fn: RunFn, specs: Iterable[EpisodeSpec]) -> Iterator[EpisodeResult]:
+        if not self._initialized and self.initializer is not None:
+            self.initializer(*self.initargs)
+        self._initialized = True
+        for spec in specs:
+            yield _safe_call(fn, spec)
+
+    def __repr__(self) -> str:
+        return "SerialExecutor()"
+
+
+def _worker_main(
+    conn: multiprocessing.connection.Connection,
+    fn: RunFn,
+    initializer: Initializer | None,
+    initargs: tuple[Any, ...],
+) -> None:
+    """Worker loop: initialise, say "ready", then run one spec per message until told to stop."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops the workers
+    try:
+        _init_worker(initializer, initargs)
+    except BaseException:
+        conn.send(("init_error", traceback.format_exc()))
+        return
+    conn.send(("ready", None))
+    while True:
+        try:
+            spec = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
+        if spec is None:
+            return
+        result = _safe_call(fn, spec)
+        try:
+            conn.send(("result", result))
+        except (BrokenPipeError, EOFError, ConnectionError):
+            return
+        except Exception:  # the result itself could not be pickled
+            reason = f"the episode result could not be sent to the parent process:\n{traceback.format_exc()}"
+            try:
+                conn.send(("result", EpisodeResult.failed(spec, reason, result.timings)))
+            except OSError:
+                return
+
+
+@dataclass(eq=False)
+class _Worker:
+    """Parent-side handle of one worker process and the spec it is running."""
+
+    process: Any  # multiprocessing.context.SpawnProcess
+    conn: multiprocessing.connection.Connection
+    ready: bool = False
+    spec: EpisodeSpec | None = None
+    started: float = field(default_factory=time.perf_counter)
+
+    def assign(self, spec: EpisodeSpec) -> bool:
+        """Send ``spec`` to the worker; False if it is already gone (its death is handled by the loop)."""
+        try:
+            self.conn.send(spec)
+        except OSError:
+            return False
+        self.spec = spec
+        self.started = time.perf_counter()
+        return True
+
+    def stop(self) -> None:
+        """Ask an idle worker to exit, terminate a busy one, and reap it."""
+        if self.spec is None and self.process.is_alive():
+            try:
+                self.conn.send(None)
+            except OSError:
+                pass
+        else:
+            self.process.terminate()
+        self.process.join(timeout=5)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+        self.conn.close()
+
+
+@contextmanager
+def _single_threaded_env() -> Iterator[None]:
+    """Set the BLAS/OpenMP thread counts to 1 while children are spawned, so they inherit it."""
+    saved = {var: os.environ.get(var) for var in _THREAD_ENV_VARS}
+    os.environ.update({var: "1" for var in _THREAD_ENV_VARS})
+    try:
+        yield
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+
+
+class ProcessExecutor(Executor):
+    """Runs episodes in ``workers`` spawned processes on this machine, one episode per worker at a time.
+
+    Spawn (not fork) keeps CUDA and threaded libraries safe. Each worker limits torch (and BLAS) to
+    one thread and runs ``initializer(*initargs)`` once, e.g. to load the model. The executor tracks
+    which spec each worker runs, so a worker that dies fails exactly that episode and is replaced,
+    while the other workers carry on (a ``ProcessPoolExecutor`` would break as a whole and lose
+    every episode in flight).
+    """
+
+    name = "process"
+
+    def __init__(self, workers: int, initializer: Initializer | None = None, initargs: tuple[Any, ...] = ()) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = workers
+        self.initializer = initializer
+        self.initargs = tuple(initargs)
+
+    def _start(self, ctx: Any, fn: RunFn) -> _Worker:
+        parent_conn, child_conn = ctx.Pipe(duplex=True)
+        process = ctx.Process(
+            target=_worker_main,
+            args=(child_conn, fn, self.initializer, self.initargs),
+            name="robustdrive-worker",
+            daemon=True,
+        )
+        with _single_threaded_env():
+            process.start()
+        child_conn.close()
+        return _Worker(process=process, conn=parent_conn)
+
+    def map_unordered(self, fn: RunFn, specs: Iterable[EpisodeSpec]) -> Iterator[EpisodeResult]:
+        pending = deque(specs)
+        if not pending:
+            return
+        _check_picklable(fn, "fn")
+        _check_picklable((self.initializer, self.initargs), "initializer (with initargs)")
+        ctx = multiprocessing.get_context("spawn")
+        workers: list[_Worker] = []
+        idle_deaths = 0
+        try:
+            workers.extend(self._start(ctx, fn) for _ in range(min(self.workers, len(pending))))
+            while pending or any(w.spec is not None for w in workers):
+                for w in workers:
+                    if w.ready and w.spec is None and pending:
+                        spec = pending.popleft()
+                        if not w.assign(spec):
+                            pending.appendleft(spec)
+                handles = [w.conn for w in workers] + [w.process.sentinel for w in workers]
+                ready = set(multiprocessing.connection.wait(handles))
+                for w in list(workers):
+                    if w.conn in ready:
+                        try:
+                            kind, payload = w.conn.recv()
+                        except (EOFError, OSError):
+                            kind, payload = "died", None
+                        except Exception:  # a whole message arrived but cannot be unpickled here
+                            kind, payload = "unreadable", traceback.format_exc()
+                    elif w.process.sentinel in ready:
+                        kind, payload = "died", None
+                    else:
+                        continue
+                    if kind == "ready":
+                        w.ready = True
+                    elif kind == "init_error":
+                        raise WorkerInitError(f"the worker initializer failed:\n{payload}")
+                    elif kind == "result":
+                        w.spec = None
+                        yield payload
+                    elif kind == "unreadable" and w.spec is not None:
+                        spec, w.spec = w.spec, None
+                        reason = f"the episode result could not be unpickled in the parent process:\n{payload}"
+                        yield EpisodeResult.failed(spec, reason, {"wall_s": time.perf_counter() - w.started})
+                    else:
+                        if w.ready and w.spec is None:
+                            idle_deaths += 1
+                            if idle_deaths > 3 * self.workers:
+                                raise WorkerInitError("worker processes keep dying while idle; see their output above")
+                        yield from self._replace_dead(ctx, fn, workers, w, bool(pending))
+        finally:
+            for w in workers:
+                w.stop()
+
+    def _replace_dead(
+        self, ctx: Any, fn: RunFn, workers: list[_Worker], w: _Worker, more_work: bool
+    ) -> Iterator[EpisodeResult]:
+        """Reap a dead worker, fail its episode, and start a replacement if work remains."""
+        index = workers.index(w)
+        w.process.join(timeout=5)
+        if w.process.is_alive():  # its pipe broke but the process hangs on: make sure it is gone
+            w.process.kill()
+            w.process.join()
+        exit_text = _describe_exit(w.process.exitcode)
+        w.conn.close()
+        if not w.ready:
+            raise WorkerInitError(
+                f"a worker process died during start-up ({exit_text}); see its output above. fn and initializer "
+                "must be importable module-level callables, and a script that starts a run needs an "
+                "`if __name__ == \"__main__\":` guard"
+            )
+        if more_work:
+            workers[index] = self._start(ctx, fn)
+        else:
+            workers.pop(index)
+        if w.spec is not None:
+            reason = f"the worker process (pid {w.process.pid}) died ({exit_text}) while running {w.spec.episode_id}"
+            yield EpisodeResult.failed(w.spec, reason, {"wall_s": time.perf_counter() - w.started})
+
+    def __repr__(self) -> str:
+        return f"ProcessExecutor(workers={self.workers})"
+
+
+_RAY_INITIALIZED: set[bytes] = set()
+
+
+def _ray_task(
+    fn: RunFn, spec: EpisodeSpec, initializer: Initializer | None, initargs: tuple[Any, ...]
+) -> tuple[str, Any]:
+    """Body of one Ray task: initialise this Ray worker process once, then run the episode."""
+    key = pickle.dumps((initializer, initargs))
+    if key not in _RAY_INITIALIZED:
+        try:
+            _init_worker(initializer, initargs)
+        except BaseException:
+            return "init_error", traceback.format_exc()
+        _RAY_INITIALIZED.add(key)
+    return "result", _safe_call(fn, spec)
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise ImportError(
+            "the ray executor needs Ray, which is not installed; run `pip install robustdrive[ray]` "
+            "or use --executor process"
+        ) from None
+    return ray
+
+
+class RayExecutor(Executor):
+    """Runs episodes as Ray tasks (one CPU each) on a local or remote Ray cluster.
+
+    ``address`` goes to ``ray.init`` (``None``: ``RAY_ADDRESS`` or a new local cluster; ``"auto"``:
+    the running cluster). At most ``workers`` episodes run at once (default: the cluster's CPUs).
+    Tasks are not retried by Ray: a crashed worker fails its episode, which a rerun retries.
+    The code of ``fn`` must be importable on every node.
+    """
+
+    name = "ray"
+
+    def __init__(
+        self,
+        address: str | None = None,
+        workers: int | None = None,
+        initializer: Initializer | None = None,
+        initargs: tuple[Any, ...] = (),
+    ) -> None:
+        if workers is not None and workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.address = address
+        self.workers = workers
+        self.initializer = initializer
+        self.initargs = tuple(initargs)
+
+    def map_unordered(self, fn: RunFn, specs: Iterable[EpisodeSpec]) -> Iterator[EpisodeResult]:
+        pending = deque(specs)
+        if not pending:
+            return
+        ray = _import_ray()
+        _check_picklable(fn, "fn")
+        _check_picklable((self.initializer, self.initargs), "initializer (with initargs)")
+        if not ray.is_initialized():
+            ray.init(address=self.address, ignore_reinit_error=True)
+        limit = self.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        task = ray.remote(_ray_task).options(num_cpus=1, max_retries=0)
+        in_flight: dict[Any, tuple[EpisodeSpec, float]] = {}
+        try:
+            while pending or in_flight:
+                while pending and len(in_flight) < limit:
+                    spec = pending.popleft()
+                    in_flight[task.remote(fn, spec, self.initializer, self.initargs)] = (spec, time.perf_counter())
+                done, _ = ray.wait(list(in_flight), num_returns=1)
+                for ref in done:
+                    spec, started = in_flight.pop(ref)
+                    try:
+                        kind, payload = ray.get(ref)
+                    except Exception:
+                        reason = f"the Ray task for {spec.episode_id} failed:\n{traceback.format_exc()}"
+                        yield EpisodeResult.failed(spec, reason, {"wall_s": time.perf_counter() - started})
+                        continue
+                    if kind == "init_error":
+                        raise WorkerInitError(f"the worker initializer failed on a Ray worker:\n{payload}")
+                    yield payload
+        finally:
+            for ref in in_flight:
+                try:
+                    ray.cancel(ref, force=True)
+                except Exception:
+                    pass
+
+    def __repr__(self) -> str:
+        return f"RayExecutor(address={self.address!r}, workers={self.workers})"
+
+
+def make_executor(
+    name: str,
+    workers: int | None = None,
+    address: str | None = None,
+    *,
+    initializer: Initializer | None = None,
+    initargs: tuple[Any, ...] = (),
+) -> Executor:
+    """Build an executor by name (``serial``, ``process`` or ``ray``), as ``--executor`` selects.
+
+    ``workers`` defaults to the usable CPUs for ``process`` and to the cluster's CPUs for ``ray``;
+    ``address`` only applies to ``ray``.
+    """
+    key = name.strip().lower()
+    if key not in EXECUTORS:
+        raise ValueError(f"unknown executor {name!r}; choose one of: {', '.join(EXECUTORS)}")
+    if address is not None and key != "ray":
+        raise ValueError(f"an address only applies to the ray executor, not {key!r}")
+    if key == "serial":
+        return SerialExecutor(initializer, initargs)
+    if key == "process":
+        return ProcessExecutor(workers or default_workers(), initializer, initargs)
+    return RayExecutor(address, workers, initializer, initargs)
