@@ -1,0 +1,279 @@
+"""Traffic lights, stop signs, static props and pedestrians.
+
+Lights follow split phasing: at a signalised junction each arm in turn is green, then yellow, then
+all-red, so the plan alone never lets conflicting streams enter together. Each junction has its own
+offset, drawn with the town, so there are no green waves. Pedestrians walk the sidewalk graph of
+the town and cross at crosswalks when the approaching traffic leaves them a gap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from robustdrive.sim.geometry import box_corners
+from robustdrive.sim.town import ARM_VEC, OBJECT, Town, right_of
+
+
+class LightState(IntEnum):
+    """State of the light governing a lane, as in ``info["privileged"]["light_state"]``."""
+
+    NONE = 0
+    RED = 1
+    YELLOW = 2
+    GREEN = 3
+
+
+@dataclass(frozen=True)
+class PhasePlan:
+    """Split-phase timing of one signalised junction [s]."""
+
+    green_s: float = 7.0
+    yellow_s: float = 2.0
+    all_red_s: float = 1.0
+
+    @property
+    def slot_s(self) -> float:
+        return self.green_s + self.yellow_s + self.all_red_s
+
+    def state(self, t: float, slot: int, n_slots: int, offset_s: float) -> LightState:
+        local = (t + offset_s) % (self.slot_s * n_slots) - slot * self.slot_s
+        if 0.0 <= local < self.green_s:
+            return LightState.GREEN
+        if self.green_s <= local < self.green_s + self.yellow_s:
+            return LightState.YELLOW
+        return LightState.RED
+
+
+@dataclass(frozen=True)
+class TrafficLight:
+    """The light of one junction arm; it governs every lane arriving on that arm."""
+
+    id: int
+    junction: int
+    arm: str
+    lanes: tuple[int, ...]
+    slot: int
+    n_slots: int
+    offset_s: float
+    heads: tuple[tuple[float, float, float], ...]  # (x, y, z) of the lamp heads: over the stop line, far side
+    yaw: float  # heading the heads face (towards approaching traffic)
+
+
+@dataclass(frozen=True)
+class StopSign:
+    """A stop sign with its trigger zone: the last ``zone_m`` metres of each lane of its arm."""
+
+    id: int
+    junction: int
+    arm: str
+    lanes: tuple[int, ...]
+    position: tuple[float, float]
+    yaw: float
+    zone_m: float = 6.0
+
+
+class Signals:
+    """Every traffic light and stop sign of a town, with their static props."""
+
+    def __init__(self, town: Town, plan: PhasePlan = PhasePlan()):
+        self.town = town
+        self.plan = plan
+        self.lights: list[TrafficLight] = []
+        self.stops: list[StopSign] = []
+        self.light_of_lane: dict[int, int] = {}
+        self.stop_of_lane: dict[int, int] = {}
+        for junction in town.junctions:
+            if junction.kind == "signal":
+                for slot, arm in enumerate(junction.arms):
+                    self._add_light(junction, arm, slot)
+            elif junction.kind == "stop":
+                for arm in junction.arms:
+                    lanes = junction.in_lanes[arm]
+                    if town.lanes[lanes[0]].control == "stop":
+                        self._add_stop(junction, arm)
+        for lid, lane in enumerate(town.lanes):
+            lane.light_id = self.light_of_lane.get(lid, -1)
+            lane.stop_id = self.stop_of_lane.get(lid, -1)
+
+    def _add_light(self, junction, arm: str, slot: int) -> None:
+        lanes = tuple(junction.in_lanes[arm])
+        outer = self.town.lanes[lanes[-1]]
+        inner = self.town.lanes[lanes[0]]
+        travel = -ARM_VEC[arm]
+        near_xy = (outer.points[-1] + inner.points[-1]) / 2
+        far_xy = junction.center - ARM_VEC[arm] * junction.approach_dist[arm] + right_of(travel) * (outer.width * len(lanes) + 1.5)
+        heads = ((float(near_xy[0]), float(near_xy[1]), 5.2), (float(far_xy[0]), float(far_xy[1]), 3.6))
+        light = TrafficLight(len(self.lights), junction.id, arm, lanes, slot, len(junction.arms), junction.light_offset_s, heads, float(np.arctan2(-travel[1], -travel[0])))
+        self.lights.append(light)
+        for lid in lanes:
+            self.light_of_lane[lid] = light.id
+
+    def _add_stop(self, junction, arm: str) -> None:
+        lanes = tuple(junction.in_lanes[arm])
+        outer = self.town.lanes[lanes[-1]]
+        travel = -ARM_VEC[arm]
+        pos = outer.points[-1] + right_of(travel) * (outer.width / 2 + 1.2) - travel * 1.0
+        sign = StopSign(len(self.stops), junction.id, arm, lanes, (float(pos[0]), float(pos[1])), float(np.arctan2(-travel[1], -travel[0])))
+        self.stops.append(sign)
+        for lid in lanes:
+            self.stop_of_lane[lid] = sign.id
+
+    def light_state(self, light_id: int, t: float) -> LightState:
+        if light_id < 0:
+            return LightState.NONE
+        light = self.lights[light_id]
+        return self.plan.state(t, light.slot, light.n_slots, light.offset_s)
+
+    def lane_light_state(self, lane_id: int, t: float) -> LightState:
+        return self.light_state(self.light_of_lane.get(lane_id, -1), t)
+
+    def in_stop_zone(self, stop_id: int, lane_id: int, s: float, lateral: float) -> bool:
+        """Whether a lane position lies in a stop sign's trigger zone."""
+        sign = self.stops[stop_id]
+        lane = self.town.lanes[lane_id]
+        return lane_id in sign.lanes and lane.length - sign.zone_m <= s <= lane.length + 0.5 and abs(lateral) <= lane.width / 2
+
+
+@dataclass(frozen=True)
+class StaticProp:
+    """Collidable street furniture: poles, posts, trees, parked obstacles."""
+
+    kind: str  # "pole", "sign_post", "tree", "obstacle"
+    xy: tuple[float, float]
+    yaw: float
+    length: float
+    width: float
+    height: float
+    color: tuple[int, int, int]
+
+
+def street_props(town: Town, signals: Signals, rng: np.random.Generator) -> list[StaticProp]:
+    """Light poles, stop-sign posts and a row of trees along the outer edge of the sidewalks."""
+    props: list[StaticProp] = []
+    for light in signals.lights:
+        for x, y, _ in light.heads:
+            lane = town.lanes[light.lanes[-1]]
+            h = lane.headings[-1]
+            side = np.array([-np.sin(h), np.cos(h)])
+            base = np.array([x, y])
+            base = base + side * (np.dot(lane.points[-1] - base, side) + lane.width / 2 + 1.0) if light.heads.index((x, y, _)) == 0 else base
+            props.append(StaticProp("pole", (float(base[0]), float(base[1])), 0.0, 0.35, 0.35, 5.6, (60, 60, 60)))
+    for sign in signals.stops:
+        props.append(StaticProp("sign_post", sign.position, sign.yaw, 0.15, 0.15, 2.0, (150, 150, 150)))
+    for edge in town.walk_edges:
+        if edge.crosswalk >= 0:
+            continue
+        a, b = edge.points
+        length = edge.length
+        if length < 20:
+            continue
+        direction = (b - a) / length
+        outward = _outward(town, a, b)
+        for d in np.arange(8.0, length - 8.0, float(rng.uniform(14, 22))):
+            p = a + direction * d + outward * 1.6
+            props.append(StaticProp("tree", (float(p[0]), float(p[1])), 0.0, 0.5, 0.5, 4.5, (70, 110, 50)))
+    return props
+
+
+def _outward(town: Town, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Unit normal of a sidewalk segment pointing away from the road."""
+    mid = (a + b) / 2
+    direction = (b - a) / np.linalg.norm(b - a)
+    normal = np.array([-direction[1], direction[0]])
+    _, d_plus, _ = town.index.nearest(mid + normal * 2.0)
+    _, d_minus, _ = town.index.nearest(mid - normal * 2.0)
+    return normal if d_plus > d_minus else -normal
+
+
+@dataclass
+class Walkers:
+    """Pedestrians as arrays; each walks one edge of the sidewalk graph at a time.
+
+    ``scripted`` walkers (scenario "pedestrian steps out") follow a fixed straight path once
+    triggered and ignore gaps.
+    """
+
+    xy: np.ndarray  # (N, 2)
+    heading: np.ndarray  # (N,)
+    speed: np.ndarray  # (N,) walking speed when moving [m/s]
+    edge: np.ndarray  # (N,) current edge id, -1 for scripted walkers
+    forward: np.ndarray  # (N,) bool: walking edge a -> b
+    s: np.ndarray  # (N,) metres along the current edge
+    moving: np.ndarray  # (N,) bool: False while waiting at a curb
+    path: np.ndarray  # (N, 2, 2) scripted path end points
+    scripted: np.ndarray  # (N,) bool
+
+    LENGTH = 0.5
+    WIDTH = 0.5
+    HEIGHT = 1.75
+
+    @property
+    def velocity(self) -> np.ndarray:
+        v = np.where(self.moving, self.speed, 0.0)
+        return np.stack([np.cos(self.heading), np.sin(self.heading)], -1) * v[:, None]
+
+    def on_crosswalk(self, town: Town) -> np.ndarray:
+        """Crosswalk id each walker is crossing on (-1 if none); scripted walkers are handled as
+        obstacles, not as crosswalk users."""
+        cw = np.full(len(self.xy), -1)
+        for n in np.where((self.edge >= 0) & self.moving)[0]:
+            cw[n] = town.walk_edges[self.edge[n]].crosswalk
+        return cw
+
+    def corners(self) -> np.ndarray:
+        return box_corners(self.xy, self.heading, np.full(len(self.xy), self.LENGTH), np.full(len(self.xy), self.WIDTH))
+
+
+def spawn_walkers(town: Town, n: int, rng: np.random.Generator) -> Walkers:
+    """Place ``n`` pedestrians on random sidewalk edges (not on crosswalks)."""
+    sidewalks = [e for e in town.walk_edges if e.crosswalk < 0]
+    lengths = np.array([e.length for e in sidewalks])
+    pick = rng.choice(len(sidewalks), size=n, p=lengths / lengths.sum())
+    edge = np.array([sidewalks[k].id for k in pick], dtype=np.int64)
+    forward = rng.random(n) < 0.5
+    s = rng.random(n) * lengths[pick]
+    w = Walkers(
+        xy=np.zeros((n, 2)), heading=np.zeros(n), speed=rng.uniform(1.0, 1.6, n), edge=edge, forward=forward, s=s,
+        moving=np.ones(n, bool), path=np.zeros((n, 2, 2)), scripted=np.zeros(n, bool),
+    )
+    place_walkers(town, w, np.arange(n))
+    return w
+
+
+def place_walkers(town: Town, w: Walkers, which: np.ndarray) -> None:
+    """Recompute position and heading of graph walkers from (edge, direction, s)."""
+    for n in which:
+        pts = town.walk_edges[w.edge[n]].points
+        a, b = (pts[0], pts[1]) if w.forward[n] else (pts[1], pts[0])
+        length = np.linalg.norm(b - a)
+        w.xy[n] = a + (b - a) * min(w.s[n] / length, 1.0)
+        w.heading[n] = np.arctan2(b[1] - a[1], b[0] - a[0])
+
+
+def add_scripted_walker(w: Walkers, start: np.ndarray, end: np.ndarray, speed: float) -> int:
+    """Append a walker that waits at ``start`` until triggered, then walks straight to ``end``."""
+    heading = float(np.arctan2(end[1] - start[1], end[0] - start[0]))
+    w.xy = np.vstack([w.xy, start[None]])
+    w.heading = np.append(w.heading, heading)
+    w.speed = np.append(w.speed, speed)
+    w.edge = np.append(w.edge, -1)
+    w.forward = np.append(w.forward, True)
+    w.s = np.append(w.s, 0.0)
+    w.moving = np.append(w.moving, False)
+    w.path = np.concatenate([w.path, np.array([[start, end]])])
+    w.scripted = np.append(w.scripted, True)
+    return len(w.xy) - 1
+
+
+def walker_render_boxes(w: Walkers) -> dict[str, np.ndarray]:
+    """Box arrays of the pedestrians for the sensors."""
+    n = len(w.xy)
+    return {
+        "xy": w.xy.copy(), "yaw": w.heading.copy(), "length": np.full(n, w.LENGTH), "width": np.full(n, w.WIDTH),
+        "z0": np.zeros(n), "height": np.full(n, w.HEIGHT), "color": np.tile(np.array([[200, 80, 60]], np.uint8), (n, 1)),
+        "cls": np.full(n, OBJECT, np.uint8),
+    }
+
