@@ -14,7 +14,8 @@ from enum import IntEnum
 import numpy as np
 
 from robustdrive.sim.geometry import box_corners
-from robustdrive.sim.town import ARM_VEC, OBJECT, Town, right_of
+from robustdrive.sim.sensors import SHAPE_OCTAGON, Boxes
+from robustdrive.sim.town import ARM_VEC, OBJECT, OTHER, Town, right_of
 
 
 class LightState(IntEnum):
@@ -268,12 +269,36 @@ def add_scripted_walker(w: Walkers, start: np.ndarray, end: np.ndarray, speed: f
     return len(w.xy) - 1
 
 
-def walker_render_boxes(w: Walkers) -> dict[str, np.ndarray]:
+def walker_render_boxes(w: Walkers) -> Boxes:
     """Box arrays of the pedestrians for the sensors."""
-    n = len(w.xy)
-    return {
-        "xy": w.xy.copy(), "yaw": w.heading.copy(), "length": np.full(n, w.LENGTH), "width": np.full(n, w.WIDTH),
-        "z0": np.zeros(n), "height": np.full(n, w.HEIGHT), "color": np.tile(np.array([[200, 80, 60]], np.uint8), (n, 1)),
-        "cls": np.full(n, OBJECT, np.uint8),
-    }
+    return Boxes.build(w.xy, w.heading, w.LENGTH, w.WIDTH, w.HEIGHT, color=(200, 80, 60), cls=OBJECT)
 
+
+LIGHT_COLORS = {LightState.RED: (255, 30, 30), LightState.YELLOW: (255, 200, 0), LightState.GREEN: (40, 255, 70)}
+
+
+def light_render_boxes(signals: Signals, t: float) -> Boxes:
+    """Lamp heads of every light, lit in their current colour (emissive, so never shaded)."""
+    xy, yaw, z0, color = [], [], [], []
+    for light in signals.lights:
+        state = signals.light_state(light.id, t)
+        for x, y, z in light.heads:
+            xy.append((x, y))
+            yaw.append(light.yaw)
+            z0.append(z)
+            color.append(LIGHT_COLORS[state])
+    return Boxes.build(np.array(xy).reshape(-1, 2), yaw, 0.3, 1.0, 1.2, z0=z0, color=np.array(color).reshape(-1, 3), cls=OTHER, emissive=True)
+
+
+def prop_render_boxes(props: list[StaticProp], stops: list[StopSign]) -> Boxes:
+    """Poles, posts, trees (trunk and crown), obstacles and stop-sign plates."""
+    parts = []
+    for p in props:
+        if p.kind == "tree":
+            parts.append(Boxes.build([p.xy], p.yaw, 0.4, 0.4, 2.4, color=(90, 70, 50), cls=OTHER))
+            parts.append(Boxes.build([p.xy], p.yaw, 2.6, 2.6, 2.4, z0=2.2, color=p.color, cls=OTHER))
+        else:
+            parts.append(Boxes.build([p.xy], p.yaw, p.length, p.width, p.height, color=p.color, cls=OBJECT if p.kind == "obstacle" else OTHER))
+    for sign in stops:
+        parts.append(Boxes.build([sign.position], sign.yaw, 0.08, 1.1, 1.1, z0=1.4, color=(200, 20, 20), cls=OTHER, shape=SHAPE_OCTAGON))
+    return Boxes.concat(*parts)

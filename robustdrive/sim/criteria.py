@@ -117,6 +117,10 @@ class Criteria:
         self.events[group].append(event)
         self.new_events.append(event)
 
+    def stop_sign_pending(self) -> bool:
+        """The ego is inside a stop sign's zone and has not stopped yet (privileged ``stop_sign``)."""
+        return self._stop.target >= 0 and self._stop.affected and not self._stop.completed
+
     def route_completion_percent(self) -> float:
         return 100.0 * self.world.progress_m / max(self.route_length, 1e-6)
 

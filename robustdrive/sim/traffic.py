@@ -18,6 +18,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 
 from robustdrive.sim.actors import LightState, Signals, Walkers, place_walkers
 from robustdrive.sim.geometry import box_corners, world_to_ego
+from robustdrive.sim.sensors import Boxes
 from robustdrive.sim.town import OBJECT, Town
 
 EGO = -1
@@ -438,10 +439,6 @@ class Traffic:
         time_to = np.where(movers_v > 0.5, (d - 6.0) / np.maximum(movers_v, 0.5), np.inf)
         return bool(np.all((time_to > self.cfg.crossing_gap_s) | (d > 40.0)) and np.all(d > 4.0))
 
-    def render_boxes(self) -> dict[str, np.ndarray]:
+    def render_boxes(self) -> Boxes:
         veh = self.vehicles
-        n = len(veh)
-        return {
-            "xy": veh.xy.copy(), "yaw": veh.heading.copy(), "length": veh.length.copy(), "width": veh.width.copy(),
-            "z0": np.zeros(n), "height": np.full(n, Vehicles.HEIGHT), "color": veh.color.copy(), "cls": np.full(n, OBJECT, np.uint8),
-        }
+        return Boxes.build(veh.xy, veh.heading, veh.length, veh.width, Vehicles.HEIGHT, color=veh.color, cls=OBJECT)

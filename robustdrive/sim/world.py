@@ -12,7 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
-from robustdrive.sim.actors import LightState, Signals, StaticProp, spawn_walkers, street_props
+from robustdrive.sim.actors import LightState, Signals, StaticProp, light_render_boxes, prop_render_boxes, spawn_walkers, street_props, walker_render_boxes
+from robustdrive.sim.sensors import Boxes
+from robustdrive.sim.town import OTHER
 from robustdrive.sim.geometry import box_corners, wrap_angle
 from robustdrive.sim.routes import Route, RoutePath
 from robustdrive.sim.scenarios import make_scenario
@@ -69,6 +71,20 @@ class EgoVehicle(Vehicle):
         return box_corners(self.position, self.heading, self.LENGTH, self.WIDTH)[0]
 
 
+def static_render_boxes(town: Town) -> Boxes:
+    """Everything that never moves: buildings, street furniture and stop signs (the same for every
+    episode in a town, so sensors grid it once)."""
+    signals = Signals(town)
+    b = town.buildings
+    buildings = Boxes.build(np.array([x.xy for x in b]).reshape(-1, 2), [x.yaw for x in b], [x.length for x in b], [x.width for x in b], [x.height for x in b], color=np.array([x.color for x in b]).reshape(-1, 3), cls=OTHER)
+    return Boxes.concat(buildings, prop_render_boxes(town_props(town, signals), signals.stops))
+
+
+def town_props(town: Town, signals: Signals) -> list[StaticProp]:
+    """The street furniture of a town (drawn from the town's own seed, so identical in every episode)."""
+    return street_props(town, signals, np.random.default_rng(town.config.seed))
+
+
 class World:
     """Everything that moves in an episode, stepped at the physics rate."""
 
@@ -82,7 +98,7 @@ class World:
         self.path = RoutePath(town, route)
         self.signals = Signals(town)
         self.junctions = JunctionManager(town, self.signals)
-        self.props: list[StaticProp] = street_props(town, self.signals, np.random.default_rng(town.config.seed))
+        self.props: list[StaticProp] = town_props(town, self.signals)
         self.scripted_props: list[StaticProp] = []
         start, heading = self.path.points[0], float(self.path.headings[0])
         self.ego = EgoVehicle(start.copy(), heading, 0.0, dynamics)
@@ -122,6 +138,10 @@ class World:
                 "kind": ["building"] * len(b) + [p.kind for p in props],
             }
         return self._static
+
+    def dynamic_render_boxes(self) -> Boxes:
+        """What moves or changes: vehicles, pedestrians, lamp colours, scenario props."""
+        return Boxes.concat(self.traffic.render_boxes(), walker_render_boxes(self.walkers), light_render_boxes(self.signals, self.time), prop_render_boxes(self.scripted_props, []))
 
     def occupied_crosswalks(self) -> set[int]:
         cw = self.walkers.on_crosswalk(self.town)
