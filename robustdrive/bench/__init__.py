@@ -12,6 +12,7 @@ from robustdrive.bench.executors import (
     default_workers,
     make_executor,
 )
+from robustdrive.bench.episode import run_episode
 from robustdrive.bench.runner import run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, canonical_json, config_hash
 from robustdrive.bench.store import (
@@ -42,5 +43,6 @@ __all__ = [
     "default_workers",
     "make_executor",
     "read_run",
+    "run_episode",
     "run_specs",
 ]

@@ -138,10 +138,10 @@ class TownEnv(gym.Env):
         obs, info = self._observe(new)
         return obs, reward, terminated, truncated, info
 
-    def route_record(self, index: int = 0, duration_system_s: float = 0.0) -> RouteRecord:
+    def route_record(self, index: int = 0, duration_system_s: float = 0.0, route_id: str | None = None) -> RouteRecord:
         """The leaderboard record of the episode so far (call after termination)."""
         events = self.criteria.finalize()
-        return RouteRecord(self.route.id, index, self.world.path.length, events, timed_out=self.criteria.timed_out,
+        return RouteRecord(route_id or self.route.id, index, self.world.path.length, events, timed_out=self.criteria.timed_out,
                            duration_game_s=self.world.time, duration_system_s=duration_system_s)
 
     def render(self):
@@ -190,7 +190,7 @@ class TownEnv(gym.Env):
             "command": np.array(self._command(), np.int8),
             "prev_control": self.prev_control.astype(np.float32),
         }
-        plan = self.expert.plan()
+        plan = self.expert_plan = self.expert.plan()
         state, stop_dist, _ = w.light_for_ego()
         stop_line_x = stop_dist + 0.0 if state != LightState.NONE else float("inf")
         privileged = {

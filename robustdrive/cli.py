@@ -1,0 +1,213 @@
+"""The ``robustdrive`` command line: parse, call the library, print.
+
+Exit status: 0 done; 1 the run finished but some episodes failed (they are in the results with
+their error); 2 bad usage or input, with one line that names the valid choices.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILED_EPISODES, EXIT_USAGE = 0, 1, 2
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:
+        self.print_usage(sys.stderr)
+        print(f"robustdrive: error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+# ---------------------------------------------------------------------- commands
+def cmd_suites(args: argparse.Namespace) -> int:
+    from robustdrive.sim.routes import list_suites, suite_statistics
+
+    names = [args.suite] if args.suite else list_suites()
+    for name in names:
+        suite = _suite(name)
+        st = suite_statistics(suite)
+        ln = st["length_m"]
+        print(f"{name}: {suite.description}")
+        print(f"  {st['routes']} routes in {', '.join(st['towns'])}; length {ln['min']:.0f}-{ln['max']:.0f} m (mean {ln['mean']:.0f} m, total {ln['total'] / 1000:.1f} km)")
+        print(f"  per route: {st['signalised_per_route']:.1f} signalised junctions, {st['stop_signs_per_route']:.1f} stop signs, "
+              f"{st['turns_per_route']:.1f} turns, {st['scenarios_per_route']:.1f} scenarios; traffic {st['traffic']['n_vehicles']} vehicles, {st['traffic']['n_walkers']} pedestrians")
+        if args.routes:
+            for r in suite.routes:
+                kinds = ", ".join(sc.type for sc in r.scenarios) or "-"
+                print(f"    {r.id}  ({len(r.lanes)} lanes; scenarios: {kinds})")
+    return EXIT_OK
+
+
+def cmd_zoo(args: argparse.Namespace) -> int:
+    from robustdrive.models import list_models
+
+    for name in list_models():
+        print(name)
+    return EXIT_OK
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from robustdrive.bench import ResultStore, RunConfigMismatch, StoreLockedError, make_executor, run_episode, run_specs
+    from robustdrive.bench.aggregate import format_table, route_records, summarize
+    from robustdrive.bench.spec import EpisodeSpec, config_hash
+    from robustdrive.models import is_model, list_models
+    from robustdrive.scoring import write_leaderboard_json
+
+    if not is_model(args.model):
+        raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
+    suite = _suite(args.suite)
+    route_ids = [r.id for r in suite.routes]
+    if args.routes:
+        route_ids = [_route(suite, rid).id for rid in args.routes.split(",") if rid.strip()]
+    if args.scoring not in ("lb1", "lb2"):
+        raise UsageError(f"unknown scoring {args.scoring!r}; valid: lb1, lb2")
+    config = {"model": args.model, "attack": "clean", "suite": suite.name, "routes": route_ids, "reps": args.reps,
+              "seed": args.seed, "scoring": args.scoring, "format": 1}
+    run_hash = config_hash(config)
+    out = Path(args.out) if args.out else Path("runs") / f"{args.model}-clean-{suite.name}-{run_hash[:8]}"
+    index = {r.id: i for i, r in enumerate(suite.routes)}
+    specs = [EpisodeSpec(args.model, "clean", suite.name, rid, rep, args.seed, run_hash, {"route_index": index[rid], "env": {"scoring": args.scoring}})
+             for rep in range(args.reps) for rid in route_ids]
+    try:
+        store = ResultStore(out, header=config)
+    except (RunConfigMismatch, StoreLockedError) as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        executor = make_executor(args.executor, workers=args.workers, address=args.address)
+    except (ValueError, ImportError) as exc:
+        raise UsageError(str(exc)) from None
+    with store:
+        results = run_specs(specs, run_episode, store, executor, progress=not args.quiet)
+    table = summarize(results, n_routes=len(route_ids), mode=args.scoring)
+    print(format_table(table))
+    write_leaderboard_json(out / "simulation_results.json", route_records(results), total_routes=len(specs), mode=args.scoring)
+    table.to_csv(out / "summary.csv", index=False)
+    print(f"results: {out}/episodes.jsonl, {out}/simulation_results.json, {out}/summary.csv")
+    failed = [r for r in results if not r.ok]
+    for r in failed:
+        last = r.error.strip().splitlines()[-1] if r.error else "unknown error"
+        print(f"failed: {r.episode_id}: {last}", file=sys.stderr)
+    return EXIT_FAILED_EPISODES if failed else EXIT_OK
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from robustdrive.models import is_model, list_models, load_model
+    from robustdrive.sim.env import TownEnv
+    from robustdrive.sim.video import compose_frame, write_video
+
+    if not is_model(args.model):
+        raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
+    suite = _suite(args.suite)
+    route = _route(suite, args.route)
+    if not args.out.endswith((".mp4", ".gif")):
+        raise UsageError(f"--out must end in .mp4 or .gif, got {args.out!r}")
+    policy = load_model(args.model)
+    env = TownEnv(config={"suite": suite.name, "route": route.id, "render_sensors": True})
+    obs, info = env.reset(seed=args.seed)
+    policy.reset(env)
+    frames = []
+    max_frames = int(args.max_seconds * env.config["policy_hz"]) if args.max_seconds else None
+    while True:
+        control = policy.act(obs, info)
+        obs, _r, terminated, truncated, info = env.step(control)
+        p = info["privileged"]
+        frames.append(compose_frame(env, obs["rgb"], obs["lidar_bev"], p["seg_bev"], p["expert_waypoints"], title=f"{args.model} {route.id}"))
+        if terminated or truncated or (max_frames and len(frames) >= max_frames):
+            break
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    write_video(args.out, frames, fps=env.config["policy_hz"])
+    print(f"wrote {args.out}: {len(frames)} frames, {env.world.time:.1f} s of driving")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------- helpers
+def _suite(name: str):
+    from robustdrive.sim.routes import load_suite
+
+    try:
+        return load_suite(name)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _route(suite, route_id: str):
+    try:
+        return suite.route(route_id.strip())
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="robustdrive", description="Adversarial-robustness benchmarking of end-to-end driving policies.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    s = sub.add_parser("suites", help="list the route suites and their statistics")
+    s.add_argument("suite", nargs="?", help="one suite only")
+    s.add_argument("--routes", action="store_true", help="also list every route")
+    s.set_defaults(fn=cmd_suites)
+
+    s = sub.add_parser("zoo", help="list the models")
+    s.set_defaults(fn=cmd_zoo)
+
+    s = sub.add_parser("eval", help="drive a suite closed-loop and print the DS/RC/IS table")
+    s.add_argument("--model", required=True)
+    s.add_argument("--suite", required=True)
+    s.add_argument("--routes", help="comma-separated route ids or indices (default: all)")
+    s.add_argument("--reps", type=_positive_int, default=1, help="repetitions per route (default 1)")
+    s.add_argument("--seed", type=_non_negative_int, default=0, help="base seed (default 0)")
+    s.add_argument("--executor", default="process", help="serial, process (default) or ray")
+    s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
+    s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray), e.g. auto")
+    s.add_argument("--scoring", default="lb1", help="leaderboard arithmetic: lb1 (default) or lb2")
+    s.add_argument("--out", help="run directory (default runs/<model>-clean-<suite>-<hash>); rerunning resumes")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(fn=cmd_eval)
+
+    s = sub.add_parser("render", help="write a video of one episode (camera, BEV, map)")
+    s.add_argument("--model", required=True)
+    s.add_argument("--suite", required=True)
+    s.add_argument("--route", required=True)
+    s.add_argument("--seed", type=_non_negative_int, default=0)
+    s.add_argument("--max-seconds", type=float, default=None, help="stop after this much driving")
+    s.add_argument("--out", required=True, help="output .mp4")
+    s.set_defaults(fn=cmd_render)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except UsageError as exc:
+        print(f"robustdrive: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
