@@ -191,25 +191,40 @@ def _outward(town: Town, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Walkers:
-    """Pedestrians as arrays; each walks one edge of the sidewalk graph at a time.
+    """Pedestrians as arrays; each walks one straight segment at a time.
 
-    ``scripted`` walkers (scenario "pedestrian steps out") follow a fixed straight path once
-    triggered and ignore gaps.
+    Graph walkers follow the town's sidewalk graph (``edge`` >= 0): at a segment end they take a
+    random next edge, and before a crosswalk they wait for a gap. ``scripted`` walkers (scenario
+    "pedestrian steps out", ``edge`` = -1) wait until triggered, walk their one segment and stop.
     """
 
-    xy: np.ndarray  # (N, 2)
-    heading: np.ndarray  # (N,)
+    seg: np.ndarray  # (N, 2, 2) current segment, from -> to
+    s: np.ndarray  # (N,) metres walked along it
     speed: np.ndarray  # (N,) walking speed when moving [m/s]
-    edge: np.ndarray  # (N,) current edge id, -1 for scripted walkers
-    forward: np.ndarray  # (N,) bool: walking edge a -> b
-    s: np.ndarray  # (N,) metres along the current edge
-    moving: np.ndarray  # (N,) bool: False while waiting at a curb
-    path: np.ndarray  # (N, 2, 2) scripted path end points
+    edge: np.ndarray  # (N,) sidewalk-graph edge, -1 for scripted walkers
+    node: np.ndarray  # (N,) graph node the segment leads to (-1 for scripted)
+    moving: np.ndarray  # (N,) bool: False while waiting
     scripted: np.ndarray  # (N,) bool
+    xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    heading: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     LENGTH = 0.5
     WIDTH = 0.5
     HEIGHT = 1.75
+
+    def __post_init__(self) -> None:
+        self.update_poses()
+
+    @property
+    def seg_length(self) -> np.ndarray:
+        return np.hypot(*(self.seg[:, 1] - self.seg[:, 0]).T)
+
+    def update_poses(self) -> None:
+        """Positions and headings from (segment, s), for every walker at once."""
+        d = self.seg[:, 1] - self.seg[:, 0]
+        length = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+        self.xy = self.seg[:, 0] + d * np.minimum(self.s / length, 1.0)[:, None]
+        self.heading = np.arctan2(d[:, 1], d[:, 0])
 
     @property
     def velocity(self) -> np.ndarray:
@@ -227,46 +242,43 @@ class Walkers:
     def corners(self) -> np.ndarray:
         return box_corners(self.xy, self.heading, np.full(len(self.xy), self.LENGTH), np.full(len(self.xy), self.WIDTH))
 
+    def enter_edge(self, n: int, edge, from_node: int) -> None:
+        """Start walking ``edge`` away from ``from_node``; crosswalks start with a wait."""
+        forward = edge.a == from_node
+        a, b = (edge.points[0], edge.points[1]) if forward else (edge.points[1], edge.points[0])
+        self.seg[n] = (a, b)
+        self.s[n] = 0.0
+        self.edge[n] = edge.id
+        self.node[n] = edge.b if forward else edge.a
+        self.moving[n] = edge.crosswalk < 0
+
 
 def spawn_walkers(town: Town, n: int, rng: np.random.Generator) -> Walkers:
     """Place ``n`` pedestrians on random sidewalk edges (not on crosswalks)."""
     sidewalks = [e for e in town.walk_edges if e.crosswalk < 0]
     lengths = np.array([e.length for e in sidewalks])
     pick = rng.choice(len(sidewalks), size=n, p=lengths / lengths.sum())
-    edge = np.array([sidewalks[k].id for k in pick], dtype=np.int64)
     forward = rng.random(n) < 0.5
-    s = rng.random(n) * lengths[pick]
-    w = Walkers(
-        xy=np.zeros((n, 2)), heading=np.zeros(n), speed=rng.uniform(1.0, 1.6, n), edge=edge, forward=forward, s=s,
-        moving=np.ones(n, bool), path=np.zeros((n, 2, 2)), scripted=np.zeros(n, bool),
+    seg = np.array([sidewalks[k].points if f else sidewalks[k].points[::-1] for k, f in zip(pick, forward)]).reshape(n, 2, 2)
+    return Walkers(
+        seg=seg, s=rng.random(n) * lengths[pick], speed=rng.uniform(1.0, 1.6, n),
+        edge=np.array([sidewalks[k].id for k in pick], dtype=np.int64).reshape(n),
+        node=np.array([sidewalks[k].b if f else sidewalks[k].a for k, f in zip(pick, forward)], dtype=np.int64).reshape(n),
+        moving=np.ones(n, bool), scripted=np.zeros(n, bool),
     )
-    place_walkers(town, w, np.arange(n))
-    return w
-
-
-def place_walkers(town: Town, w: Walkers, which: np.ndarray) -> None:
-    """Recompute position and heading of graph walkers from (edge, direction, s)."""
-    for n in which:
-        pts = town.walk_edges[w.edge[n]].points
-        a, b = (pts[0], pts[1]) if w.forward[n] else (pts[1], pts[0])
-        length = np.linalg.norm(b - a)
-        w.xy[n] = a + (b - a) * min(w.s[n] / length, 1.0)
-        w.heading[n] = np.arctan2(b[1] - a[1], b[0] - a[0])
 
 
 def add_scripted_walker(w: Walkers, start: np.ndarray, end: np.ndarray, speed: float) -> int:
     """Append a walker that waits at ``start`` until triggered, then walks straight to ``end``."""
-    heading = float(np.arctan2(end[1] - start[1], end[0] - start[0]))
-    w.xy = np.vstack([w.xy, start[None]])
-    w.heading = np.append(w.heading, heading)
+    w.seg = np.concatenate([w.seg, np.array([[start, end]], float)])
+    w.s = np.append(w.s, 0.0)
     w.speed = np.append(w.speed, speed)
     w.edge = np.append(w.edge, -1)
-    w.forward = np.append(w.forward, True)
-    w.s = np.append(w.s, 0.0)
+    w.node = np.append(w.node, -1)
     w.moving = np.append(w.moving, False)
-    w.path = np.concatenate([w.path, np.array([[start, end]])])
     w.scripted = np.append(w.scripted, True)
-    return len(w.xy) - 1
+    w.update_poses()
+    return len(w.s) - 1
 
 
 def walker_render_boxes(w: Walkers) -> Boxes:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import functools
 import json
-from typing import Any
 
 import gymnasium as gym
 import numpy as np

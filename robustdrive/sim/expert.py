@@ -221,7 +221,7 @@ class Expert:
     def _rollout(self, s_ego: float, v: float, v0: float, obstacles) -> np.ndarray:
         """Integrate the longitudinal plan for the waypoint horizon and place it on the route."""
         cfg = self.cfg
-        dt = 0.1
+        dt = 0.25
         steps = int(round(cfg.waypoint_dt_s * cfg.n_waypoints / dt))
         gaps = np.array([o[0] for o in obstacles]) if obstacles else np.zeros(0)
         leads = np.array([o[1] for o in obstacles]) if obstacles else np.zeros(0)

@@ -68,9 +68,8 @@ class PedestrianCrossing(Scenario):
 class RedLightRunner(Scenario):
     def setup(self, world) -> None:
         path = world.path
-        i = int(np.searchsorted(path.accum, self.spec.s_m))
-        road = int(path.lane_of[min(i, len(path.lane_of) - 1)])
-        town = world.town
+        i = int(np.clip(np.searchsorted(path.accum, self.spec.s_m - 1.0), 0, len(path.lane_of) - 1))
+        road = int(path.lane_of[i])
         lane_ids = path.lane_ids
         k = lane_ids.index(road) if road in lane_ids else -1
         self.connector = lane_ids[k + 1] if 0 <= k < len(lane_ids) - 1 else -1

@@ -249,6 +249,10 @@ class Town:
         self._build_connectors()
         self._build_crosswalks()
         self.walk_nodes, self.walk_edges = self._build_sidewalk_graph()
+        self.walk_adjacency: list[list[int]] = [[] for _ in self.walk_nodes]
+        for e in self.walk_edges:
+            self.walk_adjacency[e.a].append(e.id)
+            self.walk_adjacency[e.b].append(e.id)
         for ln in self.lanes:
             ln.curvature = _curvature(ln.headings, ln.s)
         self.index = LaneIndex(self.lanes)

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
 
-from robustdrive.sim.actors import LightState, Signals, Walkers, place_walkers
-from robustdrive.sim.geometry import box_corners, world_to_ego
+from robustdrive.sim.actors import LightState, Signals, Walkers
+from robustdrive.sim.geometry import box_corners
 from robustdrive.sim.sensors import Boxes
 from robustdrive.sim.town import OBJECT, Town
 
@@ -346,16 +346,18 @@ class Traffic:
                     elif not ok and d_line + cfg.min_gap_m - 0.5 < g:
                         g, lv = d_line + cfg.min_gap_m - 0.5, 0.0  # IDM settles min_gap before it: 0.5 m before the line
             gap[n], lead_v[n] = g, lv
-        # Pedestrians in a corridor straight ahead.
-        others = walkers.xy
-        if len(others):
-            for n in range(len(veh)):
-                rel = world_to_ego(others, veh.xy[n], float(veh.heading[n]))
-                ahead = (rel[:, 0] > 0) & (rel[:, 0] < 20.0) & (np.abs(rel[:, 1]) < veh.width[n] / 2 + 0.6)
-                if ahead.any():
-                    g = float(rel[ahead, 0].min()) - half[n] - 0.8
-                    if g < gap[n]:
-                        gap[n], lead_v[n] = g, 0.0
+        # Pedestrians in a corridor straight ahead, for every (vehicle, walker) pair at once.
+        if len(walkers.xy):
+            dx = walkers.xy[None, :, 0] - veh.xy[:, None, 0]
+            dy = walkers.xy[None, :, 1] - veh.xy[:, None, 1]
+            c, sn = np.cos(veh.heading)[:, None], np.sin(veh.heading)[:, None]
+            ahead = dx * c + dy * sn
+            lateral = dx * sn - dy * c
+            hit = (ahead > 0) & (ahead < 20.0) & (np.abs(lateral) < veh.width[:, None] / 2 + 0.6)
+            g_ped = np.where(hit, ahead, np.inf).min(axis=1) - half - 0.8
+            closer = g_ped < gap
+            gap = np.where(closer, g_ped, gap)
+            lead_v = np.where(closer, 0.0, lead_v)
         acc = idm_acceleration(veh.v, veh.v0, gap, veh.v - lead_v, cfg)
         braking = veh.brake_until > t
         acc = np.where(braking, -6.0, acc)
@@ -402,33 +404,21 @@ class Traffic:
 
     # ------------------------------------------------------------------ pedestrians
     def step_walkers(self, walkers: Walkers, dt: float, movers_xy: np.ndarray, movers_v: np.ndarray) -> None:
-        """Advance pedestrians: walk edges, wait at curbs for a gap, take a random next edge."""
+        """Advance pedestrians: walk segments, wait at kerbs for a gap, take a random next edge."""
         town = self.town
-        for n in range(len(walkers.xy)):
+        for n in np.where(~walkers.moving & ~walkers.scripted)[0]:
+            if self._crossing_clear(town.walk_edges[walkers.edge[n]], movers_xy, movers_v):
+                walkers.moving[n] = True
+        walkers.s = walkers.s + np.where(walkers.moving, walkers.speed * dt, 0.0)
+        done = walkers.moving & (walkers.s >= walkers.seg_length)
+        for n in np.where(done)[0]:
             if walkers.scripted[n]:
-                if walkers.moving[n]:
-                    a, b = walkers.path[n]
-                    walkers.s[n] += walkers.speed[n] * dt
-                    length = np.linalg.norm(b - a)
-                    walkers.xy[n] = a + (b - a) * min(walkers.s[n] / length, 1.0)
-                    if walkers.s[n] >= length:
-                        walkers.moving[n] = False
+                walkers.moving[n] = False
                 continue
-            edge = town.walk_edges[walkers.edge[n]]
-            if not walkers.moving[n]:
-                if self._crossing_clear(edge, movers_xy, movers_v):
-                    walkers.moving[n] = True
-                continue
-            walkers.s[n] += walkers.speed[n] * dt
-            if walkers.s[n] >= edge.length:
-                node = edge.b if walkers.forward[n] else edge.a
-                options = [e for e in town.walk_edges if (e.a == node or e.b == node) and e.id != edge.id]
-                nxt = options[int(self.rng.integers(len(options)))] if options else edge
-                walkers.edge[n] = nxt.id
-                walkers.forward[n] = nxt.a == node
-                walkers.s[n] = 0.0
-                walkers.moving[n] = nxt.crosswalk < 0
-            place_walkers(town, walkers, [n])
+            node = int(walkers.node[n])
+            options = [e for e in town.walk_adjacency[node] if e != walkers.edge[n]] or [int(walkers.edge[n])]
+            walkers.enter_edge(int(n), town.walk_edges[options[int(self.rng.integers(len(options)))]], node)
+        walkers.update_poses()
 
     def _crossing_clear(self, edge, movers_xy: np.ndarray, movers_v: np.ndarray) -> bool:
         """A crosswalk may be entered when no vehicle reaches it within the gap time."""
