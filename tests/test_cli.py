@@ -1,0 +1,211 @@
+"""The ``robustdrive`` command line, called in-process through ``robustdrive.cli.main``: suites,
+eval (outputs, resume, bad input, serial/process determinism) and render."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import pandas as pd
+import pytest
+
+from robustdrive.cli import main
+
+
+def cli(capsys, *args: str) -> tuple[int, str, str]:
+    """Run the CLI; returns (exit status, stdout, stderr). argparse errors exit via SystemExit."""
+    try:
+        code = main(list(args))
+    except SystemExit as exc:
+        code = exc.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def error_lines(err: str) -> list[str]:
+    return [ln for ln in err.splitlines() if ln.startswith("robustdrive: error:")]
+
+
+def episodes(path: Path) -> dict[str, dict]:
+    lines = [json.loads(ln) for ln in path.read_text().splitlines()]
+    assert lines[0]["kind"] == "header"
+    return {d["episode_id"]: d for d in lines[1:] if d["kind"] == "episode"}
+
+
+def eval_args(out: Path, *extra: str) -> list[str]:
+    return ["eval", "--model", "expert", "--suite", "smoke", "--out", str(out), "--quiet", *extra]
+
+
+# ---------------------------------------------------------------------- suites
+def test_suites_lists_the_four_suites(capsys):
+    code, out, _err = cli(capsys, "suites")
+    assert code == 0
+    heads = [ln.split(":")[0] for ln in out.splitlines() if not ln.startswith(" ")]
+    assert heads == ["dense", "long", "smoke", "train"]
+    assert "  10 routes in eval;" in out
+    assert "  2 routes in eval;" in out
+    assert "48 routes in train00, train01, train02, train03, train04, train05, train06, train07;" in out
+
+
+def test_suites_with_routes_and_a_bad_suite(capsys):
+    code, out, _ = cli(capsys, "suites", "smoke", "--routes")
+    assert code == 0
+    assert out.splitlines()[0].startswith("smoke: ")
+    assert "    smoke_00  (" in out and "    smoke_01  (" in out
+    code, out, err = cli(capsys, "suites", "nope")
+    assert code == 2 and out == ""
+    assert error_lines(err) == ["robustdrive: error: unknown suite 'nope'; valid suites: dense, long, smoke, train"]
+
+
+# ---------------------------------------------------------------------- eval: bad input
+@pytest.mark.parametrize("args, message", [
+    (["--model", "nope", "--suite", "smoke"], "unknown model 'nope'; valid models: expert"),
+    (["--model", "expert", "--suite", "nope"], "unknown suite 'nope'; valid suites: dense, long, smoke, train"),
+    (["--model", "expert", "--suite", "smoke", "--routes", "bogus"], "unknown route 'bogus' in suite 'smoke'; valid routes: smoke_00, smoke_01"),
+    (["--model", "expert", "--suite", "smoke", "--routes", "smoke_00,bogus"], "valid routes: smoke_00, smoke_01"),
+    (["--model", "expert", "--suite", "smoke", "--reps", "0"], "argument --reps: expected a positive integer, got 0"),
+    (["--model", "expert", "--suite", "smoke", "--scoring", "lb7"], "valid: lb1, lb2"),
+])
+def test_eval_bad_input_is_exit_2_with_one_line(capsys, tmp_path, args, message):
+    out_dir = tmp_path / "run"
+    code, out, err = cli(capsys, "eval", *args, "--out", str(out_dir), "--quiet", "--executor", "serial")
+    assert code == 2
+    lines = error_lines(err)
+    assert len(lines) == 1 and message in lines[0]
+    assert "Traceback" not in err and "Traceback" not in out
+    assert not out_dir.exists()  # nothing was run or written
+
+
+def test_eval_bad_executor_is_exit_2(capsys, tmp_path):
+    code, _, err = cli(capsys, *eval_args(tmp_path / "run", "--executor", "bogus"))
+    assert code == 2
+    assert error_lines(err) == ["robustdrive: error: unknown executor 'bogus'; choose one of: serial, process, ray"]
+
+
+# ---------------------------------------------------------------------- eval: a real run
+@pytest.fixture(scope="module")
+def serial_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "serial"
+    code = main(eval_args(out, "--executor", "serial"))
+    return out, code
+
+
+def test_eval_writes_the_results(serial_run):
+    out, code = serial_run
+    assert code == 0
+    assert sorted(p.name for p in out.iterdir()) == ["episodes.jsonl", "simulation_results.json", "summary.csv"]
+    eps = episodes(out / "episodes.jsonl")
+    assert sorted(eps) == ["expert/clean/smoke/smoke_00/rep0", "expert/clean/smoke/smoke_01/rep0"]
+    for e in eps.values():
+        assert e["status"] == "ok" and e["error"] in (None, "")
+        assert e["scores"]["driving_score"] == 100.0 and e["scores"]["status"] == "Completed"
+        assert [ev["type"] for ev in e["events"]] == ["route_completion", "route_completed"]
+
+
+def test_eval_writes_leaderboard_json(serial_run):
+    out, _ = serial_run
+    lb = json.loads((out / "simulation_results.json").read_text())
+    cp = lb["_checkpoint"]
+    assert cp["global_record"]["scores"]["score_composed"] == 100.0
+    assert cp["global_record"]["scores"]["score_route"] == 100.0
+    assert cp["global_record"]["scores"]["score_penalty"] == 1.0
+    assert cp["progress"] == [2, 2]
+    assert [r["route_id"] for r in cp["records"]] == ["smoke_00_rep0", "smoke_01_rep0"]
+    assert [r["index"] for r in cp["records"]] == [0, 1]
+    for r in cp["records"]:
+        assert r["status"] == "Completed"
+        assert set(r["scores"]) == {"score_route", "score_penalty", "score_composed"}
+        assert r["meta"]["route_length"] > 150.0
+        assert all(v == [] for v in r["infractions"].values())
+    assert lb["entry_status"] and "values" in lb and "labels" in lb
+
+
+def test_eval_writes_the_summary_table(serial_run):
+    out, _ = serial_run
+    df = pd.read_csv(out / "summary.csv")
+    assert len(df) == 1
+    row = df.iloc[0]
+    assert (row["model"], row["attack"], row["suite"]) == ("expert", "clean", "smoke")
+    assert (row["episodes"], row["failed"], row["reps"]) == (2, 0, 1)
+    assert (row["DS"], row["RC"], row["IS"]) == (100.0, 100.0, 1.0)
+    assert row["km_driven"] == pytest.approx(json.loads((out / "simulation_results.json").read_text())["_checkpoint"]["global_record"]["meta"]["total_length"] / 1000)
+
+
+def test_eval_prints_the_table(tmp_path, capsys):
+    out = tmp_path / "one"
+    code, stdout, _err = cli(capsys, *eval_args(out, "--executor", "serial", "--routes", "1"))
+    assert code == 0
+    table_row = next(ln for ln in stdout.splitlines() if ln.startswith("expert"))
+    assert table_row.split()[:4] == ["expert", "clean", "smoke", "1"]
+    assert "100.0" in table_row
+    assert f"results: {out}/episodes.jsonl" in stdout
+    assert list(episodes(out / "episodes.jsonl")) == ["expert/clean/smoke/smoke_01/rep0"]
+
+
+def test_rerun_resumes_without_new_episodes(serial_run, capsys):
+    out, _ = serial_run
+    before = (out / "episodes.jsonl").read_bytes()
+    code, _, _err = cli(capsys, *eval_args(out, "--executor", "serial"))
+    assert code == 0
+    assert (out / "episodes.jsonl").read_bytes() == before
+    assert json.loads((out / "simulation_results.json").read_text())["_checkpoint"]["global_record"]["scores"]["score_composed"] == 100.0
+
+
+def test_rerun_with_another_config_is_refused(serial_run, capsys):
+    out, _ = serial_run
+    before = (out / "episodes.jsonl").read_bytes()
+    code, _, err = cli(capsys, *eval_args(out, "--executor", "serial", "--seed", "1"))
+    assert code == 2
+    (line,) = error_lines(err)
+    assert "differing keys: seed" in line and "choose another --out" in line
+    assert (out / "episodes.jsonl").read_bytes() == before
+
+
+def test_process_executor_gives_the_same_records(serial_run, tmp_path, capsys):
+    serial, _ = serial_run
+    out = tmp_path / "process"
+    code, _, _ = cli(capsys, *eval_args(out, "--executor", "process", "--workers", "2"))
+    assert code == 0
+    a, b = episodes(serial / "episodes.jsonl"), episodes(out / "episodes.jsonl")
+    assert a.keys() == b.keys()
+    for eid in a:
+        assert a[eid]["spec"] == b[eid]["spec"]
+        assert a[eid]["scores"] == b[eid]["scores"], eid
+        assert a[eid]["events"] == b[eid]["events"], eid
+        assert a[eid]["timings"]["frames"] == b[eid]["timings"]["frames"]
+        assert a[eid]["timings"]["duration_game_s"] == b[eid]["timings"]["duration_game_s"]
+        ra, rb = dict(a[eid]["record"]), dict(b[eid]["record"])
+        ra.pop("duration_system_s"), rb.pop("duration_system_s")
+        assert ra == rb
+
+
+# ---------------------------------------------------------------------- render
+def test_render_writes_an_mp4(tmp_path, capsys):
+    out = tmp_path / "video" / "smoke0.mp4"
+    code, stdout, _ = cli(capsys, "render", "--model", "expert", "--suite", "smoke", "--route", "0", "--max-seconds", "3", "--out", str(out))
+    assert code == 0
+    assert f"wrote {out}: 30 frames, 3.0 s of driving" in stdout
+    cap = cv2.VideoCapture(str(out))
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame)
+    cap.release()
+    assert len(frames) == 30
+    assert frames[0].ndim == 3 and frames[0].shape[2] == 3 and frames[0].shape[1] >= 640
+    assert frames[0].std() > 5
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--route", "9", "--out", "x.mp4"], "valid routes: smoke_00, smoke_01"),
+    (["--route", "0", "--out", "x.avi"], "--out must end in .mp4 or .gif"),
+])
+def test_render_bad_input(capsys, tmp_path, args, message):
+    code, _, err = cli(capsys, "render", "--model", "expert", "--suite", "smoke", *args)
+    assert code == 2
+    lines = error_lines(err)
+    assert len(lines) == 1 and message in lines[0]
+    assert "Traceback" not in err
