@@ -95,12 +95,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     specs = [EpisodeSpec(args.model, "clean", suite.name, rid, rep, args.seed, run_hash, {"route_index": index[rid], "env": {"scoring": args.scoring}})
              for rep in range(args.reps) for rid in route_ids]
     try:
-        store = ResultStore(out, header=config)
-    except (RunConfigMismatch, StoreLockedError) as exc:
-        raise UsageError(str(exc)) from None
-    try:
         executor = make_executor(args.executor, workers=args.workers, address=args.address)
     except (ValueError, ImportError) as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        store = ResultStore(out, header=config)
+    except (RunConfigMismatch, StoreLockedError) as exc:
         raise UsageError(str(exc)) from None
     with store:
         results = run_specs(specs, run_episode, store, executor, progress=not args.quiet)

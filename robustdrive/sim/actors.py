@@ -32,20 +32,28 @@ class PhasePlan:
     """Split-phase timing of one signalised junction [s]."""
 
     green_s: float = 7.0
-    yellow_s: float = 2.0
+    yellow_s: float = 3.0  # CARLA's default amber time
     all_red_s: float = 1.0
 
     @property
     def slot_s(self) -> float:
         return self.green_s + self.yellow_s + self.all_red_s
 
+    def _local(self, t: float, slot: int, n_slots: int, offset_s: float) -> float:
+        return (t + offset_s) % (self.slot_s * n_slots) - slot * self.slot_s
+
     def state(self, t: float, slot: int, n_slots: int, offset_s: float) -> LightState:
-        local = (t + offset_s) % (self.slot_s * n_slots) - slot * self.slot_s
+        local = self._local(t, slot, n_slots, offset_s)
         if 0.0 <= local < self.green_s:
             return LightState.GREEN
         if self.green_s <= local < self.green_s + self.yellow_s:
             return LightState.YELLOW
         return LightState.RED
+
+    def time_to_red(self, t: float, slot: int, n_slots: int, offset_s: float) -> float:
+        """Seconds until the light turns red (0 while red)."""
+        local = self._local(t, slot, n_slots, offset_s)
+        return max(0.0, self.green_s + self.yellow_s - local) if 0.0 <= local < self.green_s + self.yellow_s else 0.0
 
 
 @dataclass(frozen=True)
@@ -127,6 +135,10 @@ class Signals:
             return LightState.NONE
         light = self.lights[light_id]
         return self.plan.state(t, light.slot, light.n_slots, light.offset_s)
+
+    def time_to_red(self, light_id: int, t: float) -> float:
+        light = self.lights[light_id]
+        return self.plan.time_to_red(t, light.slot, light.n_slots, light.offset_s)
 
     def lane_light_state(self, lane_id: int, t: float) -> LightState:
         return self.light_state(self.light_of_lane.get(lane_id, -1), t)
@@ -290,16 +302,23 @@ LIGHT_COLORS = {LightState.RED: (255, 30, 30), LightState.YELLOW: (255, 200, 0),
 
 
 def light_render_boxes(signals: Signals, t: float) -> Boxes:
-    """Lamp heads of every light, lit in their current colour (emissive, so never shaded)."""
+    """Signal heads: a dark housing with a lit plate on the face towards the traffic it governs,
+    in the light's current colour (emissive, so never shaded; from behind only the housing shows)."""
     xy, yaw, z0, color = [], [], [], []
     for light in signals.lights:
         state = signals.light_state(light.id, t)
+        facing = np.array([np.cos(light.yaw), np.sin(light.yaw)])
         for x, y, z in light.heads:
-            xy.append((x, y))
-            yaw.append(light.yaw)
-            z0.append(z)
-            color.append(LIGHT_COLORS[state])
-    return Boxes.build(np.array(xy).reshape(-1, 2), yaw, 0.3, 1.0, 1.2, z0=z0, color=np.array(color).reshape(-1, 3), cls=OTHER, emissive=True)
+            xy += [(x, y), tuple(np.array([x, y]) + facing * 0.2)]
+            yaw += [light.yaw, light.yaw]
+            z0 += [z - 0.05, z]
+            color += [(35, 35, 35), LIGHT_COLORS[state]]
+    n = len(xy)
+    housing = np.arange(n) % 2 == 0
+    return Boxes.build(
+        np.array(xy).reshape(-1, 2), yaw, np.where(housing, 0.35, 0.05), np.where(housing, 1.1, 0.95), np.where(housing, 1.3, 1.2),
+        z0=z0, color=np.array(color).reshape(-1, 3), cls=OTHER, emissive=~housing,
+    )
 
 
 def prop_render_boxes(props: list[StaticProp], stops: list[StopSign]) -> Boxes:
@@ -312,5 +331,5 @@ def prop_render_boxes(props: list[StaticProp], stops: list[StopSign]) -> Boxes:
         else:
             parts.append(Boxes.build([p.xy], p.yaw, p.length, p.width, p.height, color=p.color, cls=OBJECT if p.kind == "obstacle" else OTHER))
     for sign in stops:
-        parts.append(Boxes.build([sign.position], sign.yaw, 0.08, 1.1, 1.1, z0=1.4, color=(200, 20, 20), cls=OTHER, shape=SHAPE_OCTAGON))
+        parts.append(Boxes.build([sign.position], sign.yaw, 0.08, 1.1, 1.1, z0=1.4, color=(225, 25, 25), cls=OTHER, shape=SHAPE_OCTAGON, emissive=True))
     return Boxes.concat(*parts)

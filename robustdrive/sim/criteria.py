@@ -37,6 +37,8 @@ class CriteriaConfig:
     outside_allowed_m: float = 1.3  # ALLOWED_OUT_DISTANCE (lb2: 0.5)
     wrong_lane_angle_deg: float = 120.0  # MAX_ALLOWED_VEHICLE_ANGLE
     deviation_m: float = 30.0  # InRouteTest offroad_max
+    off_route_m: float = 15.0  # InRouteTest offroad_min: farther than this counts as off-route driving
+    off_route_fraction: float = 0.3  # InRouteTest max_route_percentage of the route length
     blocked_speed_mps: float = 0.1
     blocked_time_s: float = 180.0
     timeout_s_per_m: float = 0.8  # route timeout = int(0.8 s/m * length + 5 s)
@@ -93,6 +95,9 @@ class Criteria:
         self._stop = _StopState()
         self._wrong_m = 0.0
         self._last_index = 0
+        self._last_position = self.world.ego.position.copy()
+        self._off_route_m = 0.0
+        self._final: list[Event] | None = None
         self.new_events: list[Event] = []
 
     # ------------------------------------------------------------------ per tick
@@ -176,8 +181,15 @@ class Criteria:
             hit, _, mtv = are_polygons_intersecting(ego_poly_closed, np.vstack([corners, corners[:1]]), np.zeros(2), np.zeros(2))
             if not hit:
                 continue
-            if kind != "pedestrian" and mtv is not None:
-                ego.position = ego.position + mtv  # pushed out of the other body; no latch
+            if kind != "pedestrian" and mtv is not None and np.linalg.norm(mtv) > 0:
+                # Pushed out of the other body, keeping only the velocity component along its
+                # surface (the car slides along it; nothing latches).
+                ego.position = ego.position + mtv
+                normal = mtv / np.linalg.norm(mtv)
+                course = ego.heading + float(np.arctan(0.5 * np.tan(ego.action["steering"])))
+                into = float(np.dot(normal, [np.cos(course), np.sin(course)]))
+                if into < 0:
+                    ego.speed *= float(np.sqrt(max(0.0, 1.0 - into * into)))
             if oid != 0 and oid in self._last_ids and t - self._last_ids[oid] < self.cfg.collision_id_memory_s:
                 self._last_ids[oid] = t
                 continue
@@ -188,7 +200,6 @@ class Criteria:
             if oid != 0:
                 self._last_ids[oid] = t
             self._collision_points.append(ego.position.copy())
-            ego.speed *= 0.5
             etype = {"vehicle": EventType.COLLISION_VEHICLE, "pedestrian": EventType.COLLISION_PEDESTRIAN, "static": EventType.COLLISION_STATIC}[kind]
             msg = f"Agent collided against object with type={type_id} and id={oid} at {_fmt(ego.position)}"
             self._emit("collision", Event(etype, msg, {"x": float(ego.position[0]), "y": float(ego.position[1]), "other_id": oid}, w.frame))
@@ -249,7 +260,12 @@ class Criteria:
         w = self.world
         i = w.route_index
         d = np.hypot(*(w.path.points[i : i + 6] - w.ego.position).T).min()
-        if d > self.cfg.deviation_m and not self.terminated:
+        moved = float(np.hypot(*(w.ego.position - self._last_position)))
+        self._last_position = w.ego.position.copy()
+        if d > self.cfg.off_route_m:
+            self._off_route_m += moved
+        far = self._off_route_m > self.cfg.off_route_fraction * self.route_length
+        if (d > self.cfg.deviation_m or far) and not self.terminated:
             self.terminated = True
             self.failure = "Agent deviated from the route"
             self._emit("deviation", Event(EventType.ROUTE_DEVIATION, f"Agent deviated from the route at {_fmt(w.ego.position)}", {"x": float(w.ego.position[0]), "y": float(w.ego.position[1])}, w.frame))
@@ -265,7 +281,9 @@ class Criteria:
     # ------------------------------------------------------------------ end of route
     def finalize(self) -> list[Event]:
         """Close the route: flush a pending stop, emit outside-lanes and completion, and return all
-        events in the leaderboard's criteria order."""
+        events in the leaderboard's criteria order. Idempotent: later calls return the same list."""
+        if self._final is not None:
+            return self._final
         w = self.world
         if self._stop.target >= 0 and self._stop.affected and not self._stop.completed:
             sign = w.signals.stops[self._stop.target]
@@ -280,4 +298,5 @@ class Criteria:
         self.events["completion"] = [Event(EventType.ROUTE_COMPLETION, "", {"route_completed": round(rc, 2) if self.cfg.mode != "lb1" else rc}, w.frame)]
         if self.completed:
             self.events["completion"].append(Event(EventType.ROUTE_COMPLETED, "", {}, w.frame))
-        return [e for k in _ORDER for e in self.events[k]]
+        self._final = [e for k in _ORDER for e in self.events[k]]
+        return self._final

@@ -9,6 +9,7 @@ physics ticks, every criterion runs on every tick, and the observation follows D
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 
@@ -36,6 +37,15 @@ def _sensor_suite(town_name: str, sensors_json: str) -> SensorSuite:
     """One renderer per (town, sensor config): the static geometry is gridded once per process."""
     town = make_town(town_name)
     return SensorSuite(SensorConfig.from_dict(json.loads(sensors_json)), town.ground, static_render_boxes(town))
+
+
+def _dataclass_from(cls, values: dict, what: str):
+    """Build a config dataclass, naming the valid fields when a key is wrong."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = set(values) - set(names)
+    if unknown:
+        raise ValueError(f"unknown {what} config keys {sorted(unknown)}; valid keys: {', '.join(names)}")
+    return cls(**values)
 
 
 class TownEnv(gym.Env):
@@ -66,22 +76,23 @@ class TownEnv(gym.Env):
         }
 
     def configure(self, config: dict) -> None:
-        """Merge a (partial) config; validates names and values with errors that list the choices."""
+        """Merge a (partial) config. Everything is validated first, with errors that list the valid
+        choices; a rejected config leaves the env as it was."""
         unknown = set(config) - set(self.config)
         if unknown:
             raise ValueError(f"unknown env config keys {sorted(unknown)}; valid keys: {', '.join(self.config)}")
-        self.config.update(config)
-        c = self.config
+        c = {**self.config, **config}
         suite = load_suite(c["suite"])
         suite.route(c["route"])
         if not (isinstance(c["physics_hz"], int) and isinstance(c["policy_hz"], int) and c["physics_hz"] > 0 and c["policy_hz"] > 0 and c["physics_hz"] % c["policy_hz"] == 0):
             raise ValueError(f"physics_hz ({c['physics_hz']}) must be a positive multiple of policy_hz ({c['policy_hz']})")
-        self.sensor_cfg = SensorConfig.from_dict(c["sensors"]) if isinstance(c["sensors"], dict) else c["sensors"]
-        self.criteria_cfg = CriteriaConfig.for_mode(c["scoring"])
-        traffic = dict(suite.traffic)
-        traffic.update(c["traffic"] or {})
-        self.traffic_cfg = TrafficConfig(**traffic)
-        self.expert_cfg = ExpertConfig(**c["expert"])
+        sensor_cfg = SensorConfig.from_dict(c["sensors"]) if isinstance(c["sensors"], dict) else c["sensors"]
+        criteria_cfg = CriteriaConfig.for_mode(c["scoring"])
+        traffic = {**suite.traffic, **(c["traffic"] or {})}
+        traffic_cfg = _dataclass_from(TrafficConfig, traffic, "traffic")
+        expert_cfg = _dataclass_from(ExpertConfig, c["expert"], "expert")
+        self.config = c
+        self.sensor_cfg, self.criteria_cfg, self.traffic_cfg, self.expert_cfg = sensor_cfg, criteria_cfg, traffic_cfg, expert_cfg
 
     def define_spaces(self) -> None:
         s = self.sensor_cfg

@@ -1,6 +1,6 @@
 """The privileged expert: a rule-obeying autopilot that reads the world state directly.
 
-It follows the route with pure pursuit, keeps IDM gaps to vehicles ahead, slows for curves under a
+It tracks the route (curvature feed-forward plus lateral and heading feedback), keeps IDM gaps to vehicles ahead, slows for curves under a
 lateral-acceleration cap, stops for red and yellow lights (when it can), at stop signs (below
 0.1 m/s, then goes when the junction is clear), for pedestrians on or stepping into its path and
 on crosswalks, and yields at junctions through the same :class:`JunctionManager` the NPCs use.
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robustdrive.sim.actors import LightState
-from robustdrive.sim.geometry import world_to_ego
+from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
 from robustdrive.sim.traffic import EGO, TrafficConfig, idm_acceleration
 
 
@@ -30,14 +30,13 @@ class ExpertConfig:
     time_gap_s: float = 1.0  # IDM headway
     acc_max_mps2: float = 2.5  # IDM maximum acceleration
     brake_comf_mps2: float = 3.0  # IDM comfortable deceleration
-    lookahead_min_m: float = 3.5  # pure-pursuit lookahead = clip(0.8 v + 3, min, max)
-    lookahead_max_m: float = 9.0
+    tracking_hz: float = 0.4  # bandwidth of the lateral path-tracking loop
     horizon_m: float = 45.0  # hazards are searched this far along the route
     corridor_margin_m: float = 0.5  # lateral clearance kept to pedestrians and vehicles
     stop_hold_s: float = 0.8  # time held at standstill at a stop sign
     steer_noise: float = 0.0  # amplitude of injected steering bursts (0 = off)
     noise_period_s: float = 8.0  # mean time between bursts
-    noise_duration_s: float = 1.2  # burst length
+    noise_duration_s: float = 0.6  # burst length
     waypoint_dt_s: float = 0.5  # spacing of the planned waypoints
     n_waypoints: int = 4
 
@@ -47,7 +46,8 @@ class Plan:
     """What the expert intends from the current state."""
 
     accel_mps2: float
-    curvature: float
+    curvature: float  # commanded path curvature, positive left [1/m]
+    curvature_ff: float  # its feed-forward part (the route's own curvature)
     waypoints: np.ndarray  # (T, 2) ego frame
     reason: str  # the binding constraint: "cruise", "curve", "vehicle", "light", "stop", "junction", "pedestrian", "crosswalk", "end"
 
@@ -135,7 +135,9 @@ class Expert:
             if control == "stop" and road not in self._stopped_at and d_line < 4.0 and v < 0.05:
                 self._stopped_at[road] = w.time
             stopped = road in self._stopped_at and w.time - self._stopped_at[road] >= cfg.stop_hold_s
-            if not w.junctions.may_enter(EGO, road, connector, max(d_line, 0.0), v, w.time, stopped):
+            if control == "signal" and not self._clears_before_red(road, d_line, v):
+                out.append((d_line - 1.0 + cfg.min_gap_m, 0.0, "light"))
+            elif not w.junctions.may_enter(EGO, road, connector, max(d_line, 0.0), v, w.time, stopped):
                 reason = "junction"
                 if control == "signal" and w.signals.lane_light_state(road, w.time) != LightState.GREEN:
                     reason = "light"
@@ -189,6 +191,17 @@ class Expert:
                 s_lane0 += lane.length
         return out
 
+    def _clears_before_red(self, road: int, d_line: float, v: float) -> bool:
+        """Go on green or amber only if the tail will be past the stop line before red, or if
+        stopping would need more than hard braking (the dilemma zone)."""
+        w = self.world
+        light = w.town.lanes[road].light_id
+        if w.signals.light_state(light, w.time) == LightState.RED:
+            return False
+        t_red = w.signals.time_to_red(light, w.time)
+        t_clear = (max(d_line, 0.0) + w.ego.LENGTH + 1.5) / max(v, 2.0)
+        return t_clear < t_red or d_line < v * v / (2 * 6.0)
+
     def _speed_cap(self, s_ego: float) -> float:
         """Highest speed from which every curve ahead can be taken under the lateral cap."""
         cfg = self.cfg
@@ -215,8 +228,8 @@ class Expert:
             if a < accel:
                 accel, reason = a, why
         waypoints = self._rollout(s_ego, v, v0, obstacles)
-        curvature = self._pursuit_curvature(s_ego, v)
-        return Plan(accel, curvature, waypoints, reason)
+        curvature, curvature_ff = self._path_curvature(s_ego, v)
+        return Plan(accel, curvature, curvature_ff, waypoints, reason)
 
     def _rollout(self, s_ego: float, v: float, v0: float, obstacles) -> np.ndarray:
         """Integrate the longitudinal plan for the waypoint horizon and place it on the route."""
@@ -233,28 +246,39 @@ class Expert:
             travelled += speeds * dt
             if k % int(round(cfg.waypoint_dt_s / dt)) == 0:
                 out.append(travelled)
-        s_pts = s_ego + np.array(out)
+        world_pts = self._reference(s_ego + np.array(out), s_ego)
+        ego = self.world.ego
+        return world_to_ego(world_pts, ego.position, ego.heading).astype(np.float32)
+
+    def _path_curvature(self, s_ego: float, v: float) -> tuple[float, float]:
+        """Path tracking: the route's own curvature (previewed over the control hold) plus feedback
+        on lateral and heading error, tuned as a critically damped second-order lateral response
+        (``tracking_hz``). Curvature is positive to the left, in the ego frame."""
+        cfg = self.cfg
+        w = self.world
+        path = w.path
+        ego = w.ego
+        ref = self._reference(np.array([s_ego]), s_ego)[0]
+        local = world_to_ego(ref, ego.position, ego.heading)
+        heading = float(np.interp(s_ego, path.accum, path.headings_unwrapped))
+        s_ff = min(s_ego + 0.5 + 0.25 * v, path.length)
+        kappa_world = float(np.interp(s_ff, path.accum, path.curvature))
+        # The bicycle model moves along heading + slip angle: in a steady turn the body should lag
+        # the path tangent by the slip angle that the feed-forward curvature implies.
+        slip = float(np.arcsin(np.clip(np.interp(s_ego, path.accum, path.curvature) * ego.LENGTH / 2, -0.95, 0.95)))
+        psi_err = float(yaw_world_to_ego(heading - slip, ego.heading))
+        kappa_ff = -kappa_world
+        v_eff = max(v, 2.0)
+        omega = 2 * np.pi * cfg.tracking_hz
+        return kappa_ff + (omega / v_eff) ** 2 * float(local[1]) + (2 * 0.9 * omega / v_eff) * psi_err, kappa_ff
+
+    def _reference(self, s_pts: np.ndarray, s_ego: float) -> np.ndarray:
+        """World points of the intended path (route plus nudge) at route arc positions."""
         path = self.world.path
         idx = np.clip(np.searchsorted(path.accum, s_pts), 0, len(path.accum) - 1)
         base = np.stack([np.interp(s_pts, path.accum, path.points[:, 0]), np.interp(s_pts, path.accum, path.points[:, 1])], -1)
         right = np.stack([-path.forward[idx, 1], path.forward[idx, 0]], -1)
-        world_pts = base + right * self._nudge(s_pts, s_ego)[:, None]
-        ego = self.world.ego
-        return world_to_ego(world_pts, ego.position, ego.heading).astype(np.float32)
-
-    def _pursuit_curvature(self, s_ego: float, v: float) -> float:
-        """Pure pursuit: curvature of the arc through the lookahead point (positive = left)."""
-        cfg = self.cfg
-        w = self.world
-        path = w.path
-        ld = float(np.clip(0.8 * v + 3.0, cfg.lookahead_min_m, cfg.lookahead_max_m))
-        s_t = min(s_ego + ld, path.length)
-        i = int(np.clip(np.searchsorted(path.accum, s_t), 0, len(path.accum) - 1))
-        target = np.array([np.interp(s_t, path.accum, path.points[:, 0]), np.interp(s_t, path.accum, path.points[:, 1])])
-        target = target + np.array([-path.forward[i, 1], path.forward[i, 0]]) * self._nudge(np.array([s_t]), s_ego)[0]
-        local = world_to_ego(target, w.ego.position, w.ego.heading)
-        dist = max(float(np.hypot(*local)), 1.0)
-        return float(2.0 * local[1] / dist**2)
+        return base + right * self._nudge(s_pts, s_ego)[:, None]
 
     def control(self, plan: Plan | None = None) -> np.ndarray:
         """``[steer, throttle, brake]`` that realise the plan on the ego's dynamics."""
@@ -262,18 +286,21 @@ class Expert:
         w = self.world
         ego = w.ego
         d = ego.dynamics
-        sin_beta = np.clip(plan.curvature * ego.LENGTH / 2, -0.95, 0.95)
+        noise = self._noise()
+        # During a noise burst the feedback is off, so the car really drifts and the recovery
+        # that follows is in the data; the labels (the plan) stay clean.
+        kappa = plan.curvature_ff if noise else plan.curvature
+        sin_beta = np.clip(kappa * ego.LENGTH / 2, -0.95, 0.95)
         delta = float(np.arctan(2.0 * np.tan(np.arcsin(sin_beta))))
-        steer = float(np.clip(delta / d.max_steer_rad, -1.0, 1.0))
-        steer += self._noise()
+        steer = float(np.clip(delta / d.max_steer_rad + noise, -1.0, 1.0))
         v = float(ego.speed)
         a = plan.accel_mps2 + d.drag_per_s * v
         if plan.accel_mps2 < 0 and v < 0.3 and plan.reason != "cruise":
             return np.array([steer, 0.0, 1.0], np.float32)
         if a >= 0:
             throttle = a / (d.accel_max_mps2 * max(1e-3, 1.0 - v / d.top_speed_mps))
-            return np.array([np.clip(steer, -1, 1), np.clip(throttle, 0, 1), 0.0], np.float32)
-        return np.array([np.clip(steer, -1, 1), 0.0, np.clip(-a / d.brake_max_mps2, 0, 1)], np.float32)
+            return np.array([steer, np.clip(throttle, 0, 1), 0.0], np.float32)
+        return np.array([steer, 0.0, np.clip(-a / d.brake_max_mps2, 0, 1)], np.float32)
 
     def _noise(self) -> float:
         cfg = self.cfg

@@ -93,11 +93,12 @@ class RoutePath:
         end = arc[-1] - last.length / 2
         s = np.arange(start, end, self.STEP_M)
         idx = np.searchsorted(arc, s).clip(0, len(arc) - 1)
-        self.points = pts[idx]
+        self.points = np.stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])], -1)
         self.lane_of = np.array(lane_of)[idx]
         self.lane_s = np.array(lane_s)[idx]
         self.headings = np.arctan2(np.gradient(self.points[:, 1]), np.gradient(self.points[:, 0]))
         self.forward = np.stack([np.cos(self.headings), np.sin(self.headings)], -1)
+        self.headings_unwrapped = np.unwrap(self.headings)
         self.accum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(self.points, axis=0).T))])
         self.is_junction = np.array([town.lanes[k].kind == "connector" for k in self.lane_of])
         self.curvature = np.array([np.interp(ls, town.lanes[k].s, town.lanes[k].curvature) for k, ls in zip(self.lane_of, self.lane_s)])
@@ -164,7 +165,7 @@ def suite_statistics(suite: Suite) -> dict:
 class RouteRequirements:
     """What a generated route must contain."""
 
-    length_m: tuple[float, float] = (900.0, 1150.0)
+    length_m: tuple[float, float] = (950.0, 1150.0)
     min_signals: int = 4
     min_stops: int = 2
     min_turns: int = 2
@@ -254,7 +255,7 @@ SUITE_SPECS = {
     "smoke": dict(
         description="2 short routes in the evaluation town with light traffic, for tests",
         traffic={"n_vehicles": 20, "n_walkers": 12}, towns=["eval"], n=2,
-        req=RouteRequirements(length_m=(180.0, 300.0), min_signals=1, min_stops=0, min_turns=1, n_scenarios=0), seed=11,
+        req=RouteRequirements(length_m=(180.0, 320.0), min_signals=1, min_stops=1, min_turns=1, n_scenarios=0), seed=11,
     ),
     "long": dict(
         description="10 routes of about 1 km in the held-out evaluation town, moderate traffic (Town05 Long analogue)",

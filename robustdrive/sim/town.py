@@ -298,7 +298,9 @@ class Town:
                 self._node_id[(i, j)] = junction.id
                 self.junctions.append(junction)
 
-    def _add_lane(self, frm: str, to: str, k: int, hw_lane, kind: str, width: float, **attrs) -> Lane:
+    def _add_lane(self, frm: str, to: str, hw_lane, kind: str, width: float, **attrs) -> Lane:
+        """Add a lane to the network; its index is highway-env's (from, to, position in the road)."""
+        k = len(self.network.graph.get(frm, {}).get(to, []))
         self.network.add_lane(frm, to, hw_lane)
         pts, heads, s = _polyline(hw_lane)
         lane = Lane(id=len(self.lanes), hw_index=(frm, to, k), kind=kind, points=pts, headings=heads, s=s, width=width, **attrs)
@@ -331,7 +333,7 @@ class Town:
                         hw = StraightLane(start_c + off, end_c + off, width=w, line_types=line_types, speed_limit=cfg.speed_limit_mps)
                         control = self._control_of(dst, dst_arm)
                         lane = self._add_lane(
-                            f"{src.id}:{src_arm}:out", f"{dst.id}:{dst_arm}:in", k, hw, "road", w,
+                            f"{src.id}:{src_arm}:out", f"{dst.id}:{dst_arm}:in", hw, "road", w,
                             end_junction=dst.id if dst.kind != "bend" else -1, end_arm=dst_arm, control=control,
                         )
                         src.out_lanes[src_arm].append(lane.id)
@@ -360,9 +362,11 @@ class Town:
                     cross = t[0] * u[1] - t[1] * u[0]
                     maneuver = "straight" if abs(cross) < 1e-9 else ("right" if cross > 0 else "left")
                     ins, outs = junction.in_lanes[a_in], junction.out_lanes[a_out]
-                    for k, lid in enumerate(ins):
-                        k_out = min(k, len(outs) - 1)
-                        src, dst = self.lanes[lid], self.lanes[outs[k_out]]
+                    # Lane k feeds lane k; where the counts differ, the extra lanes pair with the
+                    # nearest one, so every lane is reachable and every lane has a way out.
+                    pairs = sorted({(k, min(k, len(outs) - 1)) for k in range(len(ins))} | {(min(j, len(ins) - 1), j) for j in range(len(outs))})
+                    for k, k_out in pairs:
+                        src, dst = self.lanes[ins[k]], self.lanes[outs[k_out]]
                         p, q = src.points[-1], dst.points[0]
                         if junction.kind == "bend":
                             center = junction.center + (ARM_VEC[a_in] + u) * cfg.bend_radius_m
@@ -383,7 +387,7 @@ class Town:
                             hw = PolyLaneFixedWidth([tuple(v) for v in pts], width=w, line_types=(LineType.NONE, LineType.NONE), speed_limit=cfg.speed_limit_mps)
                             kind = "connector"
                         lane = self._add_lane(
-                            f"{junction.id}:{a_in}:in", f"{junction.id}:{a_out}:out", k, hw, kind, w,
+                            f"{junction.id}:{a_in}:in", f"{junction.id}:{a_out}:out", hw, kind, w,
                             junction=junction.id if kind == "connector" else -1, maneuver=maneuver if kind == "connector" else "follow",
                         )
                         lane.predecessors.append(src.id)
@@ -432,8 +436,8 @@ class Town:
             for arm in junction.arms:
                 u = ARM_VEC[arm]
                 across = hx if arm in ("E", "W") else hy
-                along_half = (hy if arm in ("E", "W") else hx) + 1.5
-                mid = junction.center + u * (across + cfg.crosswalk_m / 2)
+                along_half = (hy if arm in ("E", "W") else hx) + 2.0
+                mid = junction.center + u * (across + 2.0)
                 side = right_of(u)
                 cw = Crosswalk(len(self.crosswalks), junction.id, arm, mid - side * along_half, mid + side * along_half, cfg.crosswalk_m)
                 self.crosswalks.append(cw)
@@ -449,7 +453,7 @@ class Town:
 
     def _corner(self, junction: Junction, sx: int, sy: int) -> np.ndarray:
         """Sidewalk corner of a junction in quadrant (sx, sy), on the sidewalk's centre line."""
-        return junction.center + np.array([sx * (junction.half_size[0] + 1.5), sy * (junction.half_size[1] + 1.5)])
+        return junction.center + np.array([sx * (junction.half_size[0] + 2.0), sy * (junction.half_size[1] + 2.0)])
 
     def _build_sidewalk_graph(self) -> tuple[np.ndarray, list[WalkEdge]]:
         """Pedestrian graph: junction corners joined by sidewalks and by crosswalks. Bends carry no

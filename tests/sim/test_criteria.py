@@ -252,9 +252,9 @@ def test_driving_into_an_obstacle_is_one_static_collision(static_crash):
 
 def test_collision_does_not_latch_the_ego(static_crash):
     world = static_crash["world"]
-    # The hit halves the speed once; it is not forced to zero.
+    # A head-on hit takes the speed component into the obstacle (here all of it); nothing latches.
     assert static_crash["speed_before"] > 4.0
-    assert static_crash["speed_after"] == pytest.approx(0.5 * static_crash["speed_before"], rel=1e-6)
+    assert static_crash["speed_after"] < 0.5
     # The obstacle stops the body (no driving through it) ...
     assert 36.0 < static_crash["pushed_s"] < 39.0
     # ... and afterwards the car accelerates, steers round it and drives on along the route.
@@ -264,8 +264,6 @@ def test_collision_does_not_latch_the_ego(static_crash):
     assert types(static_crash["events"]) == [ET.COLLISION_STATIC]  # passing it closely is no second hit
 
 
-@pytest.mark.xfail(reason="bug: the MTV push moves the ego out of the obstacle but keeps its speed, so a car pinned "
-                          "against an obstacle reports a rising speed (and is never 'blocked') while it does not move", strict=True)
 def test_ego_pinned_against_an_obstacle_reports_its_real_speed():
     world, crit = make_world()
     place_obstacle(world, 40.0)
@@ -339,10 +337,10 @@ def test_standing_still_180_s_is_vehicle_blocked_and_terminates():
 def test_route_timeout_sets_timed_out():
     world, crit = make_world("smoke", 1)
     force_lights(world, LightState.GREEN)
-    assert crit.timeout_s == int(0.8 * world.path.length + 5) == 169
+    assert crit.timeout_s == int(0.8 * world.path.length + 5)
     events = drive(world, crit, speed_mps=0.6, max_time_s=400.0)  # crawls: never blocked, never done
     assert crit.timed_out and crit.terminated and not crit.completed
-    assert world.time == pytest.approx(169.0)
+    assert world.time == pytest.approx(crit.timeout_s)
     assert events == []
     assert crit.failure == "Agent timed out"
     final = crit.finalize()
@@ -404,8 +402,6 @@ def test_leaving_the_route_by_more_than_30_m_is_route_deviation():
     assert score.route_completion == pytest.approx(100.0 * world.progress_m / world.path.length)
 
 
-@pytest.mark.xfail(reason="bug: InRouteTest's second rule (spec (b): off-route metres counted while >= 15 m from the "
-                          "route; > 30 % of the route length -> ROUTE_DEVIATION) is not implemented", strict=True)
 def test_driving_15_to_30_m_off_route_for_over_30_percent_is_route_deviation():
     world, crit = make_world()
     p = world.path
@@ -455,8 +451,6 @@ def test_driving_on_the_opposite_lane_is_one_outside_route_lanes_infraction(wron
     assert score.driving_score == pytest.approx(100.0 - ev.data["percentage"])
 
 
-@pytest.mark.xfail(reason="bug: Criteria.finalize() is not idempotent: every call appends the outside-route-lanes "
-                          "event again (and a pending stop infraction), so a second route_record() doubles the penalty", strict=True)
 def test_finalize_twice_gives_the_same_events(wrong_lane_run):
     _, crit, final, _ = wrong_lane_run
     assert types(crit.finalize()) == types(final)

@@ -183,8 +183,6 @@ def test_bad_config_is_a_value_error_naming_the_choices(config, expected):
     assert expected in str(exc.value)
 
 
-@pytest.mark.xfail(reason="bug: unknown TrafficConfig/ExpertConfig override keys raise a bare TypeError from the "
-                          "dataclass constructor instead of a ValueError naming the valid fields", strict=True)
 @pytest.mark.parametrize("config, field", [({"traffic": {"n_cars": 3}}, "n_vehicles"), ({"expert": {"speed": 3.0}}, "target_speed_mps")])
 def test_bad_override_fields_are_value_errors(config, field):
     with pytest.raises(ValueError) as exc:
@@ -192,8 +190,6 @@ def test_bad_override_fields_are_value_errors(config, field):
     assert field in str(exc.value)
 
 
-@pytest.mark.xfail(reason="bug: TownEnv.configure() writes the new values into env.config before validating them, so "
-                          "a rejected reset(options={'config': ...}) leaves the env unusable", strict=True)
 def test_rejected_reconfiguration_leaves_the_env_usable():
     env = TownEnv(config={"render_sensors": False})
     env.reset(seed=0)

@@ -84,9 +84,6 @@ def test_lanes_are_continuous(town):
         assert np.all(step < 0.6) and lane.s[-1] == pytest.approx(lane.length)
 
 
-@pytest.mark.xfail(reason="bug: the outer lane (k=1) of a two-lane road leaving a junction where every incoming road has "
-                          "one lane gets no connector (connectors map k_in -> min(k_in, n_out - 1)), so it is unreachable "
-                          "from the rest of the network", strict=True)
 def test_every_lane_is_reachable(eval_town):
     unreachable = [ln.hw_index for ln in eval_town.lanes if not ln.predecessors]
     assert unreachable == []
