@@ -1,0 +1,19 @@
+"""robustdrive: adversarial-robustness benchmarking of end-to-end driving policies.
+
+The small public API (re-exports only)::
+
+    import robustdrive as rd
+    env = rd.make_env(suite="long", route=3, seed=0)      # a gymnasium.Env ("robustdrive/Town-v0")
+    rd.list_models()                                      # the model zoo
+    policy = rd.load_model("expert")
+    res = rd.evaluate("expert", suite="smoke", reps=1)    # DS/RC/IS table + run directory
+"""
+
+from __future__ import annotations
+
+from robustdrive.bench.evaluate import evaluate
+from robustdrive.models import list_models, load_model
+from robustdrive.sim.make import make_env
+
+__version__ = "0.1.0"
+__all__ = ["evaluate", "list_models", "load_model", "make_env", "__version__"]

@@ -73,47 +73,22 @@ def cmd_zoo(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from robustdrive.bench import ResultStore, RunConfigMismatch, StoreLockedError, make_executor, run_episode, run_specs
-    from robustdrive.bench.aggregate import format_table, route_records, summarize
-    from robustdrive.bench.spec import EpisodeSpec, config_hash
-    from robustdrive.models import is_model, list_models
-    from robustdrive.scoring import write_leaderboard_json
+    from robustdrive.bench.evaluate import evaluate
+    from robustdrive.bench.store import StoreLockedError
 
-    if not is_model(args.model):
-        raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
-    suite = _suite(args.suite)
-    route_ids = [r.id for r in suite.routes]
-    if args.routes:
-        route_ids = [_route(suite, rid).id for rid in args.routes.split(",") if rid.strip()]
-    if args.scoring not in ("lb1", "lb2"):
-        raise UsageError(f"unknown scoring {args.scoring!r}; valid: lb1, lb2")
-    config = {"model": args.model, "attack": "clean", "suite": suite.name, "routes": route_ids, "reps": args.reps,
-              "seed": args.seed, "scoring": args.scoring, "format": 1}
-    run_hash = config_hash(config)
-    out = Path(args.out) if args.out else Path("runs") / f"{args.model}-clean-{suite.name}-{run_hash[:8]}"
-    index = {r.id: i for i, r in enumerate(suite.routes)}
-    specs = [EpisodeSpec(args.model, "clean", suite.name, rid, rep, args.seed, run_hash, {"route_index": index[rid], "env": {"scoring": args.scoring}})
-             for rep in range(args.reps) for rid in route_ids]
+    routes = [r.strip() for r in args.routes.split(",") if r.strip()] if args.routes else None
     try:
-        executor = make_executor(args.executor, workers=args.workers, address=args.address)
-    except (ValueError, ImportError) as exc:
+        ev = evaluate(args.model, args.suite, routes=routes, reps=args.reps, seed=args.seed, executor=args.executor,
+                      workers=args.workers, address=args.address, out=args.out, scoring=args.scoring, progress=not args.quiet)
+    except (ValueError, ImportError, StoreLockedError) as exc:
         raise UsageError(str(exc)) from None
-    try:
-        store = ResultStore(out, header=config)
-    except (RunConfigMismatch, StoreLockedError) as exc:
-        raise UsageError(str(exc)) from None
-    with store:
-        results = run_specs(specs, run_episode, store, executor, progress=not args.quiet)
-    table = summarize(results, n_routes=len(route_ids), mode=args.scoring)
-    print(format_table(table))
-    write_leaderboard_json(out / "simulation_results.json", route_records(results), total_routes=len(specs), mode=args.scoring)
-    table.to_csv(out / "summary.csv", index=False)
-    print(f"results: {out}/episodes.jsonl, {out}/simulation_results.json, {out}/summary.csv")
-    failed = [r for r in results if not r.ok]
-    for r in failed:
+    print(ev)
+    d = ev.run_dir
+    print(f"results: {d}/episodes.jsonl, {d}/simulation_results.json, {d}/summary.csv")
+    for r in ev.failed:
         last = r.error.strip().splitlines()[-1] if r.error else "unknown error"
         print(f"failed: {r.episode_id}: {last}", file=sys.stderr)
-    return EXIT_FAILED_EPISODES if failed else EXIT_OK
+    return EXIT_FAILED_EPISODES if ev.failed else EXIT_OK
 
 
 def cmd_render(args: argparse.Namespace) -> int:
