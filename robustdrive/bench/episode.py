@@ -54,6 +54,7 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
         "status": score.status,
         "infractions": {k: len(v) for k, v in score.infractions.items()},
         "route_length_m": record.route_length_m,
+        "stats": dict(env.criteria.stats),
     }
     timings = {"duration_game_s": env.world.time, "duration_system_s": wall, "frames": frames, "policy_s": t_policy, "ms_per_frame": 1000.0 * wall / max(frames, 1)}
     return EpisodeResult(spec, "ok", record.to_dict(), scores, [e.to_dict() for e in record.events], {}, timings)

@@ -98,6 +98,8 @@ class Criteria:
         self._last_position = self.world.ego.position.copy()
         self._off_route_m = 0.0
         self._final: list[Event] | None = None
+        self.stats = {"red_light_stops": 0, "stop_sign_stops": 0}  # how often the ego halted for each
+        self._halted = False
         self.new_events: list[Event] = []
 
     # ------------------------------------------------------------------ per tick
@@ -112,6 +114,7 @@ class Criteria:
         self._stop_sign()
         self._in_route()
         self._blocked()
+        self._count_halts()
         if not self.terminated and w.time >= self.timeout_s:
             self.timed_out = True
             self.terminated = True
@@ -269,6 +272,19 @@ class Criteria:
             self.terminated = True
             self.failure = "Agent deviated from the route"
             self._emit("deviation", Event(EventType.ROUTE_DEVIATION, f"Agent deviated from the route at {_fmt(w.ego.position)}", {"x": float(w.ego.position[0]), "y": float(w.ego.position[1])}, w.frame))
+
+    def _count_halts(self) -> None:
+        """Count standstills before a red light or in a stop sign's zone (not an infraction: it
+        shows that the lights and signs mattered on the route)."""
+        w = self.world
+        halted = w.ego.speed < self.cfg.stop_speed_mps
+        if halted and not self._halted:
+            state, distance, _ = w.light_for_ego()
+            if state == LightState.RED and distance < 12.0:
+                self.stats["red_light_stops"] += 1
+            elif self._stop.target >= 0:
+                self.stats["stop_sign_stops"] += 1
+        self._halted = halted
 
     def _blocked(self) -> None:
         w = self.world
