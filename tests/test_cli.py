@@ -64,7 +64,7 @@ def test_suites_with_routes_and_a_bad_suite(capsys):
     (["--model", "expert", "--suite", "nope"], "unknown suite 'nope'; valid suites: dense, long, smoke, train"),
     (["--model", "expert", "--suite", "smoke", "--routes", "bogus"], "unknown route 'bogus' in suite 'smoke'; valid routes: smoke_00, smoke_01"),
     (["--model", "expert", "--suite", "smoke", "--routes", "smoke_00,bogus"], "valid routes: smoke_00, smoke_01"),
-    (["--model", "expert", "--suite", "smoke", "--reps", "0"], "argument --reps: expected a positive integer, got 0"),
+    (["--model", "expert", "--suite", "smoke", "--reps", "0"], "argument --reps: expected an integer >= 1, got 0"),
     (["--model", "expert", "--suite", "smoke", "--scoring", "lb7"], "valid: lb1, lb2"),
 ])
 def test_eval_bad_input_is_exit_2_with_one_line(capsys, tmp_path, args, message):

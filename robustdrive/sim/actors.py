@@ -15,7 +15,7 @@ import numpy as np
 
 from robustdrive.sim.geometry import box_corners
 from robustdrive.sim.sensors import SHAPE_OCTAGON, Boxes
-from robustdrive.sim.town import ARM_VEC, OBJECT, OTHER, Town, right_of
+from robustdrive.sim.town import ARM_VEC, OBJECT, OTHER, StaticProp, Town, right_of
 
 
 class LightState(IntEnum):
@@ -148,19 +148,6 @@ class Signals:
         sign = self.stops[stop_id]
         lane = self.town.lanes[lane_id]
         return lane_id in sign.lanes and lane.length - sign.zone_m <= s <= lane.length + 0.5 and abs(lateral) <= lane.width / 2
-
-
-@dataclass(frozen=True)
-class StaticProp:
-    """Collidable street furniture: poles, posts, trees, parked obstacles."""
-
-    kind: str  # "pole", "sign_post", "tree", "obstacle"
-    xy: tuple[float, float]
-    yaw: float
-    length: float
-    width: float
-    height: float
-    color: tuple[int, int, int]
 
 
 def street_props(town: Town, signals: Signals, rng: np.random.Generator) -> list[StaticProp]:

@@ -132,9 +132,10 @@ class Crosswalk:
 
 
 @dataclass(frozen=True)
-class Building:
-    """A static block of geometry (collidable, rendered as a box)."""
+class StaticProp:
+    """Static collidable geometry, rendered as a box: buildings, poles, posts, trees, obstacles."""
 
+    kind: str  # "building", "pole", "sign_post", "tree", "obstacle"
     xy: tuple[float, float]
     yaw: float
     length: float
@@ -495,11 +496,11 @@ class Town:
                         edge(node(junction, sx, 1), node(other, sx, -1))
         return np.array(positions), edges
 
-    def _build_buildings(self, rng: np.random.Generator) -> list[Building]:
+    def _build_buildings(self, rng: np.random.Generator) -> list[StaticProp]:
         """Boxes inside the blocks, kept clear of every lane and sidewalk."""
         cfg = self.config
         palette = [(150, 120, 100), (170, 160, 150), (120, 110, 130), (180, 150, 110), (110, 120, 120), (160, 100, 90)]
-        out: list[Building] = []
+        out: list[StaticProp] = []
         clearance = 2 * cfg.lane_width_m + cfg.sidewalk_m + 2.0
         for i in range(-1, cfg.nx):
             for j in range(-1, cfg.ny):
@@ -516,7 +517,7 @@ class Town:
                     if any(abs(cx - b.xy[0]) < (length + b.length) / 2 + 2 and abs(cy - b.xy[1]) < (width + b.width) / 2 + 2 for b in out):
                         continue
                     color = palette[int(rng.integers(len(palette)))]
-                    out.append(Building((float(cx), float(cy)), 0.0, float(length), float(width), float(rng.uniform(6, 22)), color))
+                    out.append(StaticProp("building", (float(cx), float(cy)), 0.0, float(length), float(width), float(rng.uniform(6, 22)), color))
         return out
 
     # ------------------------------------------------------------------ queries

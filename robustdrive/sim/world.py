@@ -12,13 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
-from robustdrive.sim.actors import LightState, Signals, StaticProp, light_render_boxes, prop_render_boxes, spawn_walkers, street_props, walker_render_boxes
+from robustdrive.sim.actors import LightState, Signals, light_render_boxes, prop_render_boxes, spawn_walkers, street_props, walker_render_boxes
 from robustdrive.sim.sensors import Boxes
-from robustdrive.sim.town import OTHER
 from robustdrive.sim.geometry import box_corners, wrap_angle
 from robustdrive.sim.routes import Route, RoutePath
 from robustdrive.sim.scenarios import make_scenario
-from robustdrive.sim.town import Town
+from robustdrive.sim.town import StaticProp, Town
 from robustdrive.sim.traffic import EGO, Approach, JunctionManager, LaneOccupant, Traffic, TrafficConfig
 
 
@@ -75,9 +74,7 @@ def static_render_boxes(town: Town) -> Boxes:
     """Everything that never moves: buildings, street furniture and stop signs (the same for every
     episode in a town, so sensors grid it once)."""
     signals = Signals(town)
-    b = town.buildings
-    buildings = Boxes.build(np.array([x.xy for x in b]).reshape(-1, 2), [x.yaw for x in b], [x.length for x in b], [x.width for x in b], [x.height for x in b], color=np.array([x.color for x in b]).reshape(-1, 3), cls=OTHER)
-    return Boxes.concat(buildings, prop_render_boxes(town_props(town, signals), signals.stops))
+    return prop_render_boxes(town.buildings + town_props(town, signals), signals.stops)
 
 
 def town_props(town: Town, signals: Signals) -> list[StaticProp]:
@@ -127,15 +124,14 @@ class World:
     def static_obstacles(self) -> dict[str, np.ndarray]:
         """Collidable static geometry as arrays: buildings (id 0, CARLA's map geometry) and props."""
         if self._static is None:
-            b = self.town.buildings
-            props = self.props + self.scripted_props
+            props = self.town.buildings + self.props + self.scripted_props
             self._static = {
-                "xy": np.array([x.xy for x in b] + [p.xy for p in props]).reshape(-1, 2),
-                "yaw": np.array([x.yaw for x in b] + [p.yaw for p in props]),
-                "length": np.array([x.length for x in b] + [p.length for p in props]),
-                "width": np.array([x.width for x in b] + [p.width for p in props]),
-                "id": np.array([0] * len(b) + [100000 + k for k in range(len(props))]),
-                "kind": ["building"] * len(b) + [p.kind for p in props],
+                "xy": np.array([p.xy for p in props]).reshape(-1, 2),
+                "yaw": np.array([p.yaw for p in props]),
+                "length": np.array([p.length for p in props]),
+                "width": np.array([p.width for p in props]),
+                "id": np.array([0 if p.kind == "building" else 100000 + k for k, p in enumerate(props)]),
+                "kind": [p.kind for p in props],
             }
         return self._static
 
