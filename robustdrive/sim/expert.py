@@ -177,18 +177,16 @@ class Expert:
             clearance = abs(lat_o - self._nudge(np.array([s_o]), s_ego)[0]) - prop.width / 2
             if s_o > front - 1.0 and clearance < w.ego.WIDTH / 2 + 0.2:
                 out.append((float(s_o - prop.length / 2 - front), 0.0, "obstacle"))
-        # Occupied crosswalks on the route ahead.
+        # Occupied crosswalks on the route ahead. One just beyond a stop line is waited for at
+        # the line: stopping on the crosswalk's edge would leave the tail over the line.
         occupied = w.occupied_crosswalks()
-        if occupied:
-            s_lane0 = 0.0
-            for lid in path.lane_ids:
-                lane = w.town.lanes[lid]
-                start = float(path.accum[np.where(path.lane_of == lid)[0][0]] - path.lane_s[np.where(path.lane_of == lid)[0][0]])
-                for cw, s_cw in lane.crosswalks:
-                    d = start + s_cw - 2.5 - front
-                    if cw in occupied and -1.0 < d < cfg.horizon_m:
-                        out.append((d + cfg.min_gap_m, 0.0, "crosswalk"))
-                s_lane0 += lane.length
+        for cw, s_cw, s_line in path.crosswalk_crossings if occupied else ():
+            d = s_cw - 2.5 - front
+            if cw not in occupied or not -1.0 < d < cfg.horizon_m:
+                continue
+            if s_line is not None and s_line - front > -0.5:
+                d = min(d, s_line - front - 1.0)
+            out.append((d + cfg.min_gap_m, 0.0, "crosswalk"))
         return out
 
     def _clears_before_red(self, road: int, d_line: float, v: float) -> bool:

@@ -103,6 +103,23 @@ class RoutePath:
         self.is_junction = np.array([town.lanes[k].kind == "connector" for k in self.lane_of])
         self.curvature = np.array([np.interp(ls, town.lanes[k].s, town.lanes[k].curvature) for k, ls in zip(self.lane_of, self.lane_s)])
 
+        self.crosswalk_crossings = self._crosswalk_crossings()
+
+    def _crosswalk_crossings(self) -> list[tuple[int, float, float | None]]:
+        """(crosswalk id, route s of its centre line, route s of the stop line just before it or
+        None) for every crosswalk the route crosses."""
+        out = []
+        for k, lid in enumerate(self.lane_ids):
+            lane = self.town.lanes[lid]
+            on = np.where(self.lane_of == lid)[0]
+            if not lane.crosswalks or not len(on):
+                continue
+            start = float(self.accum[on[0]] - self.lane_s[on[0]])
+            before = self.town.lanes[self.lane_ids[k - 1]] if k > 0 else None
+            line = start if before is not None and before.control in ("signal", "stop") else None
+            out += [(cw, start + s_cw, line) for cw, s_cw in lane.crosswalks]
+        return out
+
     @property
     def length(self) -> float:
         return float(self.accum[-1])

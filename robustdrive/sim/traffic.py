@@ -427,7 +427,8 @@ class Traffic:
         mid = edge.points.mean(axis=0)
         d = np.hypot(movers_xy[:, 0] - mid[0], movers_xy[:, 1] - mid[1])
         time_to = np.where(movers_v > 0.5, (d - 6.0) / np.maximum(movers_v, 0.5), np.inf)
-        return bool(np.all((time_to > self.cfg.crossing_gap_s) | (d > 40.0)) and np.all(d > 4.0))
+        starting = (d < 9.0) & (movers_v > 0.05)  # a car pulling away at the kerb
+        return bool(np.all((time_to > self.cfg.crossing_gap_s) | (d > 40.0)) and np.all(d > 4.0) and not starting.any())
 
     def render_boxes(self) -> Boxes:
         veh = self.vehicles
