@@ -125,26 +125,6 @@ class Expert:
         out: list[tuple[float, float, str]] = []
         if path.length - front < cfg.horizon_m:
             out.append((path.length - front + 6.0, 0.0, "end"))
-        # Junctions: lights, stop signs, right of way.
-        v = float(w.ego.speed)
-        for road, control, connector in path.junction_passages():
-            i_end = path.index_of_lane_end(road)
-            d_line = float(path.accum[i_end]) + 0.5 - front
-            if d_line < -1.0 or d_line > cfg.horizon_m:
-                continue
-            if control == "stop" and road not in self._stopped_at and d_line < 4.0 and v < 0.05:
-                self._stopped_at[road] = w.time
-            stopped = road in self._stopped_at and w.time - self._stopped_at[road] >= cfg.stop_hold_s
-            if control == "signal" and not self._clears_before_red(road, d_line, v):
-                out.append((d_line - 1.0 + cfg.min_gap_m, 0.0, "light"))
-            elif not w.junctions.may_enter(EGO, road, connector, max(d_line, 0.0), v, w.time, stopped):
-                reason = "junction"
-                if control == "signal" and w.signals.lane_light_state(road, w.time) != LightState.GREEN:
-                    reason = "light"
-                elif control == "stop" and not stopped:
-                    reason = "stop"
-                out.append((d_line - 1.0 + cfg.min_gap_m, 0.0, reason))
-            break
         # Vehicles and pedestrians in the corridor, now and a moment ahead.
         veh = w.traffic.vehicles
         walkers = w.walkers
@@ -168,6 +148,31 @@ class Expert:
                 for k in np.where(hit & ~np.isnan(rel[:, 0]))[0]:
                     lead_v = float(speed[near][k]) if tau == 0.0 else 0.0
                     out.append((float(rel[k, 0] - half_l[near][k] - front), lead_v, reason))
+        # Junctions: lights, stop signs, right of way, and room to leave ("don't block the box":
+        # a car that creeps after a queue over the line is caught by the next red).
+        v = float(w.ego.speed)
+        queue = min(((g, lv) for g, lv, why in out if why == "vehicle"), default=(np.inf, 0.0))
+        for road, control, connector in path.junction_passages():
+            i_end = path.index_of_lane_end(road)
+            d_line = float(path.accum[i_end]) + 0.5 - front
+            if d_line < -1.0 or d_line > cfg.horizon_m:
+                continue
+            if control == "stop" and road not in self._stopped_at and d_line < 4.0 and v < 0.05:
+                self._stopped_at[road] = w.time
+            stopped = road in self._stopped_at and w.time - self._stopped_at[road] >= cfg.stop_hold_s
+            room = w.town.lanes[connector].length + w.ego.LENGTH + 2.0
+            if control == "signal" and not self._clears_before_red(road, d_line, v):
+                out.append((d_line - 1.0 + cfg.min_gap_m, 0.0, "light"))
+            elif d_line > -0.5 and queue[0] < d_line + room and queue[1] < 2.0:
+                out.append((d_line - 1.0 + cfg.min_gap_m, 0.0, "junction"))
+            elif not w.junctions.may_enter(EGO, road, connector, max(d_line, 0.0), v, w.time, stopped):
+                reason = "junction"
+                if control == "signal" and w.signals.lane_light_state(road, w.time) != LightState.GREEN:
+                    reason = "light"
+                elif control == "stop" and not stopped:
+                    reason = "stop"
+                out.append((d_line - 1.0 + cfg.min_gap_m, 0.0, reason))
+            break
         # Static obstacles the nudge cannot clear.
         for prop in w.scripted_props:
             rel = self._route_coords(np.array([prop.xy]), s_ego)
