@@ -1,4 +1,10 @@
-"""Driving policies (one family a file), their registry and controllers."""
+"""Driving policies (one family a file), their registry, controllers and the model zoo.
+
+``list_models()`` names every registered model; ``create_model(name, preset="cpu"|"paper", **cfg)``
+builds one with fresh weights; ``load_model(name)`` loads the trained zoo entry (eval mode).
+The learned families (``pcsg*``, ``transfuser``, ``transfuser_plus``, ``interfuser``,
+``latefusion``) import torch when first used; ``expert`` does not.
+"""
 
 from __future__ import annotations
 

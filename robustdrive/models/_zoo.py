@@ -1,0 +1,105 @@
+"""The model zoo on disk: ``<zoo>/<name>.safetensors`` (weights) + ``<zoo>/<name>.json`` (model card).
+
+The zoo is the repository's top-level ``models/`` directory, or ``$ROBUSTDRIVE_ZOO`` when set. A
+card records what rebuilds the architecture (name, preset, sensors, full config), the parameter
+count, the SHA-256 of the weights file, and whatever the trainer adds (data, epochs, losses).
+Loading checks the file against the card and the model, and names the file in every error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+CARD_FORMAT = 1  # version of the model-card layout
+ZOO_ENV = "ROBUSTDRIVE_ZOO"  # environment variable that relocates the zoo
+
+
+class MissingCheckpointError(FileNotFoundError, ValueError):
+    """A registered learned model has no trained checkpoint in the zoo yet."""
+
+
+def zoo_dir(directory: str | Path | None = None) -> Path:
+    """``directory``, else ``$ROBUSTDRIVE_ZOO``, else the repository's top-level ``models/``."""
+    if directory is not None:
+        return Path(directory)
+    if os.environ.get(ZOO_ENV):
+        return Path(os.environ[ZOO_ENV])
+    return Path(__file__).resolve().parents[2] / "models"
+
+
+def checkpoint_paths(name: str, directory: str | Path | None = None) -> tuple[Path, Path]:
+    """(weights, card) paths of ``name`` in the zoo."""
+    d = zoo_dir(directory)
+    return d / f"{name}.safetensors", d / f"{name}.json"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def save_checkpoint(model: Any, directory: str | Path | None = None, card: dict[str, Any] | None = None) -> tuple[Path, Path]:
+    """Write the weights and the model card of ``model`` (a DrivingPolicy) into the zoo; ``card``
+    adds fields (e.g. ``{"training": {...}}``). Files are replaced atomically."""
+    from safetensors.torch import save_file
+
+    weights, card_path = checkpoint_paths(model.name, directory)
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
+    tmp = weights.with_suffix(".safetensors.tmp")
+    save_file(tensors, str(tmp), metadata={"name": model.name, "format": str(CARD_FORMAT)})
+    os.replace(tmp, weights)
+    info = {"format": CARD_FORMAT, **model.describe(), "weights": weights.name, "sha256": _sha256(weights), **(card or {})}
+    tmp = card_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, card_path)
+    return weights, card_path
+
+
+def read_card(name: str, directory: str | Path | None = None) -> dict[str, Any] | None:
+    """The model card of ``name``, or None when the zoo has no checkpoint for it."""
+    weights, card_path = checkpoint_paths(name, directory)
+    if not card_path.exists():
+        if weights.exists():
+            raise ValueError(f"checkpoint {weights} has no model card {card_path}")
+        return None
+    try:
+        card = json.loads(card_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"corrupt model card {card_path}: {exc}") from None
+    for key in ("preset", "sensors", "config"):
+        if key not in card:
+            raise ValueError(f"model card {card_path} lacks {key!r}")
+    if not weights.exists():
+        raise ValueError(f"model card {card_path} has no weights file {weights}")
+    return card
+
+
+def load_weights(model: Any, weights: Path, card: dict[str, Any] | None = None) -> None:
+    """Load ``weights`` into ``model``; a corrupt file or one whose keys or shapes differ from the
+    model's raises a ValueError naming the file."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    if card and card.get("sha256") and card["sha256"] != _sha256(weights):
+        raise ValueError(f"corrupt checkpoint {weights}: its SHA-256 differs from the model card's")
+    try:
+        state = load_file(str(weights))
+    except (SafetensorError, OSError) as exc:
+        raise ValueError(f"corrupt checkpoint {weights}: {exc}") from None
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    shapes = [f"{k} {tuple(state[k].shape)} != {tuple(v.shape)}" for k, v in expected.items() if k in state and state[k].shape != v.shape]
+    if missing or unexpected or shapes:
+        parts = [f"missing {missing[:5]}" if missing else "", f"unexpected {unexpected[:5]}" if unexpected else "",
+                 f"shape mismatch {shapes[:5]}" if shapes else ""]
+        raise ValueError(f"checkpoint {weights} does not match model {getattr(model, 'name', '?')!r}: " + "; ".join(p for p in parts if p))
+    model.load_state_dict(state, strict=True)
