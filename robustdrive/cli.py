@@ -7,6 +7,8 @@ their error); 2 bad usage or input, with one line that names the valid choices.
 from __future__ import annotations
 
 import argparse
+import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -119,6 +121,38 @@ def cmd_render(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_collect(args: argparse.Namespace) -> int:
+    from robustdrive.training.collect import CollectConfig, CollectLockedError, collect
+
+    try:
+        sensors = json.loads(args.sensors) if args.sensors else {}
+    except ValueError as exc:
+        raise UsageError(f"--sensors must be a JSON object of SensorConfig fields, got {args.sensors!r} ({exc})") from None
+    if not isinstance(sensors, dict):
+        raise UsageError(f"--sensors must be a JSON object of SensorConfig fields, got {args.sensors!r}")
+    command = _command_line(args, ["--suite", "--frames", "--out", "--seed", "--noise", "--every", "--shard-frames", "--sensors",
+                                   "--executor", "--workers", "--address"])
+    try:
+        cfg = CollectConfig(suite=args.suite, frames=args.frames, seed=args.seed, noise=args.noise, every=args.every,
+                            shard_frames=args.shard_frames, sensors=sensors)
+        res = collect(cfg, args.out, executor=args.executor, workers=args.workers, address=args.address,
+                      progress=not args.quiet, command=command)
+    except (ValueError, ImportError, CollectLockedError) as exc:
+        raise UsageError(str(exc)) from None
+    except RuntimeError as exc:
+        print(f"robustdrive: collect failed: {exc}", file=sys.stderr)
+        return EXIT_FAILED_EPISODES
+    m = res.manifest
+    st = m["stats"]
+    print(f"{res.frames} frames from {len(m['shards'])} shards of {len(m['routes'])} routes in {res.root}; manifest {res.root}/manifest.json")
+    print(f"this run: {res.collected_frames} new frames in {res.wall_s:.1f} s ({res.frames_per_s:.1f} frames/s); "
+          f"{st['bytes'] / 2**20:.1f} MiB on disk, {st['bytes_per_10k_frames'] / 2**20:.0f} MiB per 10k frames")
+    for r in res.failed:
+        last = r.error.strip().splitlines()[-1] if r.error else "unknown error"
+        print(f"failed: {r.episode_id}: {last}", file=sys.stderr)
+    return EXIT_FAILED_EPISODES if res.failed else EXIT_OK
+
+
 # ---------------------------------------------------------------------- helpers
 def _suite(name: str):
     from robustdrive.sim.routes import load_suite
@@ -134,6 +168,17 @@ def _route(suite, route_id: str):
         return suite.route(route_id.strip())
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+
+
+def _command_line(args: argparse.Namespace, flags: list[str]) -> str:
+    """The command with every given flag spelled out (defaults included), for manifests and cards."""
+    tokens = ["robustdrive", args.command]
+    for flag in flags:
+        value = getattr(args, flag[2:].replace("-", "_"))
+        if value is None or value is False:
+            continue
+        tokens += [flag] if value is True else [flag, str(value)]
+    return shlex.join(tokens)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -170,6 +215,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-seconds", type=float, default=None, help="stop after this much driving")
     s.add_argument("--out", required=True, help="output .mp4")
     s.set_defaults(fn=cmd_render)
+
+    s = sub.add_parser("collect", help="drive the expert (with recovery noise) and write a training data set")
+    s.add_argument("--suite", required=True, help="route suite, e.g. train")
+    s.add_argument("--frames", type=_positive_int, required=True, help="total frames to keep (a rerun with more extends)")
+    s.add_argument("--out", required=True, help="data directory; rerunning resumes")
+    s.add_argument("--seed", type=_non_negative_int, default=0, help="base seed (default 0)")
+    s.add_argument("--noise", type=float, default=0.2, help="steering-noise burst amplitude in [0, 1] (default 0.2; labels stay clean)")
+    s.add_argument("--every", type=_positive_int, default=2, help="keep every n-th policy frame (default 2: 5 Hz)")
+    s.add_argument("--shard-frames", type=_positive_int, default=None, help="most frames per (route, repetition) (default: whole episodes)")
+    s.add_argument("--sensors", default=None, help="SensorConfig overrides as JSON, e.g. '{\"camera_width_px\": 128}'")
+    s.add_argument("--executor", default="process", help="serial, process (default) or ray (needs a shared --out)")
+    s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
+    s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(fn=cmd_collect)
+
     return p
 
 

@@ -1,0 +1,182 @@
+"""Data collection: the shard contract, labels equal to the real future, resume, determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from robustdrive.sim.env import TownEnv
+from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
+from robustdrive.training.collect import CollectConfig, CollectConfigMismatch, _boxes, check_shards, collect
+from robustdrive.training.shards import FRAME_KEYS, MAX_BOXES, NO_STOP_LINE, file_sha256
+
+from .conftest import SMOKE
+
+H, W, HB, WB = 64, 160, 64, 64
+EVERY = SMOKE.every  # policy frames (0.1 s) between kept frames
+STEP = 5 // EVERY  # kept frames per 0.5 s
+SHAPES = {
+    "rgb": (H, W, 3), "lidar_bev": (2, HB, WB), "speed": (), "target_point": (2,), "command": (), "prev_control": (3,),
+    "waypoints": (4, 2), "expert_waypoints": (4, 2), "seg_front": (H, W), "seg_bev": (HB, WB), "depth_front": (H, W),
+    "light_state": (), "stop_line_x": (), "stop_sign": (), "headings": (5,), "boxes": (MAX_BOXES, 7), "boxes_mask": (MAX_BOXES,),
+}
+DTYPES = {
+    "rgb": np.uint8, "lidar_bev": np.float16, "speed": np.float32, "target_point": np.float32, "command": np.int8,
+    "prev_control": np.float32, "waypoints": np.float32, "expert_waypoints": np.float32, "seg_front": np.uint8,
+    "seg_bev": np.uint8, "depth_front": np.float16, "light_state": np.int8, "stop_line_x": np.float32, "stop_sign": np.bool_,
+    "headings": np.float32, "boxes": np.float32, "boxes_mask": np.bool_,
+}
+
+
+def load(path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_manifest_lists_both_routes_with_their_frames(smoke_collection):
+    m = smoke_collection.manifest
+    assert m["frames"] == 40 and smoke_collection.collected_frames == 40 and not smoke_collection.failed
+    assert m["config"] == dataclasses.asdict(SMOKE) and m["seed"] == 0
+    assert [(s["route_id"], s["repetition"], s["frames"]) for s in m["shards"]] == [("smoke_00", 0, 20), ("smoke_01", 0, 20)]
+    assert m["routes"] == ["smoke_00", "smoke_01"]
+    assert m["command"] and m["stats"]["frames_per_s"] > 0 and m["stats"]["bytes_per_10k_frames"] > 0
+    assert json.loads((smoke_collection.root / "manifest.json").read_text()) == m
+    check_shards(smoke_collection.root)
+
+
+def test_every_shard_has_every_key_with_its_dtype_and_shape(smoke_data):
+    for path in sorted((smoke_data / "shards").glob("*.npz")):
+        z = load(path)
+        assert set(z) == set(FRAME_KEYS) | {"meta"} == set(SHAPES) | {"meta"}
+        for k, shape in SHAPES.items():
+            assert z[k].dtype == DTYPES[k], k
+            assert z[k].shape == (20, *shape), k
+        meta = json.loads(str(z["meta"]))
+        assert meta["frames"] == 20 and meta["complete"] is False
+        # Plausible values.
+        assert z["rgb"].std() > 10 and 0 <= z["lidar_bev"].min() and z["lidar_bev"].max() <= 1 and z["lidar_bev"].max() > 0
+        assert set(np.unique(z["seg_front"])) <= {0, 1, 2, 3} and set(np.unique(z["seg_bev"])) <= {0, 1, 2, 3}
+        assert np.all((0 <= z["command"]) & (z["command"] <= 3)) and np.all((0 <= z["light_state"]) & (z["light_state"] <= 3))
+        assert np.all(z["stop_line_x"][z["light_state"] == 0] == NO_STOP_LINE)
+        assert np.all(z["headings"][:, 0] == 0.0)
+        assert np.all(z["speed"] >= 0) and z["speed"].max() > 3.0
+        # Boxes: a valid prefix, nearest first, zero padding.
+        mask, boxes = z["boxes_mask"], z["boxes"]
+        n = mask.sum(1)
+        assert np.array_equal(mask, np.arange(MAX_BOXES)[None] < n[:, None])
+        assert np.all(boxes[~mask] == 0)
+        for b, k in zip(boxes, n):
+            d = np.hypot(b[:k, 1], b[:k, 2])
+            assert np.all(np.diff(d) >= 0)
+
+
+def test_boxes_keep_the_nearest_sixteen_in_order():
+    rng = np.random.default_rng(0)
+    rows = np.zeros((20, 7), np.float32)
+    rows[:, 1:3] = rng.uniform(-30, 30, (20, 2))
+    rows[:, 0] = np.arange(20) % 3
+    boxes, mask = _boxes(rows)
+    order = np.argsort(np.hypot(rows[:, 1], rows[:, 2]))[:MAX_BOXES]
+    assert mask.all() and np.array_equal(boxes, rows[order])
+    boxes, mask = _boxes(rows[:3])
+    assert mask.sum() == 3 and np.all(boxes[3:] == 0) and set(boxes[:3, 0]) == {0, 1, 2}
+    assert np.all(np.diff(np.hypot(boxes[:3, 1], boxes[:3, 2])) >= 0)
+
+
+def test_a_shard_sees_other_actors(smoke_data):
+    z = load(smoke_data / "shards" / "smoke_01_rep0.npz")
+    assert z["boxes_mask"].any() and set(z["light_state"]) >= {1}
+
+
+def test_waypoints_and_headings_are_the_real_future_of_the_drive(smoke_data):
+    """Re-drive smoke_00 with the shard's seed and noise (sensors off: the same dynamics) and
+    compare every label with the ego's actual poses 0.5 .. 2 s later."""
+    z = load(smoke_data / "shards" / "smoke_00_rep0.npz")
+    meta = json.loads(str(z["meta"]))
+    env = TownEnv(config={"suite": "smoke", "route": "smoke_00", "render_sensors": False, "expert": {"steer_noise": SMOKE.noise}})
+    obs, info = env.reset(seed=meta["episode_seed"])
+    poses, speeds = [info["privileged"]["ego_pose"]], [float(obs["speed"])]
+    for _ in range(EVERY * 19 + 20):
+        obs, _r, _te, _tr, info = env.step(env.expert.control(env.expert_plan))
+        poses.append(info["privileged"]["ego_pose"])
+        speeds.append(float(obs["speed"]))
+    poses = np.array(poses)
+    for i in range(20):
+        k = EVERY * i
+        future = poses[k + 5 : k + 21 : 5]
+        np.testing.assert_allclose(z["waypoints"][i], world_to_ego(future[:, :2], poses[k, :2], poses[k, 2]), atol=1e-4)
+        np.testing.assert_allclose(z["headings"][i], yaw_world_to_ego(poses[k : k + 21 : 5, 2], poses[k, 2]), atol=1e-5)
+        assert z["speed"][i] == np.float32(speeds[k])
+    # Independent of the frame conversion: the path length to +1 s is the integral of the speed.
+    for i in range(20):
+        k = EVERY * i
+        travelled = np.trapezoid(speeds[k : k + 11], dx=0.1)
+        assert abs(np.linalg.norm(z["waypoints"][i, 1]) - travelled) < 0.05 + 0.03 * travelled
+    # Moving forward means positive x; the clean plan stays near the real (noisy) path.
+    moving = z["speed"] > 2.0
+    assert np.all(z["waypoints"][moving, :, 0] > 0)
+    assert np.median(np.abs(z["waypoints"] - z["expert_waypoints"]).max(axis=(1, 2))) < 1.0
+
+
+def test_labels_of_overlapping_frames_compose(smoke_data):
+    """The frame 1 s after frame i: its waypoints, rotated by the heading label, continue i's."""
+    later = 2 * STEP
+    for path in sorted((smoke_data / "shards").glob("*.npz")):
+        z = load(path)
+        for i in range(len(z["speed"]) - later):
+            wp, h, wp5, h5 = z["waypoints"][i], z["headings"][i], z["waypoints"][i + later], z["headings"][i + later]
+            c, s = np.cos(h[2]), np.sin(h[2])
+            rot = np.array([[c, -s], [s, c]])
+            np.testing.assert_allclose(wp[3], wp[1] + rot @ wp5[1], atol=1e-3)
+            np.testing.assert_allclose(h[4], h[2] + h5[2], atol=1e-5)
+
+
+def test_rerun_resumes_without_rewriting_and_extends(smoke_data, tmp_path):
+    root = tmp_path / "copy"
+    shutil.copytree(smoke_data, root)
+    stale = root / "shards" / ".smoke_01_rep1.npz.999.tmp"
+    stale.write_bytes(b"half a shard")  # what a killed worker leaves behind
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in root.rglob("*") if p.is_file() and p != stale}
+    again = collect(SMOKE, root, executor="serial", progress=False)
+    assert again.collected_frames == 0 and again.manifest == json.loads((smoke_data / "manifest.json").read_text())
+    after = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in root.rglob("*") if p.is_file()}
+    assert after == before  # nothing rewritten, the stale temp file is gone
+    more = collect(dataclasses.replace(SMOKE, frames=50), root, executor="serial", progress=False)
+    assert more.collected_frames == 10 and more.frames == 50
+    assert [(s["route_id"], s["repetition"], s["frames"]) for s in more.manifest["shards"]][-1] == ("smoke_00", 1, 10)
+    for name in ("smoke_00_rep0.npz", "smoke_01_rep0.npz"):
+        assert (root / "shards" / name).read_bytes() == before[name][1]
+    rep1 = load(root / "shards" / "smoke_00_rep1.npz")
+    assert not np.array_equal(rep1["rgb"], load(root / "shards" / "smoke_00_rep0.npz")["rgb"][:10])  # a new seed
+
+
+def test_two_collections_are_byte_identical_across_executors(smoke_data, tmp_path):
+    """The fixture ran serially; a spawned worker process gives the same bytes."""
+    other = collect(SMOKE, tmp_path / "other", executor="process", workers=1, progress=False)
+    ref = json.loads((smoke_data / "manifest.json").read_text())
+    assert other.manifest["data_hash"] == ref["data_hash"]
+    for s in ref["shards"]:
+        assert file_sha256(tmp_path / "other" / s["file"]) == s["sha256"]
+        a, b = load(smoke_data / s["file"]), load(tmp_path / "other" / s["file"])
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_another_config_in_the_same_directory_is_refused(smoke_data):
+    with pytest.raises(CollectConfigMismatch, match="noise"):
+        collect(dataclasses.replace(SMOKE, noise=0.1), smoke_data, executor="serial", progress=False)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"suite": "nope"}, "unknown suite 'nope'"),
+    ({"frames": 0}, "frames must be a positive integer"),
+    ({"every": 0}, "every must be a positive integer"),
+    ({"noise": 2.0}, "noise must be in"),
+    ({"sensors": {"camera_height_px": 0}}, "camera_height_px"),
+])
+def test_bad_config_is_a_value_error(changes, message):
+    with pytest.raises(ValueError, match=message):
+        CollectConfig(**{**dataclasses.asdict(SMOKE), **changes})
