@@ -153,6 +153,33 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return EXIT_FAILED_EPISODES if res.failed else EXIT_OK
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from robustdrive.models import is_model, list_models
+    from robustdrive.training.trainer import TrainConfig, train
+
+    if not is_model(args.model):
+        raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
+    command = _command_line(args, ["--model", "--data", "--epochs", "--batch", "--lr", "--out", "--seed", "--val-fraction",
+                                   "--augment", "--threads"])
+    try:
+        cfg = TrainConfig(model=args.model, data=args.data, epochs=args.epochs, batch=args.batch, lr=args.lr, out=args.out,
+                          seed=args.seed, val_fraction=args.val_fraction, augment=args.augment, threads=args.threads)
+        res = train(cfg, progress=not args.quiet, command=command)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    card = res.card
+    tr = card["training"]
+    resumed = f", resumed after epoch {res.start_epoch}" if res.start_epoch else ""
+    print(f"trained {card['name']} for {tr['epochs']} epochs{resumed} on {card['data']['train_frames']} frames "
+          f"({tr['samples_per_s']:.0f} samples/s, {tr['time_s']:.0f} s)")
+    val = card["validation"] or {}
+    if val:
+        extras = "".join(f", {k} {val[k]:.3f}" for k in ("light_accuracy", "stop_sign_accuracy", "seg_front_miou", "seg_bev_miou") if k in val)
+        print(f"validation on {card['data']['val_frames']} frames: loss {val['loss']:.4f}, ADE {val['ade_m']:.3f} m, FDE {val['fde_m']:.3f} m{extras}")
+    print(f"wrote {res.weights}, {res.card_path}; checkpoint {res.checkpoint}")
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------------- helpers
 def _suite(name: str):
     from robustdrive.sim.routes import load_suite
@@ -231,6 +258,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(fn=cmd_collect)
 
+    s = sub.add_parser("train", help="train a policy on a collected data set; writes <out>/<model>.safetensors and .json")
+    s.add_argument("--model", required=True)
+    s.add_argument("--data", required=True, help="data directory from robustdrive collect")
+    s.add_argument("--epochs", type=_positive_int, default=10, help="total epochs (default 10; a rerun continues)")
+    s.add_argument("--batch", type=_positive_int, default=32, help="batch size (default 32)")
+    s.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")
+    s.add_argument("--out", default="models", help="output directory (default models/, the zoo)")
+    s.add_argument("--seed", type=_non_negative_int, default=0, help="seed (default 0)")
+    s.add_argument("--val-fraction", type=float, default=0.2, help="share of routes held out for validation (default 0.2)")
+    s.add_argument("--augment", action="store_true", help="photometric camera augmentation")
+    s.add_argument("--threads", type=_non_negative_int, default=0, help="torch threads (default 0: half the CPUs, at most 4)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(fn=cmd_train)
     return p
 
 

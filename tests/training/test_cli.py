@@ -1,4 +1,4 @@
-"""``robustdrive collect``: outputs, resume, and exit 2 on bad input."""
+"""``robustdrive collect`` and ``robustdrive train``: outputs, resume, and exit 2 on bad input."""
 
 from __future__ import annotations
 
@@ -8,6 +8,9 @@ import shutil
 import pytest
 
 from robustdrive.cli import main
+from robustdrive.models import _registry
+
+from ._tiny import TinyPolicy
 
 
 def cli(capsys, *args: str) -> tuple[int, str, str]:
@@ -54,3 +57,38 @@ def test_collect_writes_the_exact_command(capsys, tmp_path):
 def test_collect_bad_input_is_exit_2(capsys, tmp_path, args, message):
     code, out, err = cli(capsys, "collect", "--suite", "smoke", "--frames", "4", "--out", str(tmp_path / "d"), "--quiet", *args)
     assert code == 2 and out == "" and message in err and "Traceback" not in err
+
+
+def test_train_writes_weights_and_card(capsys, smoke_data, tmp_path, monkeypatch):
+    monkeypatch.setitem(_registry._MODELS, "tiny_test", TinyPolicy)
+    code, out, err = cli(capsys, "train", "--model", "tiny_test", "--data", str(smoke_data), "--epochs", "2", "--batch", "8",
+                         "--out", str(tmp_path), "--quiet")
+    assert code == 0, err
+    assert "trained tiny_test for 2 epochs on 20 frames" in out and "validation on 20 frames: loss" in out and "ADE" in out
+    card = json.loads((tmp_path / "tiny_test.json").read_text())
+    assert card["command"] == (f"robustdrive train --model tiny_test --data {smoke_data} --epochs 2 --batch 8 --lr 0.001 "
+                               f"--out {tmp_path} --seed 0 --val-fraction 0.2 --threads 0")
+    assert (tmp_path / "tiny_test.safetensors").exists() and (tmp_path / "tiny_test.ckpt.pt").exists()
+    code, out, _ = cli(capsys, "train", "--model", "tiny_test", "--data", str(smoke_data), "--epochs", "3", "--batch", "8",
+                       "--out", str(tmp_path), "--quiet")
+    assert code == 0 and "for 3 epochs, resumed after epoch 2" in out
+
+
+@pytest.mark.parametrize("data, message", [
+    ("nope", "does not exist; create it with `robustdrive collect"),
+    ("empty", "has no manifest.json"),
+])
+def test_train_bad_data_is_exit_2(capsys, tmp_path, monkeypatch, data, message):
+    monkeypatch.setitem(_registry._MODELS, "tiny_test", TinyPolicy)
+    (tmp_path / "empty").mkdir()
+    code, out, err = cli(capsys, "train", "--model", "tiny_test", "--data", str(tmp_path / data), "--out", str(tmp_path / "m"), "--quiet")
+    lines = [ln for ln in err.splitlines() if ln.startswith("robustdrive: error:")]
+    assert code == 2 and out == "" and len(lines) == 1 and message in lines[0] and "Traceback" not in err
+    assert not (tmp_path / "m").exists()
+
+
+def test_train_unknown_or_untrainable_model_is_exit_2(capsys, smoke_data, tmp_path):
+    code, _, err = cli(capsys, "train", "--model", "nope", "--data", str(smoke_data), "--out", str(tmp_path), "--quiet")
+    assert code == 2 and "unknown model 'nope'; valid models:" in err
+    code, _, err = cli(capsys, "train", "--model", "expert", "--data", str(smoke_data), "--out", str(tmp_path), "--quiet")
+    assert code == 2 and "model 'expert' is not trainable" in err
