@@ -93,3 +93,15 @@ def test_bad_data_and_config_are_refused(tmp_path):
         config(tmp_path, tmp_path, epochs=0)
     with pytest.raises(ValueError, match="lr must be a positive number"):
         config(tmp_path, tmp_path, lr=0.0)
+
+
+def test_a_zoo_model_trains_and_load_model_reads_its_checkpoint(smoke_data, tmp_path):
+    from robustdrive.models import load_model
+
+    res = train(TrainConfig(model="latefusion", data=str(smoke_data), epochs=1, batch=8, out=str(tmp_path)), progress=False)
+    assert res.weights == tmp_path / "latefusion.safetensors" and res.card["preset"] == "cpu"
+    model = load_model("latefusion", zoo_dir=tmp_path)
+    batch = next(iter(DataLoader(DrivingDataset(smoke_data, "val"), batch_size=4)))
+    ck = torch.load(res.checkpoint, weights_only=True)
+    assert all(torch.equal(v, ck["model"][k]) for k, v in model.state_dict().items())
+    assert model(model.preprocess(batch))["waypoints"].shape == (4, 4, 2)
