@@ -177,9 +177,9 @@ class DensityGrid:
     half-width / 2 m, speed / 8 m/s (InterFuser's scales; its offsets re-centred into [0, 1]).
     """
 
-    rows: int = 10  # cells along x (forward)
-    cols: int = 10  # cells along y (lateral)
-    cell_m: float = 2.0  # cell size, m (InterFuser: 20 x 20 cells of 1 m)
+    rows: int = 8  # cells along x (forward)
+    cols: int = 8  # cells along y (lateral)
+    cell_m: float = 2.5  # cell size, m (InterFuser: 20 x 20 cells of 1 m)
     x_max_m: float = 18.0  # forward edge of row 0, m (InterFuser 17.5: covers -2 .. 18 m)
 
     def centres(self) -> np.ndarray:

@@ -7,9 +7,10 @@
   any number of input channels (2 for the LiDAR BEV). Trained from scratch: no pretrained weights
   are downloaded.
 
-Every encoder exposes ``stem`` (module), ``stages`` (a ModuleList of four stages) and ``channels``
-(the four stage widths), so TransFuser can fuse between stages; ``forward`` returns the list of
-the four stage outputs.
+Weights and activations use the channels-last memory layout (faster on CPU); values and
+gradients are those of the usual layout. Every encoder exposes ``stem_forward`` (the stem),
+``stages`` (a ModuleList of four stages) and ``channels`` (the four stage widths), so TransFuser
+can fuse between stages; ``forward`` returns the list of the four stage outputs.
 """
 
 from __future__ import annotations
@@ -103,13 +104,18 @@ class ResNet(nn.Module):
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        self.to(memory_format=torch.channels_last)  # ~20% faster convolutions on CPU (oneDNN)
 
     @property
     def out_channels(self) -> int:
         return self.channels[-1]
 
+    def stem_forward(self, x: Tensor) -> Tensor:
+        """The stem on ``x`` (B, C, H, W), in channels-last layout; the stages follow."""
+        return self.stem(x.contiguous(memory_format=torch.channels_last))
+
     def forward(self, x: Tensor) -> list[Tensor]:
-        x = self.stem(x)
+        x = self.stem_forward(x)
         feats = []
         for stage in self.stages:
             x = stage(x)

@@ -49,9 +49,9 @@ class InterFuserConfig:
     ffn_dim: int = 256  # transformer MLP width (2048)
     enc_layers: int = 2  # encoder layers (6)
     dec_layers: int = 2  # decoder layers (6)
-    dropout: float = 0.1
+    dropout: float = 0.0  # transformer dropout (paper 0.1; off in the cpu preset, where it costs ~15% of a step)
     focus_fraction: tuple[float, float] = (0.5, 0.5)  # focus view: central crop, fraction of rows and columns
-    grid: DensityGrid = field(default_factory=DensityGrid)  # density map geometry (paper 20 x 20 cells of 1 m)
+    grid: DensityGrid = field(default_factory=DensityGrid)  # density map geometry: 8 x 8 cells of 2.5 m (paper 20 x 20 of 1 m)
     speed_embed: int = 16  # speed features concatenated to each grid query's output
     gru_hidden: int = 64
     w_traffic: float = 0.5  # loss weights (InterFuser train.py)
@@ -63,7 +63,7 @@ class InterFuserConfig:
 
 
 PAPER = {"image_encoder": "resnet50", "lidar_encoder": "resnet18", "d_model": 256, "n_head": 8, "ffn_dim": 2048, "enc_layers": 6,
-         "dec_layers": 6, "grid": DensityGrid(rows=20, cols=20, cell_m=1.0, x_max_m=18.0), "speed_embed": 32}
+         "dec_layers": 6, "dropout": 0.1, "grid": DensityGrid(rows=20, cols=20, cell_m=1.0, x_max_m=18.0), "speed_embed": 32}
 PAPER_SENSORS = SensorConfig(camera_height_px=224, camera_width_px=224, camera_fov_deg=76.0, bev_height_px=224, bev_width_px=224,
                              bev_forward_m=28.0, bev_lateral_m=14.0)
 # InterFuser: a 224 x 224 crop of its resized 100-degree front camera (about 76 degrees); LiDAR 28 m at 8 px/m

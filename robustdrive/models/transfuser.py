@@ -45,7 +45,7 @@ class TransFuserConfig:
     n_layer: int = 1  # GPT blocks per scale (TransFuser 8, TransFuser+ 4)
     n_head: int = 4  # attention heads
     block_exp: int = 4  # MLP expansion of a GPT block
-    dropout: float = 0.1  # embedding, attention and residual dropout
+    dropout: float = 0.0  # embedding, attention and residual dropout (paper 0.1; off in the cpu preset, where it costs ~15% of a step)
     image_anchors: tuple[int, int] = (4, 10)  # camera token grid per scale (TransFuser 8 x 8, TransFuser+ 5 x 22)
     lidar_anchors: tuple[int, int] = (4, 4)  # LiDAR token grid per scale (8 x 8)
     use_velocity: bool = True  # velocity embedding added to every token (TransFuser+ trains without)
@@ -53,7 +53,7 @@ class TransFuserConfig:
     goal: str = "sum"  # GRU input: "sum" x + target (TransFuser) or "concat" (TransFuser+)
     aux: bool = False  # TransFuser+'s auxiliary heads
     aux_channels: int = 32  # width of the auxiliary decoders and the LiDAR FPN
-    aux_downsample: int = 2  # dense auxiliary outputs at sensor size / this
+    aux_downsample: int = 4  # dense auxiliary outputs at sensor size / this (paper 1)
     max_depth_m: float = 50.0  # depth targets are clipped here and divided by it
     w_bev: float = 1.0  # TransFuser+ loss weights
     w_depth: float = 1.0
@@ -65,7 +65,7 @@ class TransFuserConfig:
 
 
 PAPER_TF = {"image_encoder": "resnet34", "lidar_encoder": "resnet18", "n_layer": 8, "image_anchors": (8, 8), "lidar_anchors": (8, 8),
-            "join_dims": (256, 128, 64), "aux_channels": 64, "aux_downsample": 1}
+            "dropout": 0.1, "join_dims": (256, 128, 64), "aux_channels": 64, "aux_downsample": 1}
 PAPER_TF_PLUS = {**PAPER_TF, "n_layer": 4, "image_anchors": (5, 22)}
 PAPER_SENSORS_TF = SensorConfig(camera_height_px=256, camera_width_px=256, camera_fov_deg=75.0, bev_height_px=256, bev_width_px=256)
 # TransFuser: a 256 x 256 centre crop of a 400 x 300, 100-degree camera (about 75 degrees wide)
@@ -162,10 +162,11 @@ class TransFuser(DrivingPolicy):
             ds, a = cfg.aux_downsample, cfg.aux_channels
             self.front_size = (sensors.camera_height_px // ds, sensors.camera_width_px // ds)
             self.bev_size = (sensors.bev_height_px // ds, sensors.bev_width_px // ds)
-            self.depth_head = DenseDecoder(c4, a, 1, self.front_size)
-            self.semantic_head = DenseDecoder(c4, a, N_SEG_CLASSES, self.front_size)
+            up_img = _doublings(self.image.stride, ds)
+            self.depth_head = DenseDecoder(c4, a, 1, self.front_size, n_up=up_img)
+            self.semantic_head = DenseDecoder(c4, a, N_SEG_CLASSES, self.front_size, n_up=up_img)
             self.fpn = LidarFPN(self.lidar.channels, a)
-            self.bev_head = DenseDecoder(a, a, N_SEG_CLASSES, self.bev_size, n_up=1)
+            self.bev_head = DenseDecoder(a, a, N_SEG_CLASSES, self.bev_size, n_up=_doublings(self.lidar.stride // 4, ds))
             self.det_heads = nn.ModuleDict({"heatmap": ConvHead(a, a, 1, bias_init=-2.19), "size": ConvHead(a, a, 2),
                                             "offset": ConvHead(a, a, 2), "yaw_class": ConvHead(a, a, N_YAW_BINS), "yaw_res": ConvHead(a, a, 1)})
             self.register_buffer("bev_w", torch.tensor(cfg.bev_class_weights), persistent=False)
@@ -173,7 +174,7 @@ class TransFuser(DrivingPolicy):
     def forward(self, feats: Mapping[str, Tensor]) -> dict[str, Tensor]:
         cfg = self.config
         speed = feats["speed"]
-        x, y = self.image.stem(self.normalize_rgb(feats["rgb"])), self.lidar.stem(feats["lidar_bev"])
+        x, y = self.image.stem_forward(self.normalize_rgb(feats["rgb"])), self.lidar.stem_forward(feats["lidar_bev"])
         lidar_feats = []
         for stage_i, stage_l, fuse in zip(self.image.stages, self.lidar.stages, self.fusion):
             x, y = fuse(stage_i(x), stage_l(y), speed)
@@ -218,6 +219,11 @@ class TransFuser(DrivingPolicy):
 
     def controller(self) -> PIDController:
         return PIDController(self.config.controller, self.sensors, self.control_dt)
+
+
+def _doublings(stride: int, downsample: int) -> int:
+    """x2 upsamplings from a feature map at ``stride`` to outputs at ``downsample`` (at least 0)."""
+    return max(0, round(math.log2(stride / downsample)))
 
 
 def centernet_targets(boxes: Tensor, mask: Tensor, grid: tuple[int, int], sensors: SensorConfig,

@@ -12,6 +12,7 @@ import torch
 from robustdrive.models.controllers import DensityGrid, PIDConfig, PIDController, SafetyController, decode_density, resample_path
 from robustdrive.models.interfuser import density_targets
 
+EMPTY = np.zeros((DensityGrid().rows, DensityGrid().cols, 7))  # a density map without objects
 WP = np.array([[2.0, 0.5], [4.0, 1.0], [6.0, 1.5], [8.0, 2.0]])  # a plan curving left
 
 
@@ -93,7 +94,7 @@ def drive(ctrl: SafetyController, density: np.ndarray, speed: float, p_red: floa
 
 
 def test_safety_controller_drives_on_a_free_road_and_brakes_for_an_object_on_the_path():
-    free = drive(SafetyController(), np.zeros((10, 10, 7)), 5.0)
+    free = drive(SafetyController(), EMPTY, 5.0)
     assert free[1] > 0 and free[2] == 0.0
     ctrl = SafetyController()
     blocked = drive(ctrl, grid_with([(7.0, 0.0, 0.0, 0.0)]), 5.0)
@@ -115,13 +116,13 @@ def test_safety_controller_passes_a_far_object_but_stops_for_an_oncoming_one():
 
 def test_safety_controller_brakes_for_red_light_and_holds_at_a_stop_sign():
     ctrl = SafetyController()
-    c = drive(ctrl, np.zeros((10, 10, 7)), 4.0, p_red=0.9)
+    c = drive(ctrl, EMPTY, 4.0, p_red=0.9)
     assert c[2] == 1.0 and ctrl.debug["reason"] == "red"
     ctrl = SafetyController()
-    assert drive(ctrl, np.zeros((10, 10, 7)), 3.0, p_stop=0.9)[2] == 1.0
-    assert drive(ctrl, np.zeros((10, 10, 7)), 1.0, p_stop=0.9)[2] == 1.0  # held until standing
-    go = drive(ctrl, np.zeros((10, 10, 7)), 0.0, p_stop=0.9)  # stopped: done; the block distance suppresses a re-trigger
+    assert drive(ctrl, EMPTY, 3.0, p_stop=0.9)[2] == 1.0
+    assert drive(ctrl, EMPTY, 1.0, p_stop=0.9)[2] == 1.0  # held until standing
+    go = drive(ctrl, EMPTY, 0.0, p_stop=0.9)  # stopped: done; the block distance suppresses a re-trigger
     assert go[1] > 0 and go[2] == 0.0
     for _ in range(5):  # 2.5 m at 5 m/s clears the 2 m block: a sign still seen triggers again
-        c = drive(ctrl, np.zeros((10, 10, 7)), 5.0, p_stop=0.9)
+        c = drive(ctrl, EMPTY, 5.0, p_stop=0.9)
     assert c[2] == 1.0 and ctrl.debug["reason"] == "stop"

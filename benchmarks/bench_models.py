@@ -1,0 +1,86 @@
+"""Policy speed: per model, the parameter count, one-frame forward latency (eval, batch 1, the
+driving case) and the training-step time (forward + loss + backward + AdamW, batch 32) on random
+batches built to the data contract. Prints one JSON line per model.
+
+    python benchmarks/bench_models.py [--models pcsg,latefusion] [--preset cpu] [--threads 2] [--batch 32]
+
+On a shared machine, compare figures taken in the same run only: the machine's load (printed)
+moves them a lot, and more threads than free cores is much slower than one thread.
+``train_step_cpu_s`` is the process CPU time of a step: with one thread it is the step time on an
+otherwise idle core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+import torch
+
+from robustdrive.models import create_model
+from robustdrive.models._registry import FAMILY_MODELS
+
+
+def random_batch(model, b: int) -> dict[str, torch.Tensor]:
+    """Features and labels of the contract in robustdrive.models.policy, random."""
+    s = model.sensors
+    h, w, hb, wb = s.camera_height_px, s.camera_width_px, s.bev_height_px, s.bev_width_px
+    boxes = torch.rand(b, 16, 7) * torch.tensor([3, 30, 30, 6, 5, 2, 6]) - torch.tensor([0, 0, 15, 3, 0, 0, 0])
+    boxes[..., 0] = boxes[..., 0].floor()
+    light = torch.randint(0, 4, (b,))
+    return {"rgb": torch.rand(b, 3, h, w), "lidar_bev": torch.rand(b, 2, hb, wb), "speed": torch.rand(b) * 6,
+            "target_point": torch.randn(b, 2) * 5, "command": torch.nn.functional.one_hot(torch.randint(0, 4, (b,)), 4).float(),
+            "prev_control": torch.rand(b, 3), "waypoints": torch.cumsum(torch.rand(b, 4, 2) * 3, dim=1),
+            "seg_front": torch.randint(0, 4, (b, h, w)), "seg_bev": torch.randint(0, 4, (b, hb, wb)), "depth_front": torch.rand(b, h, w) * 60,
+            "light_state": light, "stop_line_x": torch.where(light > 0, torch.rand(b) * 10, torch.full((b,), 1000.0)),
+            "stop_sign": (torch.rand(b) < 0.2).float(), "headings": torch.randn(b, 5) * 0.3, "boxes": boxes,
+            "boxes_mask": torch.rand(b, 16) < 0.4}
+
+
+def bench(name: str, preset: str, batch: int, steps: int) -> dict:
+    model = create_model(name, preset=preset)
+    data = random_batch(model, batch)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    train, train_cpu = [], []
+    for _ in range(steps + 1):
+        t, c = time.perf_counter(), time.process_time()
+        loss = model.loss(model(data), data)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        train.append(time.perf_counter() - t)
+        train_cpu.append(time.process_time() - c)
+    model.eval()
+    one = {k: v[:1] for k, v in data.items()}
+    fwd = []
+    with torch.no_grad():
+        for _ in range(2 * steps + 1):
+            t = time.perf_counter()
+            model(one)
+            fwd.append(time.perf_counter() - t)
+    return {"model": name, "preset": preset, "parameters": model.num_parameters(), "batch": batch,
+            "train_step_s": round(statistics.median(train[1:]), 4), "train_step_cpu_s": round(statistics.median(train_cpu[1:]), 4),
+            "forward_ms": round(1000 * statistics.median(fwd[1:]), 2)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    default = [n for names in FAMILY_MODELS.values() for n in names if "lambda" not in n]
+    p.add_argument("--models", default=",".join(default))
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--steps", type=int, default=5)
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    for name in a.models.split(","):
+        r = bench(name, a.preset, a.batch, a.steps)
+        r.update(threads=a.threads, load_avg_1min=round(os.getloadavg()[0], 2))
+        print(json.dumps(r), flush=True)
+
+
+if __name__ == "__main__":
+    main()
