@@ -137,8 +137,12 @@ class RoutePath:
         """Index of the last route point on a lane."""
         return int(np.where(self.lane_of == lane_id)[0][-1])
 
+    def index_at(self, s: float) -> int:
+        """Index of the first route point at or beyond arc position ``s`` (clamped to the route)."""
+        return int(np.clip(np.searchsorted(self.accum, s), 0, len(self.accum) - 1))
+
     def pose_at(self, s: float) -> tuple[np.ndarray, float]:
-        i = int(np.clip(np.searchsorted(self.accum, s), 0, len(self.accum) - 1))
+        i = self.index_at(s)
         return self.points[i], float(self.headings[i])
 
 

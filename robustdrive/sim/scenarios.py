@@ -51,7 +51,7 @@ def _kerb_offsets(path: RoutePath, i: int) -> tuple[float, float]:
 class PedestrianCrossing(Scenario):
     def setup(self, world) -> None:
         path = world.path
-        i = int(np.searchsorted(path.accum, self.spec.s_m))
+        i = path.index_at(self.spec.s_m)
         p, h = path.points[i], path.headings[i]
         right = right_of(np.array([np.cos(h), np.sin(h)]))
         to_right, to_left = _kerb_offsets(path, i)
@@ -68,7 +68,7 @@ class PedestrianCrossing(Scenario):
 class RedLightRunner(Scenario):
     def setup(self, world) -> None:
         path = world.path
-        i = int(np.clip(np.searchsorted(path.accum, self.spec.s_m - 1.0), 0, len(path.lane_of) - 1))
+        i = path.index_at(self.spec.s_m - 1.0)
         road = int(path.lane_of[i])
         lane_ids = path.lane_ids
         k = lane_ids.index(road) if road in lane_ids else -1
@@ -105,7 +105,7 @@ class LeadBrake(Scenario):
             self.triggered = True
             path = world.path
             target = progress_m + float(p.get("lead_gap_m", 22.0))
-            i = int(np.clip(np.searchsorted(path.accum, target), 0, len(path.accum) - 1))
+            i = path.index_at(target)
             lane = int(path.lane_of[i])
             world.traffic.clear_lane(lane, 0.0, world.ego_xy)
             rest = path.lane_ids[path.lane_ids.index(lane):]
@@ -120,7 +120,7 @@ class LeadBrake(Scenario):
 class Obstacle(Scenario):
     def setup(self, world) -> None:
         path = world.path
-        i = int(np.searchsorted(path.accum, self.spec.s_m))
+        i = path.index_at(self.spec.s_m)
         p, h = path.points[i], path.headings[i]
         lane = world.town.lanes[path.lane_of[i]]
         right = right_of(np.array([np.cos(h), np.sin(h)]))

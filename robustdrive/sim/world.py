@@ -167,7 +167,7 @@ class World:
 
     def update_ego_lane(self) -> None:
         """Track the ego's lane locally: prefer the route's lanes near the current progress."""
-        idx = int(np.clip(np.searchsorted(self.path.accum, self.progress_m), 0, len(self.path.accum) - 1))
+        idx = self.path.index_at(self.progress_m)
         window = slice(max(0, idx - 3), idx + 12)
         d = np.hypot(*(self.path.points[window] - self.ego.position).T)
         k = int(np.argmin(d))
