@@ -23,8 +23,10 @@ from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
+from robustdrive.sim.geometry import box_corners
 from robustdrive.sim.sensors import SensorConfig
 
 
@@ -259,6 +261,7 @@ class SafetyConfig:
     path_spacing_m: float = 0.2  # path resampling step, m
     lookahead_m: float = 12.0  # path length walked (free distance of an empty map); InterFuser ||wp[-3]|| ~ 8 m
     box_sample_m: float = 0.25  # spacing of the ego-box overlap samples, m
+    canvas_px_per_m: float = 5.0  # resolution of the object raster, px/m
     near_suppress_m: float = 2.0  # density-map rows within this of the grid's near edge lose 0.1 of p (InterFuser's 2 rows of 1 m)
     red_threshold: float = 0.3  # brake when P(red) exceeds this
     stop_threshold: float = 0.4  # stop-sign trigger when P(stop sign) exceeds this (InterFuser: P(no sign) < 0.6)
@@ -300,7 +303,9 @@ class SafetyController(Controller):
 
     def free_distances(self, waypoints: np.ndarray, objects: np.ndarray) -> np.ndarray:
         """Free distance along the path (m) at each forecast time: how far the buffered ego box can be
-        walked before more than ``detect_threshold`` of it overlaps a forecast object box."""
+        walked before more than ``detect_threshold`` of it overlaps a forecast object box. The
+        objects are rasterised at ``canvas_px_per_m`` (InterFuser's 5 px/m) and the ego box is
+        sampled on the raster at every path point."""
         c = self.cfg
         path = resample_path(waypoints, c.path_spacing_m, c.lookahead_m)
         s = np.arange(len(path)) * c.path_spacing_m
@@ -311,17 +316,21 @@ class SafetyController(Controller):
         cy, sy = np.cos(yaw), np.sin(yaw)
         px = path[:, None, 0] + cy[:, None] * self._box[None, :, 0] - sy[:, None] * self._box[None, :, 1]
         py = path[:, None, 1] + sy[:, None] * self._box[None, :, 0] + cy[:, None] * self._box[None, :, 1]
+        res = c.canvas_px_per_m
+        x0, y0 = float(px.min()), float(py.max())  # canvas origin: column 0 at x0, row 0 at y0
+        shape = (int((y0 - py.min()) * res) + 2, int((px.max() - x0) * res) + 2)
+        rows, cols = ((y0 - py) * res).astype(np.int64), ((px - x0) * res).astype(np.int64)
         x, y, oyaw, hl, hw, v = objects.T
         small = 2 * hl < 1.5
         hl, hw = np.where(small, 2 * hl, hl), np.maximum(np.where(small, 2 * hw, hw), 0.2)
-        co, so = np.cos(oyaw), np.sin(oyaw)
         out = []
         for t in c.times_s:
-            ox, oy = x + t * v * co, y + t * v * so
-            dx, dy = px[..., None] - ox, py[..., None] - oy
-            lx, ly = dx * co + dy * so, -dx * so + dy * co
-            inside = ((np.abs(lx) <= hl) & (np.abs(ly) <= hw)).any(axis=-1)
-            hit = np.nonzero(inside.mean(axis=1) > c.detect_threshold)[0]
+            centre = np.stack([x + t * v * np.cos(oyaw), y + t * v * np.sin(oyaw)], axis=1)
+            corners = box_corners(centre, oyaw, 2 * hl, 2 * hw)
+            canvas = np.zeros(shape, np.uint8)
+            pix = np.stack([(corners[..., 0] - x0) * res, (y0 - corners[..., 1]) * res], axis=-1)
+            cv2.fillPoly(canvas, list(np.round(pix).astype(np.int32)), 1)
+            hit = np.nonzero(canvas[rows, cols].mean(axis=1) > c.detect_threshold)[0]
             out.append(float(s[hit[0] - 1]) if len(hit) and hit[0] > 0 else (0.0 if len(hit) else float(s[-1])))
         return np.array(out)
 
