@@ -188,7 +188,8 @@ def build_pcsg(name: str, preset: str = "cpu", sensors: SensorConfig | Mapping[s
 
 ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "pcsg": ("P-CSG, the paper's full model (lambda = 0.5, 0.05, 0.5).", {}),
-    "pcsg_no_csg": ("Ablation 'No CSG': no shared/unique Gaussians, cross decoders or alignment.", {"csg": False}),
+    "pcsg_no_csg": (("Ablation 'No CSG': no shared extractors, Gaussians, cross decoders, alignment or merged latent "
+                    "(the traffic-light and stop-sign heads keep the camera's unique extractor)."), {"csg": False}),
     "pcsg_no_penalty": ("Ablation 'No Penalty': lambda = 0 and no label surgery (plain imitation).",
                         {"lambda_red": 0.0, "lambda_speed": 0.0, "lambda_stop": 0.0, "label_surgery": False}),
     "pcsg_lambda1_0.3": ("Table 3: red-light penalty weight lambda_1 = 0.3.", {"lambda_red": 0.3}),
