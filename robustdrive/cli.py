@@ -65,10 +65,13 @@ def cmd_suites(args: argparse.Namespace) -> int:
 
 
 def cmd_zoo(args: argparse.Namespace) -> int:
-    from robustdrive.models import list_models
+    from robustdrive.models.zoo_table import format_zoo, zoo_rows
 
-    for name in list_models():
-        print(name)
+    rows = zoo_rows()
+    print(format_zoo(rows))
+    if args.markdown:
+        Path(args.markdown).write_text(format_zoo(rows, markdown=True) + "\n")
+        print(f"wrote {args.markdown}")
     return EXIT_OK
 
 
@@ -83,6 +86,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     except (ValueError, ImportError, StoreLockedError) as exc:
         raise UsageError(str(exc)) from None
     print(ev)
+    if args.record:
+        from robustdrive.models.zoo_table import record_closed_loop
+
+        if routes:
+            raise UsageError("--record needs the whole suite (no --routes)")
+        record_closed_loop(args.model, ev.table.iloc[0].to_dict(), " ".join(["robustdrive", *sys.argv[1:]]))
+        print(f"recorded the clean closed-loop result in the {args.model} model card")
     d = ev.run_dir
     print(f"results: {d}/episodes.jsonl, {d}/simulation_results.json, {d}/summary.csv")
     for r in ev.failed:
@@ -217,7 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--routes", action="store_true", help="also list every route")
     s.set_defaults(fn=cmd_suites)
 
-    s = sub.add_parser("zoo", help="list the models")
+    s = sub.add_parser("zoo", help="list the models with their cards (params, training, clean DS)")
+    s.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown (e.g. models/README.md)")
     s.set_defaults(fn=cmd_zoo)
 
     s = sub.add_parser("eval", help="drive a suite closed-loop and print the DS/RC/IS table")
@@ -232,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scoring", default="lb1", help="leaderboard arithmetic: lb1 (default) or lb2")
     s.add_argument("--out", help="run directory (default runs/<model>-clean-<suite>-<hash>); rerunning resumes")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--record", action="store_true", help="write the result into the model's zoo card (closed_loop)")
     s.set_defaults(fn=cmd_eval)
 
     s = sub.add_parser("render", help="write a video of one episode (camera, BEV, map)")

@@ -30,6 +30,8 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
     t0 = time.perf_counter()
     policy = _policy(spec.model)
     config = {"suite": spec.suite, "route": spec.route_id, "render_sensors": bool(getattr(policy, "needs_sensors", True))}
+    if getattr(policy, "sensors", None) is not None:
+        config["sensors"] = policy.sensors.to_dict()
     config.update(spec.params.get("env", {}))
     env = TownEnv(config=config)
     obs, info = env.reset(seed=spec.rng_seed)

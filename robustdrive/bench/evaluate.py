@@ -42,11 +42,12 @@ def evaluate(model: str, suite: str = "long", *, routes: list[str] | None = None
     ``episodes.jsonl`` (resumable: rerunning skips finished episodes), ``simulation_results.json``
     (leaderboard layout) and ``summary.csv``. Bad input raises ValueError naming the valid choices.
     """
-    from robustdrive.models import is_model, list_models
+    from robustdrive.models import is_model, list_models, load_model
     from robustdrive.sim.routes import load_suite
 
     if not is_model(model):
         raise ValueError(f"unknown model {model!r}; valid models: {', '.join(list_models())}")
+    load_model(model)  # fail here, once, on a missing or corrupt checkpoint rather than in every worker
     s = load_suite(suite)
     route_ids = [s.route(r).id for r in routes] if routes else [r.id for r in s.routes]
     if len(set(route_ids)) != len(route_ids):

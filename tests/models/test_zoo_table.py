@@ -1,0 +1,28 @@
+"""The zoo table and recording closed-loop results into model cards."""
+
+from __future__ import annotations
+
+import json
+
+from robustdrive.models import create_model
+from robustdrive.models._zoo import ZOO_ENV, save_checkpoint
+from robustdrive.models.zoo_table import format_zoo, record_closed_loop, zoo_rows
+
+
+def test_zoo_rows_read_cards_and_record_closed_loop(tmp_path, monkeypatch):
+    monkeypatch.setenv(ZOO_ENV, str(tmp_path))
+    model = create_model("latefusion")
+    save_checkpoint(model, tmp_path, card={"training": {"epochs": 3, "time_s": 120.0}, "data": {"frames": 500},
+                                           "validation": {"ade_m": 0.31, "fde_m": 0.55}, "closed_loop": None})
+    rows = {r["model"]: r for r in zoo_rows()}
+    assert rows["latefusion"]["trained"] and not rows["pcsg"]["trained"] and rows["expert"]["trained"]
+    assert rows["latefusion"]["epochs"] == 3 and rows["latefusion"]["train_min"] == 2.0 and rows["latefusion"]["ade_m"] == 0.31
+    summary = {"DS": 61.5, "DS_std": 2.0, "RC": 80.0, "RC_std": 1.0, "IS": 0.7, "IS_std": 0.05, "suite": "long", "reps": 3,
+               "episodes": 30, "failed": 0, "km_driven": 24.0, "red_light": 4, "red_light_per_km": 0.17, "model": "latefusion"}
+    record_closed_loop("latefusion", summary, "robustdrive eval --model latefusion --suite long --reps 3 --record")
+    card = json.loads((tmp_path / "latefusion.json").read_text())
+    assert card["closed_loop"]["DS"] == 61.5 and card["closed_loop"]["infractions"] == {"red_light": 4, "red_light_per_km": 0.17}
+    md = format_zoo(zoo_rows(), markdown=True).splitlines()
+    line = next(x for x in md if x.startswith("| latefusion "))
+    assert "| 61.5 | 80.0 | 0.700 | long x 3 |" in line and "| 0.31 | 0.55 |" in line
+    assert any(x.startswith("| pcsg | not trained") for x in md)
