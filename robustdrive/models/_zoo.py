@@ -37,7 +37,8 @@ def checkpoint_paths(name: str, directory: str | Path | None = None) -> tuple[Pa
     return d / f"{name}.safetensors", d / f"{name}.json"
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """SHA-256 of a file, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -56,7 +57,7 @@ def save_checkpoint(model: Any, directory: str | Path | None = None, card: dict[
     tmp = weights.with_suffix(".safetensors.tmp")
     save_file(tensors, str(tmp), metadata={"name": model.name, "format": str(CARD_FORMAT)})
     os.replace(tmp, weights)
-    info = {"format": CARD_FORMAT, **model.describe(), "weights": weights.name, "sha256": _sha256(weights), **(card or {})}
+    info = {"format": CARD_FORMAT, **model.describe(), "weights": weights.name, "sha256": file_sha256(weights), **(card or {})}
     tmp = card_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, card_path)
@@ -88,7 +89,7 @@ def load_weights(model: Any, weights: Path, card: dict[str, Any] | None = None) 
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    if card and card.get("sha256") and card["sha256"] != _sha256(weights):
+    if card and card.get("sha256") and card["sha256"] != file_sha256(weights):
         raise ValueError(f"corrupt checkpoint {weights}: its SHA-256 differs from the model card's")
     try:
         state = load_file(str(weights))

@@ -11,7 +11,6 @@ byte-identical files and a stable ``sha256``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import zipfile
@@ -119,14 +118,6 @@ def read_shard(path: Path, sensors: dict[str, Any] | None = None) -> tuple[dict[
         if a.dtype != FRAME_KEYS[k][0] or a.shape != want_shape:
             raise DataDirError(f"shard {path}: {k} is {a.dtype}{list(a.shape)}, expected {FRAME_KEYS[k][0]}{list(want_shape)}")
     return arrays, meta
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def read_manifest(root: str | os.PathLike[str]) -> dict[str, Any]:

@@ -38,7 +38,8 @@ from tqdm import tqdm
 
 from robustdrive.models._zoo import save_checkpoint
 from robustdrive.training.dataset import INPUT_KEYS, DrivingDataset, ShardGroupedSampler
-from robustdrive.training.shards import MANIFEST, file_sha256, read_manifest
+from robustdrive.models._zoo import file_sha256
+from robustdrive.training.shards import MANIFEST, read_manifest
 
 CHECKPOINT_FORMAT = 1
 N_SEG_CLASSES = 4  # classes of seg_front / seg_bev labels

@@ -12,11 +12,10 @@ from robustdrive.bench import (
     ResultStore,
     SerialExecutor,
     WorkerInitError,
+    executors,
     make_executor,
     run_specs,
 )
-
-from robustdrive.bench import executors
 
 from . import _dummy
 from ._dummy import EXIT_ROUTE, RAISE_ROUTE, make_specs

@@ -10,7 +10,13 @@ from pathlib import Path
 
 import pytest
 
-from robustdrive.bench import EpisodeResult, ResultStore, RunConfigMismatch, SerialExecutor, run_specs
+from robustdrive.bench import (
+    EpisodeResult,
+    ResultStore,
+    RunConfigMismatch,
+    SerialExecutor,
+    run_specs,
+)
 
 from . import _dummy
 from ._dummy import RAISE_ROUTE, make_specs

@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from robustdrive.models.controllers import DensityGrid, PIDConfig, PIDController, SafetyController, decode_density, resample_path
+from robustdrive.models.controllers import (
+    DensityGrid,
+    PIDConfig,
+    PIDController,
+    SafetyController,
+    decode_density,
+    resample_path,
+)
 from robustdrive.models.interfuser import density_targets
 
 EMPTY = np.zeros((DensityGrid().rows, DensityGrid().cols, 7))  # a density map without objects

@@ -10,7 +10,12 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from robustdrive.models import create_model, load_model
-from robustdrive.models._zoo import MissingCheckpointError, checkpoint_paths, read_card, save_checkpoint
+from robustdrive.models._zoo import (
+    MissingCheckpointError,
+    checkpoint_paths,
+    read_card,
+    save_checkpoint,
+)
 
 
 def trained_copy(name: str, **overrides):

@@ -9,10 +9,17 @@ import shutil
 import numpy as np
 import pytest
 
+from robustdrive.models._zoo import file_sha256
 from robustdrive.sim.env import TownEnv
 from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
-from robustdrive.training.collect import CollectConfig, CollectConfigMismatch, _boxes, check_shards, collect
-from robustdrive.training.shards import FRAME_KEYS, MAX_BOXES, NO_STOP_LINE, file_sha256
+from robustdrive.training.collect import (
+    CollectConfig,
+    CollectConfigMismatch,
+    _boxes,
+    check_shards,
+    collect,
+)
+from robustdrive.training.shards import FRAME_KEYS, MAX_BOXES, NO_STOP_LINE
 
 from .conftest import SMOKE
 

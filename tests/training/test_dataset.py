@@ -10,7 +10,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from robustdrive.training.dataset import DrivingDataset, ShardGroupedSampler, split_routes
+from robustdrive.training.dataset import (
+    DrivingDataset,
+    ShardGroupedSampler,
+    split_routes,
+)
 from robustdrive.training.shards import DataDirError
 
 CONTRACT = {  # key -> (dtype, shape of one sample)

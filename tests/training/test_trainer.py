@@ -10,9 +10,15 @@ import torch
 from safetensors.torch import load_file
 from torch.utils.data import DataLoader
 
+from robustdrive.models._zoo import file_sha256
 from robustdrive.training.dataset import DrivingDataset
-from robustdrive.training.shards import DataDirError, file_sha256
-from robustdrive.training.trainer import TrainConfig, TrainConfigMismatch, evaluate_policy, train
+from robustdrive.training.shards import DataDirError
+from robustdrive.training.trainer import (
+    TrainConfig,
+    TrainConfigMismatch,
+    evaluate_policy,
+    train,
+)
 
 from ._tiny import TinyPolicy, make_tiny
 
