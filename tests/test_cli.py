@@ -9,18 +9,9 @@ from pathlib import Path
 import cv2
 import pandas as pd
 import pytest
+from cli_runner import cli
 
 from robustdrive.cli import main
-
-
-def cli(capsys, *args: str) -> tuple[int, str, str]:
-    """Run the CLI; returns (exit status, stdout, stderr). argparse errors exit via SystemExit."""
-    try:
-        code = main(list(args))
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def error_lines(err: str) -> list[str]:

@@ -6,20 +6,11 @@ import json
 import shutil
 
 import pytest
+from cli_runner import cli
 
-from robustdrive.cli import main
 from robustdrive.models import _registry
 
 from ._tiny import TinyPolicy
-
-
-def cli(capsys, *args: str) -> tuple[int, str, str]:
-    try:
-        code = main(list(args))
-    except SystemExit as exc:
-        code = exc.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def collect_args(out) -> list[str]:
