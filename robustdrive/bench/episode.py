@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
 
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.scoring import score_route
@@ -19,16 +23,70 @@ def _policy(name: str):
     return _POLICIES[name]
 
 
-def run_episode(spec: EpisodeSpec) -> EpisodeResult:
-    """Drive ``spec.route_id`` of ``spec.suite`` with ``spec.model`` and score it.
+class AttackMeter:
+    """Per-episode attack statistics: L-inf of the perturbation, the attack objective before and
+    after, the expert-L1 error of the clean and attacked predictions, the waypoint deviation of the
+    attacked from the clean prediction, and the time per frame."""
 
-    ``spec.params`` may hold ``env`` (TownEnv config overrides) and ``route_index`` (the route's
-    position in the suite, for the leaderboard record).
+    def __init__(self) -> None:
+        from robustdrive.attacks.losses import WaypointLoss
+
+        self.expert_l1 = WaypointLoss("expert_l1")
+        self.values: dict[str, list[float]] = {k: [] for k in ("linf", "loss_before", "loss_after", "expert_l1_clean",
+                                                               "expert_l1_attacked", "waypoint_deviation_m", "attack_ms")}
+
+    def add(self, policy: Any, attack: Any, feats: Mapping[str, Any], adv_out: Mapping[str, Any], adv_rgb: Any,
+            privileged: Mapping[str, Any], attack_s: float) -> None:
+        clean_out = attack.clean_out if attack.clean_out is not None else policy.plan(feats)
+        v = self.values
+        v["linf"].append(float((adv_rgb - feats["rgb"]).abs().max()))
+        v["attack_ms"].append(1000.0 * attack_s)
+        if attack.loss_before is not None:
+            v["loss_before"].append(attack.loss_before)
+        if attack.loss_after is not None:
+            v["loss_after"].append(attack.loss_after)
+        elif attack.objective is not None and attack.ctx is not None:
+            v["loss_after"].append(float(attack.objective(adv_out, attack.ctx).mean()))
+        ctx = self.expert_l1.prepare(policy, feats, privileged)
+        v["expert_l1_clean"].append(float(self.expert_l1(clean_out, ctx).mean()))
+        v["expert_l1_attacked"].append(float(self.expert_l1(adv_out, ctx).mean()))
+        dev = (adv_out["waypoints"] - clean_out["waypoints"]).norm(dim=-1).mean()
+        v["waypoint_deviation_m"].append(float(dev))
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"frames": len(self.values["linf"])}
+        for k, vals in self.values.items():
+            out[f"{k}_mean"] = float(np.mean(vals)) if vals else None
+        out["linf_max"] = float(np.max(self.values["linf"])) if self.values["linf"] else None
+        return out
+
+
+def make_episode_attack(spec: EpisodeSpec):
+    """The attack of ``spec`` (``params["attack"]`` = ``{"name", "params"}``), reset to the
+    episode's attack seed; None for a clean episode."""
+    desc = spec.params.get("attack")
+    if not desc:
+        return None
+    from robustdrive.attacks import create_attack
+
+    attack = create_attack(desc["name"], desc.get("params") or {})
+    attack.reset(spec.attack_seed)
+    return attack
+
+
+def run_episode(spec: EpisodeSpec) -> EpisodeResult:
+    """Drive ``spec.route_id`` of ``spec.suite`` with ``spec.model`` (under ``spec``'s attack) and score it.
+
+    ``spec.params`` may hold ``env`` (TownEnv config overrides), ``route_index`` (the route's
+    position in the suite, for the leaderboard record) and ``attack`` (``Attack.to_spec()``).
     """
     from robustdrive.sim.env import TownEnv
 
     t0 = time.perf_counter()
     policy = _policy(spec.model)
+    attack = make_episode_attack(spec)
+    if attack is not None and getattr(policy, "privileged", False):
+        raise ValueError(f"model {spec.model!r} is privileged (it reads the simulator's state, not the camera) and cannot be attacked")
     config = {"suite": spec.suite, "route": spec.route_id, "render_sensors": bool(getattr(policy, "needs_sensors", True))}
     if getattr(policy, "sensors", None) is not None:
         config["sensors"] = policy.sensors.to_dict()
@@ -36,12 +94,23 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
     env = TownEnv(config=config)
     obs, info = env.reset(seed=spec.rng_seed)
     policy.reset(env)
+    meter = AttackMeter() if attack is not None else None
     frames = 0
     t_policy = 0.0
     while True:
         t1 = time.perf_counter()
-        control = policy.act(obs, info)
-        t_policy += time.perf_counter() - t1
+        if attack is None:
+            control = policy.act(obs, info)
+            t_policy += time.perf_counter() - t1
+        else:
+            feats = policy.preprocess(obs)
+            adv = attack.perturb(policy, feats, info["privileged"])
+            adv_feats = {**feats, "rgb": adv}
+            out = policy.plan(adv_feats)
+            control = policy.control(out, adv_feats)
+            dt = time.perf_counter() - t1
+            t_policy += dt
+            meter.add(policy, attack, feats, out, adv, info["privileged"], dt)
         obs, _reward, terminated, truncated, info = env.step(control)
         frames += 1
         if terminated or truncated:
@@ -58,5 +127,7 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
         "route_length_m": record.route_length_m,
         "stats": dict(env.criteria.stats),
     }
-    timings = {"duration_game_s": env.world.time, "duration_system_s": wall, "frames": frames, "policy_s": t_policy, "ms_per_frame": 1000.0 * wall / max(frames, 1)}
-    return EpisodeResult(spec, "ok", record.to_dict(), scores, [e.to_dict() for e in record.events], {}, timings)
+    timings = {"duration_game_s": env.world.time, "duration_system_s": wall, "frames": frames, "policy_s": t_policy,
+               "ms_per_frame": 1000.0 * wall / max(frames, 1), "policy_ms_per_frame": 1000.0 * t_policy / max(frames, 1)}
+    attack_stats = {"attack": repr(attack), **meter.summary()} if attack is not None else {}
+    return EpisodeResult(spec, "ok", record.to_dict(), scores, [e.to_dict() for e in record.events], attack_stats, timings)

@@ -114,6 +114,13 @@ class EpisodeSpec:
         """A 63-bit integer seed for ``env.reset(seed=...)``, ``np.random.default_rng`` or torch."""
         return int(self.seed_sequence.generate_state(1, dtype=np.uint64)[0]) & (2**63 - 1)
 
+    @property
+    def attack_seed(self) -> int:
+        """The seed of the attack's own random stream (random starts, noise): a child of
+        :attr:`seed_sequence` that leaves the simulator's streams untouched."""
+        child = np.random.SeedSequence(self.seed_sequence.entropy, spawn_key=(1,))
+        return int(child.generate_state(1, dtype=np.uint64)[0]) & (2**63 - 1)
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-able dict of the fields."""
         return dataclasses.asdict(self)

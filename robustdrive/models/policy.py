@@ -40,7 +40,8 @@ Training labels (the dataset adds them to the features of the same batch; ``loss
 command an int) or a batch of them (a leading B on every key), or an already preprocessed batch
 (returned as is, on the policy's device). Driving: ``reset(env)`` at the start of an episode
 (fresh controller, eval mode, sensor check), then ``act(obs, info)`` per policy step. An attack
-that perturbs the features calls ``drive(feats)`` instead, which runs forward and the controller.
+that perturbs the features calls ``plan(feats)`` on the attacked features and ``control(out, feats)``
+(``drive`` is both), so the attacked forward pass is the one that drives.
 """
 
 from __future__ import annotations
@@ -161,16 +162,23 @@ class DrivingPolicy(nn.Module, ABC):
     def _sample(self, out: Mapping[str, Tensor]) -> dict[str, np.ndarray]:
         return {k: v[0].detach().cpu().numpy() for k, v in out.items() if isinstance(v, Tensor) and v.dim() > 0}
 
-    def drive(self, feats: Mapping[str, Tensor]) -> np.ndarray:
-        """Forward one (possibly perturbed) frame of features and run the controller:
-        ``[steer, throttle, brake]``."""
+    def plan(self, feats: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """The outputs for one (possibly perturbed) frame of features, without a graph."""
+        with torch.no_grad():
+            return self(feats)
+
+    def control(self, out: Mapping[str, Tensor], feats: Mapping[str, Tensor]) -> np.ndarray:
+        """Run the episode's controller on the outputs of ``plan``: ``[steer, throttle, brake]``."""
         if self._controller is None:
             self._controller = self.controller()
-        with torch.no_grad():
-            out = self(feats)
         speed = float(feats["speed"].reshape(-1)[0])
         lidar = feats["lidar_bev"][0].detach().cpu().numpy()
         return self._controller.step(self._sample(out), speed, lidar)
+
+    def drive(self, feats: Mapping[str, Tensor]) -> np.ndarray:
+        """Forward one (possibly perturbed) frame of features and run the controller:
+        ``[steer, throttle, brake]``."""
+        return self.control(self.plan(feats), feats)
 
     def act(self, obs: Mapping[str, Any], info: Mapping[str, Any] | None = None) -> np.ndarray:
         """One policy step on an env observation (``info`` is not read: the policy is not privileged)."""

@@ -1,0 +1,52 @@
+"""FGSM (Goodfellow et al. 2015), per frame: x' = clip(x + eps * sign(grad_x L), 0, 1)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from torch import Tensor, nn
+
+from robustdrive.attacks._registry import register_attack
+from robustdrive.attacks.base import Attack, check_eps, frozen, input_gradient, project_linf
+from robustdrive.attacks.losses import WaypointLoss
+
+
+@dataclass(frozen=True)
+class FGSMConfig:
+    eps: float = 0.01  # L-inf budget in [0, 1] pixel units (the P-CSG authors' 0.01 = 2.55/255)
+    loss: str = "expert_l1"  # objective, see attacks.losses
+    target: str = "left"  # directional loss only: left, right, fast, stop
+
+    def __post_init__(self) -> None:
+        check_eps(self.eps)
+        if WaypointLoss(self.loss, self.target).needs_random_start:
+            raise ValueError(f"fgsm cannot use loss {self.loss!r}: its gradient at zero perturbation is zero, "
+                             f"so FGSM would return the clean image; use rfgsm or pgd (random start) with it")
+
+
+@register_attack
+class FGSM(Attack):
+    """One signed-gradient step of size eps on the camera image, recomputed every frame."""
+
+    name = "fgsm"
+    Config = FGSMConfig
+    needs_gradient = True
+
+    def __init__(self, config: FGSMConfig):
+        super().__init__(config)
+        self.objective = WaypointLoss(config.loss, config.target)
+
+    @property
+    def tag(self) -> str:
+        suffix = "" if self.config.loss == "expert_l1" else f"[{self.config.loss}]"
+        return f"fgsm@{self.config.eps:g}{suffix}"
+
+    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+        x = feats["rgb"].detach()
+        with frozen(policy):
+            ctx = self.ctx = self.objective.prepare(policy, feats, privileged)
+            value, grad, out = input_gradient(policy, feats, x, self.objective, ctx)
+        self.clean_out, self.loss_before, self.loss_after = out, float(value.mean()), None
+        return project_linf(x + self.config.eps * grad.sign(), x, self.config.eps)

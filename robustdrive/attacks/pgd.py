@@ -1,0 +1,87 @@
+"""PGD-Linf (Madry et al. 2018), per frame: random start, ``steps`` signed-gradient steps of size
+``alpha`` projected onto the eps ball, ``restarts`` tries; the best iterate per sample is kept."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from robustdrive.attacks._registry import register_attack
+from robustdrive.attacks.base import Attack, check_eps, frozen, input_gradient, project_linf
+from robustdrive.attacks.losses import WaypointLoss
+
+
+@dataclass(frozen=True)
+class PGDConfig:
+    eps: float = 0.01  # L-inf budget in [0, 1] pixel units
+    steps: int = 10  # gradient steps per restart
+    alpha: float | None = None  # step size in [0, 1] pixel units; None = eps / 4 (torchattacks' 2/255 : 8/255)
+    random_start: bool = True  # start uniformly in the eps ball (required by the deviation loss)
+    restarts: int = 1  # independent random starts; the best iterate over all is returned
+    loss: str = "expert_l1"  # objective, see attacks.losses
+    target: str = "left"  # directional loss only
+
+    def __post_init__(self) -> None:
+        check_eps(self.eps)
+        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
+            raise ValueError(f"pgd steps must be a positive integer, got {self.steps!r}")
+        if isinstance(self.restarts, bool) or not isinstance(self.restarts, int) or self.restarts < 1:
+            raise ValueError(f"pgd restarts must be a positive integer, got {self.restarts!r}")
+        if self.alpha is not None:
+            check_eps(self.alpha, "pgd alpha")
+        if WaypointLoss(self.loss, self.target).needs_random_start and not self.random_start:
+            raise ValueError(f"pgd with loss {self.loss!r} needs random_start=True: the loss's gradient at zero "
+                             "perturbation is zero, so PGD would never leave the clean image")
+
+
+@register_attack
+class PGD(Attack):
+    """Projected gradient ascent on the camera image, recomputed every frame."""
+
+    name = "pgd"
+    Config = PGDConfig
+    needs_gradient = True
+
+    def __init__(self, config: PGDConfig):
+        super().__init__(config)
+        self.objective = WaypointLoss(config.loss, config.target)
+
+    @property
+    def tag(self) -> str:
+        suffix = "" if self.config.loss == "expert_l1" else f"[{self.config.loss}]"
+        return f"pgd{self.config.steps}@{self.config.eps:g}{suffix}"
+
+    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+        c = self.config
+        alpha = c.eps / 4 if c.alpha is None else float(c.alpha)
+        x = feats["rgb"].detach()
+        shape = (-1,) + (1,) * (x.dim() - 1)
+        best, best_value = x.clone(), torch.full((x.shape[0],), -torch.inf, device=x.device)
+        first_value = None
+        with frozen(policy):
+            ctx = self.ctx = self.objective.prepare(policy, feats, privileged)
+            for _ in range(c.restarts):
+                x_adv = x
+                if c.random_start:
+                    u = torch.rand(x.shape, generator=self.generator).to(x.device)
+                    x_adv = project_linf(x + (2 * u - 1) * c.eps, x, c.eps)
+                for step in range(c.steps + 1):
+                    if step < c.steps:
+                        value, grad, out = input_gradient(policy, feats, x_adv, self.objective, ctx)
+                    else:
+                        with torch.no_grad():
+                            value = self.objective(policy({**feats, "rgb": x_adv}), ctx)
+                    if first_value is None:
+                        first_value = value
+                        self.clean_out = None if c.random_start else out
+                    better = value > best_value
+                    best = torch.where(better.view(shape), x_adv, best)
+                    best_value = torch.where(better, value, best_value)
+                    if step < c.steps:
+                        x_adv = project_linf(x_adv + alpha * grad.sign(), x, c.eps)
+        self.loss_before, self.loss_after = float(first_value.mean()), float(best_value.mean())
+        return best

@@ -1,0 +1,59 @@
+"""R+FGSM (Tramèr et al. 2018): a random-sign step of size alpha, then one gradient step of
+eps - alpha. Its random start makes the label-free ``deviation`` loss usable."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from robustdrive.attacks._registry import register_attack
+from robustdrive.attacks.base import Attack, check_eps, frozen, input_gradient, project_linf
+from robustdrive.attacks.losses import WaypointLoss
+
+
+@dataclass(frozen=True)
+class RFGSMConfig:
+    eps: float = 0.01  # L-inf budget in [0, 1] pixel units
+    alpha: float | None = None  # random-step size in [0, eps]; None = eps / 2 (Tramèr et al.)
+    loss: str = "expert_l1"  # objective, see attacks.losses
+    target: str = "left"  # directional loss only
+
+    def __post_init__(self) -> None:
+        check_eps(self.eps)
+        WaypointLoss(self.loss, self.target)
+        if self.alpha is not None and not 0.0 < float(self.alpha) <= self.eps:
+            raise ValueError(f"rfgsm alpha must be in (0, eps={self.eps}], got {self.alpha!r}")
+
+
+@register_attack
+class RFGSM(Attack):
+    """Random-sign start, then a signed-gradient step; projected onto the eps ball."""
+
+    name = "rfgsm"
+    Config = RFGSMConfig
+    needs_gradient = True
+
+    def __init__(self, config: RFGSMConfig):
+        super().__init__(config)
+        self.objective = WaypointLoss(config.loss, config.target)
+
+    @property
+    def tag(self) -> str:
+        suffix = "" if self.config.loss == "expert_l1" else f"[{self.config.loss}]"
+        return f"rfgsm@{self.config.eps:g}{suffix}"
+
+    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+        eps = self.config.eps
+        alpha = eps / 2 if self.config.alpha is None else float(self.config.alpha)
+        x = feats["rgb"].detach()
+        noise = torch.randn(x.shape, generator=self.generator).to(x.device)
+        x0 = project_linf(x + alpha * noise.sign(), x, eps)
+        with frozen(policy):
+            ctx = self.ctx = self.objective.prepare(policy, feats, privileged)
+            value, grad, _ = input_gradient(policy, feats, x0, self.objective, ctx)
+        self.clean_out, self.loss_before, self.loss_after = None, float(value.mean()), None
+        return project_linf(x0 + (eps - alpha) * grad.sign(), x, eps)
