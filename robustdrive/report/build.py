@@ -1,0 +1,222 @@
+"""``write_report``: run directories -> report.md, report.html, tables.tex, summary.csv and
+figures/*.png (DESIGN §9)."""
+
+from __future__ import annotations
+
+import os
+import re
+import traceback
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import pandas as pd
+
+from robustdrive.report import claims as claims_mod
+from robustdrive.report import figures, tables
+from robustdrive.report.data import Pool, attack_info, load_runs, summary_table
+from robustdrive.report.document import (
+    Block,
+    Bullets,
+    Code,
+    Heading,
+    Image,
+    Para,
+    Table,
+    to_html,
+    to_markdown,
+)
+
+
+@dataclass(frozen=True)
+class ReportFiles:
+    """What :func:`write_report` wrote (absolute paths)."""
+
+    out: Path
+    markdown: Path
+    html: Path
+    latex: Path
+    csv: Path
+    figures: list[Path] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # what the report could not show, and why
+
+    @property
+    def all(self) -> list[Path]:
+        return [self.markdown, self.html, self.latex, self.csv, *self.figures]
+
+
+def _slug(*parts: str) -> str:
+    return "-".join(re.sub(r"[^A-Za-z0-9.]+", "_", p).strip("_") for p in parts)
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("robustdrive")
+    except Exception:
+        return "unknown"
+
+
+def _frames_choice(pool: Pool, table: pd.DataFrame) -> tuple[str, str, str, list[dict]] | None:
+    """(model, suite, route, attacks) for the example frames, or None when no learned model ran."""
+    learned = [m for m in dict.fromkeys(table.model) if m != "expert"]
+    if not learned:
+        return None
+    model = "pcsg" if "pcsg" in learned else learned[0]
+    mine = [r for r in pool.results if r.spec.model == model]
+    suite = "long" if any(r.spec.suite == "long" for r in mine) else mine[0].spec.suite
+    route = sorted(r.spec.route_id for r in mine if r.spec.suite == suite)[0]
+    attacks: dict[str, dict] = {}
+    for r in pool.results:
+        name, params = attack_info(r)
+        if name in ("fgsm", "dot") and name not in attacks:
+            attacks[name] = {"name": name, "params": params}
+    from robustdrive.report.frames import DEFAULT_ATTACKS
+
+    chosen = [attacks.get(d["name"], d) for d in DEFAULT_ATTACKS]
+    return model, suite, route, chosen
+
+
+def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, command: str | None = None,
+                 paper_claims: bool = True, frames: bool = True, route_maps: bool = True) -> ReportFiles:
+    """Read ``run_dirs`` (each with an ``episodes.jsonl``), pool their episodes and write the
+    report into ``out``: ``report.md``, ``report.html`` (self-contained), ``tables.tex``,
+    ``summary.csv`` and ``figures/*.png``.
+
+    ``command`` is printed in the header (the command line that made the report);
+    ``paper_claims`` adds the "paper vs this simulator" section; ``frames`` the example frames
+    (they load a model and drive the sim; skipped, with a note, when that is impossible);
+    ``route_maps`` the town maps with infraction markers.
+    """
+    out = Path(out).resolve()
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    for old in fig_dir.glob("*.png"):  # a rerun into the same directory must not keep stale figures
+        old.unlink()
+    pool = load_runs([Path(d) for d in run_dirs])
+    table = summary_table(pool)
+    notes = list(pool.notes)
+    title = title or "robustdrive report: " + ", ".join(dict.fromkeys(table.model)) + " on " + ", ".join(dict.fromkeys(table.suite))
+    written: list[Path] = []
+    rel = lambda p: p.relative_to(out).as_posix()  # noqa: E731
+
+    doc: list[Block] = [Heading(1, title)]
+    doc.append(Para(f"Generated {datetime.now(timezone.utc).isoformat(timespec='seconds')} by robustdrive {_version()}, "
+                    f"from {len(pool.results)} episodes in {len(pool.runs)} run directories."))
+    doc.append(Code(command or "(command not recorded)"))
+    doc.append(Table(["run directory", "config hash", "model", "attack", "suite", "episodes", "scoring"],
+                     [[os.fspath(r.path), r.config_hash, str(r.config.get("model", "")), str(r.config.get("attack", "")),
+                       str(r.config.get("suite", "")), str(len(r.results)), str(r.config.get("scoring", "lb1"))] for r in pool.runs],
+                     set(), "The run directories pooled into this report."))
+
+    # ---------------------------------------------------------------- scores
+    doc.append(Heading(2, "Driving, route completion and infraction scores"))
+    suites = list(dict.fromkeys(table.suite))
+    for suite in suites:
+        doc.append(Heading(3, f"Suite `{suite}`"))
+        doc.append(tables.scores_table(table, suite))
+        p = figures.score_bars(table, suite, fig_dir / f"scores-{_slug(suite)}.png")
+        written.append(p)
+        doc.append(Image(rel(p), f"DS, RC and IS per model and attack on suite {suite}; error bars: std over repetitions "
+                                  "(none with one repetition)."))
+
+    doc.append(Heading(2, "Infractions"))
+    for suite in suites:
+        doc.append(Heading(3, f"Suite `{suite}`"))
+        doc.append(tables.infractions_table(table, suite))
+        p = figures.infraction_bars(table, suite, fig_dir / f"infractions-{_slug(suite)}.png")
+        written.append(p)
+        doc.append(Image(rel(p), f"Infractions per km driven by type, suite {suite}."))
+
+    # ---------------------------------------------------------------- curves
+    doc.append(Heading(2, "Robustness curves"))
+    curves = figures.curve_data(table)
+    if curves:
+        for (suite, family), rows in curves.items():
+            p = figures.robustness_curve(rows, suite, family, fig_dir / f"curve-{_slug(suite, family)}.png")
+            written.append(p)
+            doc.append(Image(rel(p), f"DS, RC and IS against eps for {family} on suite {suite} (eps 0: the clean run)."))
+    else:
+        doc.append(Para("Not measured: no attack was run at two or more eps values on one suite."))
+
+    # ---------------------------------------------------------------- route maps
+    doc.append(Heading(2, "Route maps"))
+    if route_maps:
+        for key, group in sorted(pool.groups().items()):
+            model, attack, suite = key
+            try:
+                p = figures.route_map(group, f"{model} / {attack} / {suite}", fig_dir / f"map-{_slug(model, attack, suite)}.png")
+            except Exception as exc:
+                notes.append(f"route map of {model}/{attack}/{suite} failed: {type(exc).__name__}: {exc}")
+                continue
+            written.append(p)
+            doc.append(Image(rel(p), f"{model}, attack {attack}, suite {suite}: planned routes (blue), "
+                                      f"{figures.count_positioned_events(group)} positioned infraction events, "
+                                      "stars where an episode ended short of its goal."))
+    else:
+        doc.append(Para("Not drawn (route_maps=False)."))
+
+    # ---------------------------------------------------------------- example frames
+    doc.append(Heading(2, "Example frames"))
+    frame_notes: list[str] = []
+    if not frames:
+        doc.append(Para("Not drawn (frames=False)."))
+    else:
+        choice = _frames_choice(pool, table)
+        if choice is None:
+            doc.append(Para("Not drawn: the runs hold no learned (attackable) model."))
+        else:
+            model, suite, route, attacks = choice
+            try:
+                from robustdrive.report.frames import ExampleFramesUnavailable, example_frames
+            except ImportError as exc:  # torch or the sim missing from this install
+                example_frames, ExampleFramesUnavailable = None, None
+                frame_notes.append(f"example frames not drawn: {exc}")
+            if example_frames is not None:
+                try:
+                    png = example_frames(model, route, attacks, suite=suite, notes=frame_notes)
+                except ExampleFramesUnavailable as exc:
+                    frame_notes.append(f"example frames not drawn: {exc}")
+                except Exception as exc:  # a bug in a model or an attack must not cost the whole report
+                    frame_notes.append(f"example frames not drawn: {type(exc).__name__}: {exc}")
+                    doc.append(Code(traceback.format_exc(limit=4)))
+                else:
+                    p = fig_dir / f"frames-{_slug(model, suite, route)}.png"
+                    p.write_bytes(png)
+                    written.append(p)
+                    doc.append(Image(rel(p), f"{model} on {suite}/{route}: clean, then each attack; camera (top) and BEV "
+                                              "(bottom) with the predicted (red) and the expert's (green) waypoints."))
+            doc += [Para(n[0].upper() + n[1:]) for n in frame_notes]
+    notes += frame_notes
+
+    # ---------------------------------------------------------------- paper vs this simulator
+    if paper_claims:
+        doc.append(Heading(2, "Paper vs this simulator"))
+        doc.append(Para("CARLA (paper): the numbers of the P-CSG paper, on CARLA's Town05 Long and Longest6 benchmarks. "
+                        "This simulator: the runs above, on robustdrive's `long` (Town05 Long analogue) and `dense` "
+                        "(Longest6 analogue) suites. The towns, traffic and models differ, so compare orderings and "
+                        "directions, not values."))
+        doc.append(Heading(3, "The paper's claims"))
+        claim_rows = []
+        for c in claims_mod.check_claims(table):
+            claim_rows.append([str(c.number), c.claim, c.paper, c.evidence, c.verdict])
+        doc.append(Table(["#", "claim", "CARLA (paper)", "this simulator", "verdict"], claim_rows,
+                         {(i, 4) for i in range(len(claim_rows))}))
+        for heading, t in tables.paper_tables(table):
+            doc.append(Heading(3, heading))
+            doc.append(t)
+
+    if notes:
+        doc.append(Heading(2, "Notes"))
+        doc.append(Bullets(notes))
+
+    md = out / "report.md"
+    md.write_text(to_markdown(doc), encoding="utf-8")
+    html_path = out / "report.html"
+    html_path.write_text(to_html(doc, title, out), encoding="utf-8")
+    tex = out / "tables.tex"
+    tex.write_text(tables.latex_tables(table, command), encoding="utf-8")
+    csv = out / "summary.csv"
+    table.to_csv(csv, index=False)
+    return ReportFiles(out, md, html_path, tex, csv, written, notes)

@@ -1,0 +1,129 @@
+"""The P-CSG paper's claims, checked against the runs of a report.
+
+Each check reads only the summary table (numbers from ``bench.aggregate.summarize``) and says
+whether the claim reproduces in this simulator, with the numbers, or that it was not measured
+(and which rows would be needed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pandas as pd
+
+from robustdrive.report import paper
+
+REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_MEASURED = "reproduced", "not reproduced", "partly reproduced", "not measured"
+REFERENCE = "pcsg"
+NOT_COMPETITORS = ("expert",)  # the privileged calibration row competes with nobody
+
+
+@dataclass(frozen=True)
+class Claim:
+    number: int
+    claim: str
+    paper: str  # what the paper shows for it (CARLA)
+    verdict: str  # one of the four verdicts above
+    evidence: str  # our numbers behind the verdict
+
+
+def _ds(r) -> str:
+    return f"DS {r.DS:.2f}" + (f" ± {r.DS_std:.2f}" if not math.isnan(r.DS_std) else "")
+
+
+def _is(r) -> str:
+    return f"IS {r.IS:.3f}" + (f" ± {r.IS_std:.3f}" if not math.isnan(r.IS_std) else "")
+
+
+def _one_rep_caveat(rows: pd.DataFrame) -> str:
+    return " (one repetition: no spread, so the ordering is not tested against noise)" if (rows.reps <= 1).any() else ""
+
+
+def claim_best_clean_ds(table: pd.DataFrame) -> Claim:
+    text = "P-CSG has the best Driving Score without attack."
+    t05, l6 = paper.TOWN05_LONG, paper.LONGEST6
+    paper_txt = (f"Town05 Long: P-CSG DS {t05['pcsg']['DS'][0]:.2f} vs best other {max(v['DS'][0] for k, v in t05.items() if k != 'pcsg'):.2f}; "
+                 f"Longest6: {l6['pcsg']['DS'][0]:.2f} vs {max(v['DS'][0] for k, v in l6.items() if k != 'pcsg'):.2f}")
+    clean = table[(table.attack_name == "clean") & ~table.model.isin(NOT_COMPETITORS)]
+    parts, verdicts = [], []
+    for suite, rows in clean.groupby("suite", sort=True):
+        if REFERENCE not in set(rows.model) or len(rows) < 2:
+            continue
+        ranked = rows.sort_values("DS", ascending=False)
+        best = ranked.iloc[0]
+        ours = rows[rows.model == REFERENCE].iloc[0]
+        ok = ours.DS >= best.DS
+        verdicts.append(ok)
+        ranking = ", ".join(f"{r.model} {r.DS:.2f}" for r in ranked.itertuples())
+        parts.append(f"suite {suite}: " + ("P-CSG is best" if ok else f"{best.model} is best") + f" (DS: {ranking}){_one_rep_caveat(rows)}")
+    if not verdicts:
+        return Claim(1, text, paper_txt, NOT_MEASURED, "needs clean rows of pcsg and at least one other learned model on one suite")
+    verdict = REPRODUCED if all(verdicts) else NOT_REPRODUCED if not any(verdicts) else PARTLY
+    return Claim(1, text, paper_txt, verdict, "; ".join(parts))
+
+
+def claim_penalties(table: pd.DataFrame) -> Claim:
+    text = "The traffic-rule penalties reduce red-light and stop-sign infractions (pcsg vs pcsg_no_penalty, per km)."
+    a = paper.ABLATION
+    paper_txt = (f"the paper gives no per-km breakdown; its ablation (Town05 Long) has No Penalty at DS {a['pcsg_no_penalty']['DS'][0]:.2f}, "
+                 f"IS {a['pcsg_no_penalty']['IS'][0]:.2f} vs P-CSG DS {a['pcsg']['DS'][0]:.2f}, IS {a['pcsg']['IS'][0]:.2f}")
+    clean = table[table.attack_name == "clean"]
+    parts, verdicts = [], []
+    for suite, rows in clean.groupby("suite", sort=True):
+        if not {REFERENCE, "pcsg_no_penalty"} <= set(rows.model):
+            continue
+        p = rows[rows.model == REFERENCE].iloc[0]
+        n = rows[rows.model == "pcsg_no_penalty"].iloc[0]
+        red = (p.red_light_per_km, n.red_light_per_km)
+        stop = (p.stop_infraction_per_km, n.stop_infraction_per_km)
+        fewer = [x[0] < x[1] for x in (red, stop)]
+        more = [x[0] > x[1] for x in (red, stop)]
+        if any(more):
+            v = PARTLY if any(fewer) else NOT_REPRODUCED
+        elif any(fewer):
+            v = REPRODUCED
+        else:
+            v = NOT_REPRODUCED  # equal (e.g. both zero): no reduction to see
+        verdicts.append(v)
+        parts.append(f"suite {suite}: red light {red[0]:.3f} vs {red[1]:.3f} /km, stop sign {stop[0]:.3f} vs {stop[1]:.3f} /km "
+                     f"(pcsg vs pcsg_no_penalty; counts {int(p.red_light)}+{int(p.stop_infraction)} vs "
+                     f"{int(n.red_light)}+{int(n.stop_infraction)} over {p.km_driven:.1f} vs {n.km_driven:.1f} km){_one_rep_caveat(rows)}")
+    if not verdicts:
+        return Claim(2, text, paper_txt, NOT_MEASURED, "needs clean rows of pcsg and pcsg_no_penalty on the same suite")
+    verdict = verdicts[0] if len(set(verdicts)) == 1 else PARTLY
+    return Claim(2, text, paper_txt, verdict, "; ".join(parts))
+
+
+def claim_attacks(table: pd.DataFrame) -> Claim:
+    text = "Under FGSM and Dot attacks P-CSG keeps the highest IS and DS."
+    atk = paper.ATTACKS
+    paper_txt = "; ".join(
+        f"{name}: P-CSG DS {rows['pcsg']['DS'][0]:.2f} / IS {rows['pcsg']['IS'][0]:.2f}, best other DS "
+        f"{max(v['DS'][0] for k, v in rows.items() if k != 'pcsg'):.2f} / IS {max(v['IS'][0] for k, v in rows.items() if k != 'pcsg'):.2f}"
+        for name, rows in atk.items()) + " (FGSM eps = 0.01)"
+    attacked = table[table.attack_name.isin(["fgsm", "dot"]) & ~table.model.isin(NOT_COMPETITORS)]
+    parts, verdicts, names = [], [], set()
+    for (suite, label), rows in attacked.groupby(["suite", "attack"], sort=True):
+        if REFERENCE not in set(rows.model) or len(rows) < 2:
+            continue
+        names.add(rows.attack_name.iloc[0])
+        ours = rows[rows.model == REFERENCE].iloc[0]
+        best_ds, best_is = rows.DS.max(), rows.IS.max()
+        ok_ds, ok_is = ours.DS >= best_ds, ours.IS >= best_is
+        verdicts += [ok_ds, ok_is]
+        others = ", ".join(f"{r.model} DS {r.DS:.2f} IS {r.IS:.3f}" for r in rows.itertuples() if r.model != REFERENCE)
+        status = "highest DS and IS" if ok_ds and ok_is else "highest DS only" if ok_ds else "highest IS only" if ok_is else "neither highest"
+        parts.append(f"{label} on {suite}: P-CSG {_ds(ours)}, {_is(ours)} — {status} (others: {others}){_one_rep_caveat(rows)}")
+    if not verdicts:
+        return Claim(3, text, paper_txt, NOT_MEASURED, "needs FGSM or Dot rows of pcsg and at least one other learned model on the same suite")
+    missing = sorted({"fgsm", "dot"} - names)
+    verdict = REPRODUCED if all(verdicts) else NOT_REPRODUCED if not any(verdicts) else PARTLY
+    if missing and verdict == REPRODUCED:
+        verdict = PARTLY
+    evidence = "; ".join(parts) + (f"; {' and '.join(missing)} not measured" if missing else "")
+    return Claim(3, text, paper_txt, verdict, evidence)
+
+
+def check_claims(table: pd.DataFrame) -> list[Claim]:
+    return [claim_best_clean_ds(table), claim_penalties(table), claim_attacks(table)]

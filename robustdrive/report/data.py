@@ -1,0 +1,174 @@
+"""Reading run directories and turning their episodes into the report's summary table.
+
+All numbers come from :func:`robustdrive.bench.aggregate.summarize`; this module only decides
+what to pass it (the routes each group was planned over, the scoring mode) and adds the columns
+a report needs beside them: the attack's name and eps, and deltas to the clean row.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from robustdrive.bench.aggregate import summarize
+from robustdrive.bench.spec import EpisodeResult
+from robustdrive.bench.store import read_run
+from robustdrive.scoring import LB1_INFRACTION_KEYS
+
+GroupKey = tuple[str, str, str]  # (model, attack label, suite)
+METRICS = ("DS", "RC", "IS")
+
+INFRACTION_LABELS = {
+    "collisions_pedestrian": "ped. collision", "collisions_vehicle": "veh. collision",
+    "collisions_layout": "static collision", "red_light": "red light", "stop_infraction": "stop sign",
+    "outside_route_lanes": "outside lanes", "route_dev": "route deviation", "route_timeout": "timeout",
+    "vehicle_blocked": "blocked",
+}
+
+
+@dataclass
+class Run:
+    """One run directory as read."""
+
+    path: Path
+    config: dict[str, Any]
+    config_hash: str
+    results: list[EpisodeResult]
+
+
+@dataclass
+class Pool:
+    """The episodes of every run of a report, pooled, and what is known about each group."""
+
+    runs: list[Run]
+    results: list[EpisodeResult]  # every episode once (a repeated episode id keeps the last run's)
+    n_routes: dict[GroupKey, int]  # routes each group was planned over (missing routes score 0)
+    modes: dict[GroupKey, str]  # scoring mode of each group
+    notes: list[str] = field(default_factory=list)  # things the reader must know (duplicates, ...)
+
+    def groups(self) -> dict[GroupKey, list[EpisodeResult]]:
+        out: dict[GroupKey, list[EpisodeResult]] = {}
+        for r in self.results:
+            out.setdefault(group_key(r), []).append(r)
+        return out
+
+
+def group_key(r: EpisodeResult) -> GroupKey:
+    return (r.spec.model, r.spec.attack, r.spec.suite)
+
+
+def attack_info(r: EpisodeResult) -> tuple[str, dict[str, Any]]:
+    """(attack name, its params) of an episode; ("clean", {}) for a clean one.
+
+    Read from ``spec.params["attack"]`` (``{"name": ..., "params": {...}}``) where the harness put
+    it, else parsed from the short label (``"fgsm@0.01"`` -> fgsm, eps 0.01; ``"dot[pcsg]"`` ->
+    dot, preset pcsg).
+    """
+    spec = r.spec
+    info = spec.params.get("attack") if isinstance(spec.params, dict) else None
+    if isinstance(info, dict) and info.get("name"):
+        return str(info["name"]), dict(info.get("params") or {})
+    return parse_label(spec.attack)
+
+
+def parse_label(label: str) -> tuple[str, dict[str, Any]]:
+    """Best-effort parse of a short attack label into (name, params)."""
+    if label in ("", "clean", "none"):
+        return "clean", {}
+    params: dict[str, Any] = {}
+    name = label
+    if "[" in name and name.endswith("]"):
+        name, preset = name[:-1].split("[", 1)
+        params["preset"] = preset
+    if "@" in name:
+        name, eps = name.split("@", 1)
+        try:
+            params["eps"] = float(eps)
+        except ValueError:
+            params["eps_label"] = eps
+    return name, params
+
+
+def family_of(name: str, params: dict[str, Any]) -> str:
+    """The attack with its eps left out: the curve a row belongs to (``"pgd(steps=10)"``)."""
+    extras = {k: v for k, v in sorted(params.items()) if k not in ("eps", "seed") and isinstance(v, (str, int, float, bool))}
+    return name + (f"({', '.join(f'{k}={v}' for k, v in extras.items())})" if extras else "")
+
+
+def load_runs(run_dirs: list[str | os.PathLike[str]]) -> Pool:
+    """Read every run directory and pool its episodes."""
+    if not run_dirs:
+        raise ValueError("no run directories given")
+    runs: list[Run] = []
+    notes: list[str] = []
+    unique = list(dict.fromkeys(Path(d).resolve() for d in run_dirs))  # the same directory twice is read once
+    for path in unique:
+        if not (path / "episodes.jsonl").is_file():
+            raise FileNotFoundError(f"{path} is not a run directory (it has no episodes.jsonl)")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            contents = read_run(path)
+        runs.append(Run(path, dict(contents.config), contents.config_hash, list(contents.results)))
+        notes += [str(w.message) for w in caught]
+    by_id: dict[str, tuple[EpisodeResult, Path]] = {}
+    planned: dict[GroupKey, set[str]] = {}
+    modes: dict[GroupKey, set[str]] = {}
+    for run in runs:
+        routes = run.config.get("routes")
+        mode = str(run.config.get("scoring", "lb1"))
+        for r in run.results:
+            key = group_key(r)
+            if r.episode_id in by_id and by_id[r.episode_id][1] != run.path:
+                notes.append(f"episode {r.episode_id} is in both {by_id[r.episode_id][1]} and {run.path}; "
+                             f"the report uses the one in {run.path}")
+                by_id.pop(r.episode_id)
+            by_id[r.episode_id] = (r, run.path)
+            p = planned.setdefault(key, set())
+            p.add(r.spec.route_id)
+            if isinstance(routes, list):
+                p.update(str(x) for x in routes)
+            modes.setdefault(key, set()).add(str(r.spec.params.get("env", {}).get("scoring", mode)))
+    for key, m in modes.items():
+        if len(m) > 1:
+            notes.append(f"{'/'.join(key)} mixes scoring modes {sorted(m)}; scored as {sorted(m)[0]}")
+    results = [r for r, _ in by_id.values()]
+    return Pool(runs, results, {k: len(v) for k, v in planned.items()}, {k: sorted(v)[0] for k, v in modes.items()}, notes)
+
+
+def summary_table(pool: Pool) -> pd.DataFrame:
+    """One row per (model, attack, suite): :func:`summarize`'s columns plus ``attack_name``,
+    ``family``, ``eps``, ``routes`` (planned) and ``dDS``/``dRC``/``dIS`` (minus the clean row of
+    the same model and suite, NaN where there is none). Sorted by suite, clean first, model."""
+    frames = []
+    for key, group in sorted(pool.groups().items()):
+        df = summarize(group, n_routes=pool.n_routes[key], mode=pool.modes[key])
+        name, params = attack_info(group[0])
+        eps = params.get("eps")
+        df["attack_name"] = name
+        df["family"] = family_of(name, params) if name != "clean" else "clean"
+        df["eps"] = float(eps) if isinstance(eps, (int, float)) and not isinstance(eps, bool) else (0.0 if name == "clean" else math.nan)
+        df["routes"] = pool.n_routes[key]
+        df["mode"] = pool.modes[key]
+        frames.append(df)
+    table = pd.concat(frames, ignore_index=True)
+    table["_clean"] = table["attack_name"] != "clean"
+    table = table.sort_values(["suite", "_clean", "family", "eps", "model"], kind="stable").drop(columns="_clean").reset_index(drop=True)
+    for m in METRICS:
+        table[f"d{m}"] = math.nan
+    for i, row in table.iterrows():
+        if row.attack_name == "clean":
+            continue
+        clean = table[(table.model == row.model) & (table.suite == row.suite) & (table.attack_name == "clean")]
+        if len(clean):
+            for m in METRICS:
+                table.loc[i, f"d{m}"] = row[m] - clean.iloc[0][m]
+    return table
+
+
+INFRACTION_KEYS = LB1_INFRACTION_KEYS

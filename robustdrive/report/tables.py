@@ -1,0 +1,208 @@
+"""The report's tables: built once from the summary table, rendered as document tables
+(Markdown/HTML) and as LaTeX in the paper's layout (``tables.tex``).
+
+Numbers are formatted from :func:`robustdrive.report.data.summary_table`, itself
+``bench.aggregate.summarize``; nothing here computes a score. "Best" (bold) is per column among
+the learned models of one attack block; the privileged expert is a calibration row and is never
+bold.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import pandas as pd
+
+from robustdrive.report import paper
+from robustdrive.report.data import INFRACTION_KEYS, INFRACTION_LABELS, METRICS
+from robustdrive.report.document import Table
+
+DIGITS = {"DS": 2, "RC": 2, "IS": 3}
+NOT_BEST = ("expert",)
+SHORT = {"collisions_pedestrian": "ped", "collisions_vehicle": "veh", "collisions_layout": "static", "red_light": "red",
+         "stop_infraction": "stop", "outside_route_lanes": "offlane", "route_dev": "dev", "route_timeout": "timeout",
+         "vehicle_blocked": "blocked"}
+
+
+def fmt(v: float, digits: int) -> str:
+    return "n/a" if v is None or math.isnan(v) else f"{v:.{digits}f}"
+
+
+def pm(m: float, s: float, digits: int) -> str:
+    """"m ± s", or "m" where the std is undefined (one repetition)."""
+    return fmt(m, digits) if s is None or math.isnan(s) else f"{fmt(m, digits)} ± {fmt(s, digits)}"
+
+
+def signed(v: float, digits: int) -> str:
+    return "" if v is None or math.isnan(v) else f"{v:+.{digits}f}"
+
+
+def blocks_of(t: pd.DataFrame) -> Iterable[tuple[str, pd.DataFrame]]:
+    """(attack label, rows) in table order: clean first, then by attack family and eps."""
+    for label in dict.fromkeys(t.attack):
+        yield label, t[t.attack == label]
+
+
+def best_rows(rows: pd.DataFrame, metric: str) -> set[int]:
+    """Index labels of the rows holding the best value of ``metric`` among learned models (none
+    when fewer than two learned models, or when they all tie)."""
+    cand = rows[~rows.model.isin(NOT_BEST) & rows[metric].notna()]
+    if len(cand) < 2:
+        return set()
+    top = cand[metric].max()
+    if (cand[metric] == top).all():  # everyone ties: nothing to single out
+        return set()
+    return set(cand.index[cand[metric] == top])
+
+
+# ------------------------------------------------------------------ document tables
+def scores_table(table: pd.DataFrame, suite: str) -> Table:
+    t = table[table.suite == suite]
+    header = ["model", "attack", "reps", "episodes", "DS", "RC", "IS", "ΔDS", "ΔRC", "ΔIS"]
+    rows, bold = [], set()
+    for _label, block in blocks_of(t):
+        best = {m: best_rows(block, m) for m in METRICS}
+        for idx, r in block.iterrows():
+            i = len(rows)
+            planned = int(r.routes) * int(r.reps)
+            episodes = f"{int(r.episodes)}" + (f" of {planned}" if int(r.episodes) != planned else "") + (f" ({int(r.failed)} failed)" if r.failed else "")
+            rows.append([r.model, r.attack, str(int(r.reps)), episodes,
+                         *(pm(r[m], r[f"{m}_std"], DIGITS[m]) for m in METRICS),
+                         *(signed(r[f"d{m}"], DIGITS[m]) for m in METRICS)])
+            bold |= {(i, 4 + k) for k, m in enumerate(METRICS) if idx in best[m]}
+    caption = (f"Suite `{suite}`: mean ± std over repetitions (DS, RC in %, IS in [0, 1]); Δ = minus the clean row of the "
+               "same model. Bold: best learned model per attack. A missing or failed route counts 0, as on the leaderboard.")
+    return Table(header, rows, bold, caption)
+
+
+def infractions_table(table: pd.DataFrame, suite: str) -> Table:
+    t = table[table.suite == suite]
+    header = ["model", "attack", "km driven", *(INFRACTION_LABELS[k] for k in INFRACTION_KEYS)]
+    rows = []
+    for r in t.itertuples():
+        row = r._asdict()
+        rows.append([r.model, r.attack, f"{r.km_driven:.2f}",
+                     *(f"{int(row[k])} ({fmt(row[f'{k}_per_km'], 2)}/km)" for k in INFRACTION_KEYS)])
+    return Table(header, rows, set(), f"Suite `{suite}`: infraction counts over all episodes (per km driven).")
+
+
+def _paper_pair(p: tuple[float, float] | None, digits: int) -> str:
+    return "—" if p is None else pm(p[0], p[1], digits)
+
+
+def paper_tables(table: pd.DataFrame) -> list[tuple[str, Table]]:
+    """(heading, table) for every paper table our runs can stand beside: clean suites (Town05 Long
+    with the ablation rows / Longest6) and the attack table (FGSM eps 0.01, Dot)."""
+    out = []
+    header = ["model", "DS CARLA (paper)", "DS this simulator", "RC CARLA (paper)", "RC this simulator",
+              "IS CARLA (paper)", "IS this simulator"]
+
+    def rows_for(ours: pd.DataFrame, ref: dict) -> list[list[str]]:
+        rows = []
+        models = list(ref) + [m for m in ours.model if m not in ref]
+        for m in models:
+            o = ours[ours.model == m]
+            ref_row = ref.get(m)
+            cells = [paper.PAPER_NAMES.get(m, m) + (f" (`{m}`)" if m in paper.PAPER_NAMES else "")]
+            for metric in METRICS:
+                cells.append(_paper_pair(ref_row[metric] if ref_row else None, DIGITS[metric]))
+                cells.append(pm(o.iloc[0][metric], o.iloc[0][f"{metric}_std"], DIGITS[metric]) if len(o) else "not run")
+            rows.append(cells)
+        return rows
+
+    for suite, (name, ref) in paper.SUITE_TABLES.items():
+        ours = table[(table.suite == suite) & (table.attack_name == "clean")]
+        if len(ours):
+            out.append((f"Clean, suite `{suite}` vs the paper's {name} (+ ablation)" if suite == "long" else
+                        f"Clean, suite `{suite}` vs the paper's {name}",
+                        Table(header, rows_for(ours, ref), set(), f"CARLA (paper): the paper's {name} table. "
+                              f"This simulator: suite `{suite}`. Models we do not implement (LAV, WOR) and ablations "
+                              "we did not run read \"not run\"; models the paper did not report read \"—\".")))
+    for name, ref in paper.ATTACKS.items():
+        rows = table[table.attack_name == name]
+        if name in paper.ATTACK_EPS:
+            rows = rows[(rows.eps - paper.ATTACK_EPS[name]).abs() < 1e-9]
+        for (suite, label), ours in rows.groupby(["suite", "attack"], sort=True):
+            eps = f" (eps = {paper.ATTACK_EPS[name]})" if name in paper.ATTACK_EPS else ""
+            out.append((f"{name.upper()} attack{eps}: `{label}` on suite `{suite}` vs the paper's attack table",
+                        Table(header, rows_for(ours, ref), set(), "CARLA (paper): Table \"Attack Results\" (its "
+                              "InterFuser row, \"Interfuser*\", drives with P-CSG's PID controller).")))
+    return out
+
+
+# ------------------------------------------------------------------ LaTeX
+_TEX_ESCAPES = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
+                "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}"}
+
+
+def tex_escape(text: str) -> str:
+    return "".join(_TEX_ESCAPES.get(c, c) for c in str(text))
+
+
+def _tex_cell(m: float, s: float, digits: int, bold: bool) -> str:
+    if m is None or math.isnan(m):
+        return "n/a"
+    mean = f"\\textbf{{{m:.{digits}f}}}" if bold else f"{m:.{digits}f}"
+    return f"${mean}$" if s is None or math.isnan(s) else f"${mean} \\pm {s:.{digits}f}$"
+
+
+_UNITS = r"$\%, \uparrow$ & $\%, \uparrow$ & $[0, 1], \uparrow$"
+_HEAD = r"Driving score & Route compl. & Infrac. score"
+
+
+def _label(*parts: str) -> str:
+    return "tab:" + "-".join("".join(c if c.isalnum() else "-" for c in p) for p in parts)
+
+
+def _reps_text(rows: pd.DataFrame) -> str:
+    reps = sorted({int(r) for r in rows.reps})
+    return ("1 repetition (no std)" if reps == [1] else
+            f"{'/'.join(map(str, reps))} repetitions")
+
+
+def latex_tables(table: pd.DataFrame, command: str | None = None) -> str:
+    """``tables.tex``: per suite a clean table (Model | DS | RC | IS) and an attack table
+    (Attack | Model | DS | RC | IS) in the paper's layout, plus infractions per km."""
+    lines = ["% robustdrive report tables (plain tabular; mean $\\pm$ std over repetitions; bold: best learned model",
+             "% per column within each attack block). Numbers from robustdrive.bench.aggregate.summarize."]
+    if command:
+        lines.append("% made by: " + tex_escape(command).replace("\n", " "))
+    for suite in dict.fromkeys(table.suite):
+        t = table[table.suite == suite]
+        clean = t[t.attack_name == "clean"]
+        attacked = t[t.attack_name != "clean"]
+        s = tex_escape(suite)
+        if len(clean):
+            best = {m: best_rows(clean, m) for m in METRICS}
+            lines += ["", r"\begin{table}[t]", r"\centering", r"\begin{tabular}{l c c c}", r"\hline",
+                      f"Model & {_HEAD} \\\\", f" & {_UNITS} \\\\", r"\hline"]
+            for idx, r in clean.iterrows():
+                cells = [_tex_cell(r[m], r[f"{m}_std"], DIGITS[m], idx in best[m]) for m in METRICS]
+                lines.append(f"{tex_escape(r.model)} & {' & '.join(cells)} \\\\")
+            lines += [r"\hline", r"\end{tabular}",
+                      f"\\caption{{Suite \\texttt{{{s}}}, no attack; {_reps_text(clean)}.}}",
+                      f"\\label{{{_label(suite, 'clean')}}}", r"\end{table}"]
+        if len(attacked):
+            lines += ["", r"\begin{table}[t]", r"\centering", r"\begin{tabular}{l l c c c}", r"\hline",
+                      f"Attack & Model & {_HEAD} \\\\", f" & & {_UNITS} \\\\"]
+            for label, block in blocks_of(attacked):
+                best = {m: best_rows(block, m) for m in METRICS}
+                lines.append(r"\hline")
+                for k, (idx, r) in enumerate(block.iterrows()):
+                    cells = [_tex_cell(r[m], r[f"{m}_std"], DIGITS[m], idx in best[m]) for m in METRICS]
+                    lines.append(f"{tex_escape(label) if k == 0 else ''} & {tex_escape(r.model)} & {' & '.join(cells)} \\\\")
+            lines += [r"\hline", r"\end{tabular}",
+                      f"\\caption{{Suite \\texttt{{{s}}}, attacked camera; {_reps_text(attacked)}.}}",
+                      f"\\label{{{_label(suite, 'attacks')}}}", r"\end{table}"]
+        keys = list(INFRACTION_KEYS)
+        lines += ["", r"\begin{table}[t]", r"\centering", r"\begin{tabular}{l l c " + " ".join("c" for _ in keys) + "}", r"\hline",
+                  "Model & Attack & km & " + " & ".join(tex_escape(SHORT[k]) for k in keys) + r" \\", r"\hline"]
+        for r in t.itertuples():
+            row = r._asdict()
+            lines.append(f"{tex_escape(r.model)} & {tex_escape(r.attack)} & {r.km_driven:.2f} & "
+                         + " & ".join(fmt(row[f"{k}_per_km"], 2) for k in keys) + r" \\")
+        lines += [r"\hline", r"\end{tabular}",
+                  f"\\caption{{Suite \\texttt{{{s}}}: infractions per km driven.}}",
+                  f"\\label{{{_label(suite, 'infractions')}}}", r"\end{table}"]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,86 @@
+"""example_frames with the shipped pcsg checkpoint on a real frame of the smoke suite."""
+
+from __future__ import annotations
+
+import io
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from robustdrive.report.frames import (
+    ExampleFramesUnavailable,
+    _bev_px,
+    _camera_px,
+    example_frames,
+)
+from robustdrive.sim.sensors import SensorConfig
+
+
+class SignNoise:
+    """Random-sign noise of size eps (the honest control of DESIGN §7), recording its calls."""
+
+    def __init__(self, eps: float):
+        self.eps = eps
+        self.calls = []
+
+    def perturb(self, policy, feats, privileged):
+        self.calls.append((feats["rgb"].shape, sorted(privileged)))
+        g = torch.Generator().manual_seed(0)
+        sign = torch.randint(0, 2, feats["rgb"].shape, generator=g).float() * 2 - 1
+        return (feats["rgb"] + self.eps * sign).clamp(0, 1)
+
+    def __repr__(self):
+        return f"SignNoise(eps={self.eps})"
+
+
+class Broken:
+    def perturb(self, policy, feats, privileged):
+        raise RuntimeError("sticker not fitted")
+
+
+def _png_size(data: bytes) -> tuple[int, int]:
+    import matplotlib.image
+
+    img = matplotlib.image.imread(io.BytesIO(data), format="png")
+    return img.shape[1], img.shape[0]
+
+
+@pytest.mark.skipif(not (__import__("pathlib").Path(__file__).parents[2] / "models" / "pcsg.safetensors").exists(),
+                    reason="needs the shipped pcsg checkpoint")
+def test_frames_run_each_attack_on_the_policy_input_and_explain_failures():
+    noise = SignNoise(0.05)
+    notes: list[str] = []
+    png = example_frames("pcsg", "smoke_00", [noise, Broken()], suite="smoke", warmup_frames=5, notes=notes)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    w, h = _png_size(png)
+    assert w > 2 * h  # three columns side by side: clean, noise, broken
+    assert len(noise.calls) == 1
+    shape, privileged_keys = noise.calls[0]
+    assert tuple(shape) == (1, 3, 64, 160)
+    assert "expert_waypoints" in privileged_keys
+    assert len(notes) == 1 and "sticker not fitted" in notes[0]
+
+
+def test_frames_need_the_attacks_module_for_named_attacks(monkeypatch):
+    monkeypatch.setitem(sys.modules, "robustdrive.attacks", None)
+    with pytest.raises(ExampleFramesUnavailable, match="robustdrive.attacks is not available"):
+        example_frames("pcsg", 0, ["fgsm"], suite="smoke")
+
+
+def test_frames_refuse_the_privileged_expert():
+    with pytest.raises(ExampleFramesUnavailable, match="privileged"):
+        example_frames("expert", 0, [SignNoise(0.01)], suite="smoke")
+
+
+def test_waypoint_projection_puts_straight_ahead_on_the_centre_line_and_left_to_the_left():
+    cfg = SensorConfig()
+    (u_ahead, v_ahead), (u_left, _), (_, v_far) = _camera_px(np.array([[10.0, 0.0], [10.0, 2.0], [30.0, 0.0]]), cfg, 1.0)
+    assert u_ahead == cfg.camera_width_px // 2
+    assert u_left < u_ahead
+    assert cfg.camera_height_px / 2 < v_far < v_ahead  # farther ground points sit nearer the horizon
+    assert _camera_px(np.array([[0.5, 0.0]]), cfg, 1.0) == []  # behind the camera: not drawn
+    (c0, r0), (c1, r1) = _bev_px(np.array([[0.0, 0.0], [16.0, 8.0]]), cfg, 64)
+    assert (c0, r0) == (32, 64)  # the ego centre: bottom middle
+    assert (c1, r1) == (16, 32)  # 16 m ahead, 8 m left: half way up, a quarter from the left
