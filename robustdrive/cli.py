@@ -76,21 +76,81 @@ def cmd_zoo(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    return _run_evaluation(args, attack=None)
+
+
+ATTACK_FLAGS = ("eps", "steps", "alpha", "restarts", "loss", "target", "severity", "n_dots")  # --flag -> attack parameter
+
+
+def cmd_attack(args: argparse.Namespace) -> int:
+    from robustdrive.attacks import attack_params, create_attack, list_attacks
+
+    if args.method not in list_attacks():
+        raise UsageError(f"unknown attack method {args.method!r}; valid methods: {', '.join(list_attacks())}")
+    valid = attack_params(args.method)
+    params = {k: getattr(args, k) for k in ATTACK_FLAGS if getattr(args, k) is not None}
+    if args.no_random_start:
+        params["random_start"] = False
+    wrong = [k for k in params if k not in valid]
+    if wrong:
+        flags = ", ".join("--" + k.replace("_", "-") for k in wrong)
+        raise UsageError(f"{flags} does not apply to --method {args.method}; its parameters: {', '.join(valid)}")
+    if args.method == "dot":
+        params["path"] = str(_sticker(args))
+    elif args.sticker:
+        raise UsageError(f"--sticker applies to --method dot only, not {args.method}")
+    try:
+        attack = create_attack(args.method, **params)
+    except (ValueError, TypeError) as exc:
+        raise UsageError(str(exc)) from None
+    print(f"attack: {attack!r}")
+    return _run_evaluation(args, attack=attack)
+
+
+def _sticker(args: argparse.Namespace) -> Path:
+    """The Dot sticker for ``--model``: ``--sticker FILE``, the committed one, or a fresh fit."""
+    from robustdrive.attacks.dot import sticker_for
+
+    if args.sticker:
+        if not Path(args.sticker).is_file():
+            raise UsageError(f"--sticker {args.sticker} does not exist")
+        return Path(args.sticker)
+    try:
+        return sticker_for(args.model, progress=not args.quiet)
+    except (ValueError, FileNotFoundError) as exc:
+        raise UsageError(str(exc)) from None
+
+
+def cmd_merge(args: argparse.Namespace) -> int:
+    from robustdrive.bench.merge import merge_runs
+    from robustdrive.bench.store import StoreLockedError
+
+    try:
+        ev = merge_runs(args.runs, args.out)
+    except (ValueError, StoreLockedError) as exc:
+        raise UsageError(str(exc)) from None
+    print(ev)
+    print(f"merged {len(args.runs)} runs into {ev.run_dir}: {len(ev.results)} episodes")
+    return EXIT_FAILED_EPISODES if ev.failed else EXIT_OK
+
+
+def _run_evaluation(args: argparse.Namespace, attack) -> int:
     from robustdrive.bench.evaluate import evaluate
     from robustdrive.bench.store import StoreLockedError
 
     routes = [r.strip() for r in args.routes.split(",") if r.strip()] if args.routes else None
     try:
-        ev = evaluate(args.model, args.suite, routes=routes, reps=args.reps, seed=args.seed, executor=args.executor,
-                      workers=args.workers, address=args.address, out=args.out, scoring=args.scoring, progress=not args.quiet)
+        ev = evaluate(args.model, args.suite, attack=attack, routes=routes, reps=args.reps, seed=args.seed,
+                      executor=args.executor, workers=args.workers, address=args.address, out=args.out,
+                      scoring=args.scoring, shard=args.shard, progress=not args.quiet)
     except (ValueError, ImportError, StoreLockedError) as exc:
         raise UsageError(str(exc)) from None
     print(ev)
-    if args.record:
+    if getattr(args, "record", False):
         from robustdrive.models.zoo_table import record_closed_loop
 
-        if routes:
-            raise UsageError("--record needs the whole suite (no --routes)")
+        if routes or args.shard:
+            raise UsageError("--record needs the whole suite (no --routes or --shard)")
         record_closed_loop(args.model, ev.table.iloc[0].to_dict(), " ".join(["robustdrive", *sys.argv[1:]]))
         print(f"recorded the clean closed-loop result in the {args.model} model card")
     d = ev.run_dir
@@ -218,6 +278,31 @@ def _command_line(args: argparse.Namespace, flags: list[str]) -> str:
     return shlex.join(tokens)
 
 
+def _shard(text: str) -> tuple[int, int]:
+    """An argparse type: ``K/N`` with 0 <= K < N."""
+    try:
+        k, n = (int(t) for t in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected K/N (e.g. 0/2), got {text!r}") from None
+    if not 0 <= k < n:
+        raise argparse.ArgumentTypeError(f"expected K/N with 0 <= K < N, got {text!r}")
+    return k, n
+
+
+def _add_run_flags(s: argparse.ArgumentParser) -> None:
+    """The flags every closed-loop run (eval, attack) takes."""
+    s.add_argument("--routes", help="comma-separated route ids or indices (default: all)")
+    s.add_argument("--reps", type=_positive_int, default=1, help="repetitions per route (default 1)")
+    s.add_argument("--seed", type=_non_negative_int, default=0, help="base seed (default 0)")
+    s.add_argument("--executor", default="process", help="serial, process (default) or ray")
+    s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
+    s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray), e.g. auto")
+    s.add_argument("--scoring", default="lb1", help="leaderboard arithmetic: lb1 (default) or lb2")
+    s.add_argument("--shard", type=_shard, default=None, help="run every N-th episode from the K-th (K/N, 0-based); join with merge")
+    s.add_argument("--out", help="run directory (default runs/<model>-<attack>-<suite>-<hash>); rerunning resumes")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="robustdrive", description="Adversarial-robustness benchmarking of end-to-end driving policies.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -232,19 +317,33 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_zoo)
 
     s = sub.add_parser("eval", help="drive a suite closed-loop and print the DS/RC/IS table")
-    s.add_argument("--model", required=True)
+    s.add_argument("--model", required=True, help="zoo model name or a .safetensors path")
     s.add_argument("--suite", required=True)
-    s.add_argument("--routes", help="comma-separated route ids or indices (default: all)")
-    s.add_argument("--reps", type=_positive_int, default=1, help="repetitions per route (default 1)")
-    s.add_argument("--seed", type=_non_negative_int, default=0, help="base seed (default 0)")
-    s.add_argument("--executor", default="process", help="serial, process (default) or ray")
-    s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
-    s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray), e.g. auto")
-    s.add_argument("--scoring", default="lb1", help="leaderboard arithmetic: lb1 (default) or lb2")
-    s.add_argument("--out", help="run directory (default runs/<model>-clean-<suite>-<hash>); rerunning resumes")
-    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_run_flags(s)
     s.add_argument("--record", action="store_true", help="write the result into the model's zoo card (closed_loop)")
     s.set_defaults(fn=cmd_eval)
+
+    s = sub.add_parser("attack", help="drive a suite with the camera attacked and print the DS/RC/IS table beside clean")
+    s.add_argument("--method", required=True, help="fgsm, pgd, rfgsm, dot, noise, random_dots, gaussian_noise, blur, brightness, contrast, fog")
+    s.add_argument("--eps", type=float, default=None, help="L-inf budget in [0, 1] pixel units (fgsm, rfgsm, pgd, noise; default 0.01)")
+    s.add_argument("--steps", type=_positive_int, default=None, help="pgd steps (default 10)")
+    s.add_argument("--alpha", type=float, default=None, help="pgd step size (default eps/4) or rfgsm random step (eps/2)")
+    s.add_argument("--restarts", type=_positive_int, default=None, help="pgd random restarts (default 1)")
+    s.add_argument("--no-random-start", action="store_true", help="pgd without its random start")
+    s.add_argument("--loss", default=None, help="objective: expert_l1 (default), deviation, directional, pcsg_ref")
+    s.add_argument("--target", default=None, help="directional loss: left, right, fast, stop")
+    s.add_argument("--severity", type=_positive_int, default=None, help="corruption severity 1-5 (default 3)")
+    s.add_argument("--n-dots", type=_positive_int, default=None, help="random_dots: number of dots (default 9)")
+    s.add_argument("--sticker", default=None, help="dot: a sticker JSON (default: the committed one for --model, fitted if absent)")
+    s.add_argument("--model", default="pcsg", help="zoo model name or a .safetensors path (default pcsg)")
+    s.add_argument("--suite", default="smoke", help="route suite (default smoke)")
+    _add_run_flags(s)
+    s.set_defaults(fn=cmd_attack)
+
+    s = sub.add_parser("merge", help="join the run directories of a sharded run (--shard K/N)")
+    s.add_argument("runs", nargs="+", help="run directories of one config")
+    s.add_argument("--out", required=True, help="merged run directory")
+    s.set_defaults(fn=cmd_merge)
 
     s = sub.add_parser("render", help="write a video of one episode (camera, BEV, map)")
     s.add_argument("--model", required=True)

@@ -1,9 +1,11 @@
-"""``evaluate``: the closed-loop evaluation behind ``robustdrive eval`` and ``rd.evaluate``."""
+"""``evaluate``: the closed-loop evaluation behind ``robustdrive eval``/``attack`` and ``rd.evaluate``."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
@@ -12,10 +14,11 @@ from robustdrive.bench.episode import run_episode
 from robustdrive.bench.executors import make_executor
 from robustdrive.bench.runner import run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, config_hash
-from robustdrive.bench.store import ResultStore
+from robustdrive.bench.store import ResultStore, read_run
 from robustdrive.scoring import MODES, write_leaderboard_json
 
 RUN_FORMAT = 1
+CLEAN = "clean"  # the attack label of unattacked episodes
 
 
 @dataclass
@@ -25,29 +28,63 @@ class Evaluation:
     table: pd.DataFrame  # one row per (model, attack, suite): DS/RC/IS mean and std over repetitions
     results: list[EpisodeResult]
     run_dir: Path
+    clean: pd.DataFrame | None = None  # the matching clean run's row, when that run exists (attacked runs)
+    clean_dir: Path | None = None
 
     @property
     def failed(self) -> list[EpisodeResult]:
         return [r for r in self.results if not r.ok]
 
     def __str__(self) -> str:
-        return format_table(self.table)
+        if self.clean is None or self.clean.empty:
+            return format_table(self.table)
+        text = format_table(pd.concat([self.clean, self.table], ignore_index=True))
+        ds0, ds1 = float(self.clean.iloc[0].DS), float(self.table.iloc[0].DS)
+        return f"{text}\nDS {ds1 - ds0:+.1f} against clean ({self.clean_dir})"
 
 
-def evaluate(model: str, suite: str = "long", *, routes: list[str] | None = None, reps: int = 1, seed: int = 0,
-             executor: str = "process", workers: int | None = None, address: str | None = None,
-             out: str | Path | None = None, scoring: str = "lb1", progress: bool = True) -> Evaluation:
-    """Drive every route of ``suite`` ``reps`` times with ``model`` and score it as the CARLA
-    leaderboard does. Results go to ``out`` (default ``runs/<model>-clean-<suite>-<hash>``) as
-    ``episodes.jsonl`` (resumable: rerunning skips finished episodes), ``simulation_results.json``
-    (leaderboard layout) and ``summary.csv``. Bad input raises ValueError naming the valid choices.
+def run_config(model: str, suite: str, route_ids: list[str], reps: int, seed: int, scoring: str,
+               attack: Any = None) -> dict[str, Any]:
+    """The run header whose hash names and guards a run directory; a clean run's has no attack spec."""
+    config = {"model": model, "attack": attack.tag if attack is not None else CLEAN, "suite": suite, "routes": route_ids,
+              "reps": reps, "seed": seed, "scoring": scoring, "format": RUN_FORMAT}
+    if attack is not None:
+        config["attack_spec"] = attack.to_spec()
+    return config
+
+
+def default_run_dir(config: Mapping[str, Any]) -> Path:
+    """``runs/<model>-<attack>-<suite>-<hash8>``."""
+    model = Path(str(config["model"])).stem
+    return Path("runs") / f"{model}-{config['attack']}-{config['suite']}-{config_hash(config)[:8]}"
+
+
+def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: list[str] | None = None, reps: int = 1,
+             seed: int = 0, executor: str = "process", workers: int | None = None, address: str | None = None,
+             out: str | Path | None = None, scoring: str = "lb1", shard: tuple[int, int] | None = None,
+             progress: bool = True) -> Evaluation:
+    """Drive every route of ``suite`` ``reps`` times with ``model`` (under ``attack``: an Attack,
+    its ``to_spec()`` dict or None) and score it as the CARLA leaderboard does.
+
+    Results go to ``out`` (default ``runs/<model>-<attack>-<suite>-<hash>``) as ``episodes.jsonl``
+    (resumable: rerunning skips finished episodes), ``simulation_results.json`` (leaderboard
+    layout) and ``summary.csv``. ``shard=(k, n)`` runs every n-th episode from the k-th (0-based),
+    for ``robustdrive merge``. Bad input raises ValueError naming the valid choices.
     """
+    from robustdrive.attacks import Attack, create_attack
     from robustdrive.models import is_model, list_models, load_model
     from robustdrive.sim.routes import load_suite
 
     if not is_model(model):
-        raise ValueError(f"unknown model {model!r}; valid models: {', '.join(list_models())}")
-    load_model(model)  # fail here, once, on a missing or corrupt checkpoint rather than in every worker
+        raise ValueError(f"unknown model {model!r}; valid models: {', '.join(list_models())} (or a .safetensors path)")
+    policy = load_model(model)  # fail here, once, on a missing or corrupt checkpoint rather than in every worker
+    if isinstance(attack, Mapping):
+        attack = create_attack(attack["name"], attack.get("params") or {})
+    if attack is not None and not isinstance(attack, Attack):
+        raise ValueError(f"attack must be an Attack (robustdrive.create_attack), its to_spec() dict or None, got {attack!r}")
+    if attack is not None and getattr(policy, "privileged", False):
+        raise ValueError(f"model {model!r} is privileged (it drives on the simulator's state, not the camera) and cannot be "
+                         f"attacked; attack a learned model: {', '.join(m for m in list_models() if m != model)}")
     s = load_suite(suite)
     route_ids = [s.route(r).id for r in routes] if routes else [r.id for r in s.routes]
     if len(set(route_ids)) != len(route_ids):
@@ -56,17 +93,41 @@ def evaluate(model: str, suite: str = "long", *, routes: list[str] | None = None
         raise ValueError(f"reps must be a positive integer, got {reps!r}")
     if scoring not in MODES:
         raise ValueError(f"unknown scoring {scoring!r}; valid: {', '.join(MODES)}")
-    config = {"model": model, "attack": "clean", "suite": s.name, "routes": route_ids, "reps": reps, "seed": seed,
-              "scoring": scoring, "format": RUN_FORMAT}
+    if shard is not None and not (len(shard) == 2 and 0 <= shard[0] < shard[1]):
+        raise ValueError(f"shard must be K/N with 0 <= K < N, got {shard!r}")
+    config = run_config(model, s.name, route_ids, reps, seed, scoring, attack)
     run_hash = config_hash(config)
-    run_dir = Path(out) if out else Path("runs") / f"{model}-clean-{s.name}-{run_hash[:8]}"
+    run_dir = Path(out) if out else default_run_dir(config)
     index = {r.id: i for i, r in enumerate(s.routes)}
-    specs = [EpisodeSpec(model, "clean", s.name, rid, rep, seed, run_hash, {"route_index": index[rid], "env": {"scoring": scoring}})
+    params: dict[str, Any] = {"env": {"scoring": scoring}}
+    if attack is not None:
+        params["attack"] = attack.to_spec()
+    specs = [EpisodeSpec(model, config["attack"], s.name, rid, rep, seed, run_hash, {**params, "route_index": index[rid]})
              for rep in range(reps) for rid in route_ids]
+    if shard is not None:
+        specs = specs[shard[0]::shard[1]]
     pool = make_executor(executor, workers=workers, address=address)
     with ResultStore(run_dir, header=config) as store:
         results = run_specs(specs, run_episode, store, pool, progress=progress)
-    table = summarize(results, n_routes=len(route_ids), mode=scoring)
-    write_leaderboard_json(run_dir / "simulation_results.json", route_records(results), total_routes=len(specs), mode=scoring)
+    table = write_run_outputs(run_dir, results, n_routes=len(route_ids), mode=scoring)
+    clean, clean_dir = None, None
+    if attack is not None:
+        clean_dir = default_run_dir(run_config(model, s.name, route_ids, reps, seed, scoring))
+        clean = clean_table(clean_dir, n_routes=len(route_ids), mode=scoring)
+    return Evaluation(table, results, run_dir, clean, clean_dir if clean is not None else None)
+
+
+def write_run_outputs(run_dir: Path, results: list[EpisodeResult], n_routes: int, mode: str) -> pd.DataFrame:
+    """``simulation_results.json`` and ``summary.csv`` of a run's results; returns the summary."""
+    table = summarize(results, n_routes=n_routes, mode=mode)
+    write_leaderboard_json(run_dir / "simulation_results.json", route_records(results), total_routes=len(results), mode=mode)
     table.to_csv(run_dir / "summary.csv", index=False)
-    return Evaluation(table, results, run_dir)
+    return table
+
+
+def clean_table(run_dir: Path, n_routes: int, mode: str) -> pd.DataFrame | None:
+    """The summary of the clean run in ``run_dir`` when it exists and has results."""
+    if not (run_dir / "episodes.jsonl").exists():
+        return None
+    results = read_run(run_dir).results
+    return summarize(results, n_routes=n_routes, mode=mode) if results else None

@@ -47,7 +47,12 @@ def list_models(filter: str = "") -> list[str]:
 
 
 def is_model(name: str) -> bool:
-    return name in _MODELS or name in _MODULE_OF
+    """A registered name, or the path of a ``.safetensors`` checkpoint (its card beside it)."""
+    return name in _MODELS or name in _MODULE_OF or is_checkpoint_path(name)
+
+
+def is_checkpoint_path(name: str) -> bool:
+    return str(name).endswith(".safetensors")
 
 
 def _factory(name: str) -> Callable[..., Any]:
@@ -70,12 +75,24 @@ def load_model(name: str, zoo_dir: str | Path | None = None) -> Any:
     A learned model is rebuilt from its model card and loaded from ``models/<name>.safetensors``
     (a corrupt or mismatched file raises a ValueError naming it); one without a checkpoint raises
     :class:`~robustdrive.models._zoo.MissingCheckpointError` with the command that trains it.
-    Models without weights (``expert``) are returned as built.
+    Models without weights (``expert``) are returned as built. ``name`` may also be the path of a
+    ``.safetensors`` checkpoint with its card (``.json``) beside it.
     """
     from robustdrive.models import _zoo
 
-    factory = _factory(name)
-    card = _zoo.read_card(name, zoo_dir)
+    if is_checkpoint_path(name):
+        path = Path(name)
+        if not path.is_file():
+            raise ValueError(f"checkpoint {path} does not exist; give a zoo model name ({', '.join(list_models())}) "
+                             "or the path of a .safetensors file with its .json card beside it")
+        name, zoo_dir = path.stem, path.parent
+        card = _zoo.read_card(name, zoo_dir)
+        if card is None:
+            raise ValueError(f"checkpoint {path} has no model card {path.with_suffix('.json')}")
+        factory = _factory(str(card.get("name", name)))
+    else:
+        factory = _factory(name)
+        card = _zoo.read_card(name, zoo_dir)
     weights, card_path = _zoo.checkpoint_paths(name, zoo_dir)
     if card is None:
         model = None if name in _MODULE_OF else factory()

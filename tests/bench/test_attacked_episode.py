@@ -1,0 +1,68 @@
+"""Episodes under an attack, on a shipped policy: eps = 0 reproduces the clean episode exactly,
+an attack records its statistics, a privileged model is refused."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from robustdrive.attacks import create_attack
+from robustdrive.bench.evaluate import evaluate
+
+MODEL, ROUTE = "latefusion", "smoke_00"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("attacked")
+    out = {}
+    for name, attack in [("clean", None), ("eps0", create_attack("fgsm", eps=0.0)), ("fgsm", create_attack("fgsm", eps=0.02))]:
+        out[name] = evaluate(MODEL, "smoke", attack=attack, routes=[ROUTE], executor="serial", out=root / name, progress=False)
+    return out
+
+
+def strip_timing(record: dict) -> dict:
+    return {k: v for k, v in record.items() if k not in ("meta", "duration_system_s")}
+
+
+def test_fgsm_with_eps_zero_reproduces_the_clean_episode_exactly(runs):
+    clean, zero = runs["clean"].results[0], runs["eps0"].results[0]
+    assert clean.ok and zero.ok
+    assert zero.spec.attack == "fgsm@0"
+    assert zero.scores == clean.scores
+    assert zero.events == clean.events
+    assert strip_timing(zero.record) == strip_timing(clean.record)
+    assert zero.timings["frames"] == clean.timings["frames"]
+    assert zero.attack_stats["linf_max"] == 0.0 and zero.attack_stats["waypoint_deviation_m_mean"] == 0.0
+
+
+def test_attacked_episode_records_its_statistics(runs):
+    res = runs["fgsm"].results[0]
+    st = res.attack_stats
+    assert st["attack"] == "FGSM(eps=0.02, loss='expert_l1', target='left')"
+    assert st["frames"] == res.timings["frames"]
+    assert st["linf_max"] == pytest.approx(0.02, abs=1e-6)
+    assert st["loss_after_mean"] > st["loss_before_mean"]
+    assert st["expert_l1_attacked_mean"] > st["expert_l1_clean_mean"]
+    assert st["waypoint_deviation_m_mean"] > 0
+    assert st["attack_ms_mean"] > 0
+
+
+def test_attacked_run_prints_the_clean_row_beside_it(runs):
+    from robustdrive.bench.evaluate import Evaluation, clean_table
+
+    clean_dir = runs["clean"].run_dir
+    clean = clean_table(clean_dir, n_routes=1, mode="lb1")
+    assert clean.equals(runs["clean"].table)
+    atk = runs["fgsm"]
+    lines = str(Evaluation(atk.table, atk.results, atk.run_dir, clean, clean_dir)).splitlines()
+    rows = [ln.split()[1] for ln in lines if ln.startswith(MODEL)]
+    assert rows == ["clean", "fgsm@0.02"]
+    delta = float(atk.table.iloc[0].DS - clean.iloc[0].DS)
+    assert lines[-1] == f"DS {delta:+.1f} against clean ({clean_dir})"
+
+
+def test_a_privileged_model_cannot_be_attacked(tmp_path):
+    with pytest.raises(ValueError, match="privileged"):
+        evaluate("expert", "smoke", attack=create_attack("fgsm"), executor="serial", out=tmp_path, progress=False)
