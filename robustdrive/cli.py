@@ -134,6 +134,54 @@ def cmd_merge(args: argparse.Namespace) -> int:
     return EXIT_FAILED_EPISODES if ev.failed else EXIT_OK
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from robustdrive.bench.grids import run_grid
+    from robustdrive.bench.store import StoreLockedError
+
+    out = Path(args.out or Path("runs") / args.grid)
+    models = [m.strip() for m in args.models.split(",")] if args.models else None
+    try:
+        res = run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
+                       models=models, executor=args.executor, workers=args.workers, address=args.address,
+                       train_missing=not args.no_train, data=args.data, progress=not args.quiet)
+    except (ValueError, ImportError, StoreLockedError) as exc:
+        raise UsageError(str(exc)) from None
+    for cell, why in res.skipped:
+        print(f"skipped {cell.table} {cell.model} {cell.attack['name'] if cell.attack else 'clean'}: {why}", file=sys.stderr)
+    if res.runs and not args.no_report:
+        files = _write_report(res.run_dirs, out / "report", title=f"robustdrive bench --grid {args.grid}")
+        print(f"report: {files.markdown}, {files.html}, {files.latex}")
+    print(f"{len(res.runs)} runs in {out}; {res.failed} failed episodes, {len(res.skipped)} cells skipped")
+    return EXIT_FAILED_EPISODES if res.failed else EXIT_OK
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    run_dirs = []
+    for d in map(Path, args.runs):
+        if (d / "episodes.jsonl").exists():
+            run_dirs.append(d)
+        elif d.is_dir() and sorted(d.glob("*/episodes.jsonl")):
+            run_dirs += [p.parent for p in sorted(d.glob("*/episodes.jsonl"))]
+        else:
+            raise UsageError(f"{d} is neither a run directory (episodes.jsonl) nor a directory of runs")
+    out = Path(args.out) if args.out else (Path(args.runs[0]) / "report")
+    files = _write_report(run_dirs, out, title=args.title, frames=not args.no_frames)
+    for note in files.notes:
+        print(f"note: {note}")
+    print(f"wrote {files.markdown}, {files.html}, {files.latex} and {len(files.figures)} figures from {len(run_dirs)} runs")
+    return EXIT_OK
+
+
+def _write_report(run_dirs: list[Path], out: Path, title: str | None = None, frames: bool = True):
+    from robustdrive.report import write_report
+
+    try:
+        return write_report(run_dirs, out, title=title, command=" ".join(["robustdrive", *map(shlex.quote, sys.argv[1:])]),
+                            frames=frames)
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _run_evaluation(args: argparse.Namespace, attack) -> int:
     from robustdrive.bench.evaluate import evaluate
     from robustdrive.bench.store import StoreLockedError
@@ -344,6 +392,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("runs", nargs="+", help="run directories of one config")
     s.add_argument("--out", required=True, help="merged run directory")
     s.set_defaults(fn=cmd_merge)
+
+    s = sub.add_parser("bench", help="run a named grid (paper, curve, attacks, ablation) and write its report")
+    s.add_argument("--grid", required=True, help="paper, curve, attacks or ablation")
+    s.add_argument("--reps", type=_positive_int, default=3, help="repetitions per route (default 3)")
+    s.add_argument("--seed", type=_non_negative_int, default=0, help="base seed (default 0)")
+    s.add_argument("--max-routes", type=_positive_int, default=None, help="only the first N routes of each suite")
+    s.add_argument("--suite", default=None, help="run every cell on this suite instead of the grid's")
+    s.add_argument("--models", default=None, help="comma-separated subset of the grid's models")
+    s.add_argument("--no-train", action="store_true", help="skip models without a checkpoint instead of training them")
+    s.add_argument("--data", default="data/train", help="training data for missing checkpoints (default data/train)")
+    s.add_argument("--executor", default="process", help="serial, process (default) or ray")
+    s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
+    s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+    s.add_argument("--no-report", action="store_true", help="do not write <out>/report")
+    s.add_argument("--out", default=None, help="grid directory (default runs/<grid>); rerunning resumes")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(fn=cmd_bench)
+
+    s = sub.add_parser("report", help="write report.md, report.html, tables.tex and figures from run directories")
+    s.add_argument("runs", nargs="+", help="run directories, or directories of runs (a bench grid)")
+    s.add_argument("--out", default=None, help="report directory (default <first run>/report)")
+    s.add_argument("--title", default=None, help="report title")
+    s.add_argument("--no-frames", action="store_true", help="no example-frame figure (it loads a model and drives the simulator)")
+    s.set_defaults(fn=cmd_report)
 
     s = sub.add_parser("render", help="write a video of one episode (camera, BEV, map)")
     s.add_argument("--model", required=True)

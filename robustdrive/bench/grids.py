@@ -1,0 +1,173 @@
+"""Named benchmark grids (``robustdrive bench --grid NAME``): sets of (model, attack, suite) cells
+run through :func:`~robustdrive.bench.evaluate.evaluate`, one resumable run directory a cell.
+
+* ``paper``: the analogues of the paper's four tables — T1 every zoo model clean on ``long``;
+  T2 the same on ``dense``; T3 the ``pcsg`` ablations (No CSG, No Penalty, the six lambda rows)
+  on ``long``; T4 ``pcsg``, ``transfuser_plus``, ``interfuser`` under FGSM eps 0.01 and the Dot
+  sticker on ``long``.
+* ``curve``: ``pcsg`` under FGSM, PGD-10 and random-sign noise at eps 0, 0.002 .. 0.05 on ``long``.
+* ``attacks``: every zoo model under every attack and control on ``long``.
+* ``ablation``: table 3 alone.
+
+A cell's directory is ``<out>/<model>-<attack>-<suite>-<hash8>``, the name ``robustdrive eval``
+and ``attack`` give the same run, so a cell already run by hand is picked up and a rerun of the
+grid resumes instead of recomputing.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from robustdrive.bench.evaluate import Evaluation, default_run_dir, evaluate, run_config
+
+ZOO = ("pcsg", "transfuser", "transfuser_plus", "interfuser", "latefusion", "pcsg_no_csg", "pcsg_no_penalty")
+LAMBDA_ROWS = ("pcsg_lambda1_0.3", "pcsg_lambda1_0.7", "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7")
+ABLATION = ("pcsg", "pcsg_no_csg", "pcsg_no_penalty", *LAMBDA_ROWS)
+TABLE4_MODELS = ("pcsg", "transfuser_plus", "interfuser")
+CURVE_EPS = (0.0, 0.002, 0.005, 0.01, 0.02, 0.05)
+FGSM = {"name": "fgsm", "params": {"eps": 0.01}}
+DOT = {"name": "dot", "params": {}}  # the model's committed (or freshly fitted) sticker, resolved per model
+ATTACKS = (FGSM, {"name": "pgd", "params": {"eps": 0.01, "steps": 10}}, {"name": "rfgsm", "params": {"eps": 0.01}}, DOT,
+           {"name": "noise", "params": {"eps": 0.01}}, {"name": "random_dots", "params": {}},
+           *({"name": c, "params": {"severity": 3}} for c in ("gaussian_noise", "blur", "brightness", "contrast", "fog")))
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run of a grid."""
+
+    table: str  # which table of the grid it belongs to, e.g. "T4"
+    model: str
+    suite: str
+    attack: dict[str, Any] | None = None  # Attack.to_spec()-like {"name", "params"}; None = clean
+
+
+def _paper() -> list[Cell]:
+    cells = [Cell("T1", m, "long") for m in ZOO] + [Cell("T2", m, "dense") for m in ZOO]
+    cells += [Cell("T3", m, "long") for m in ABLATION]
+    cells += [Cell("T4", m, "long", a) for m in TABLE4_MODELS for a in (None, FGSM, DOT)]
+    return cells
+
+
+def _curve() -> list[Cell]:
+    return [Cell("curve", "pcsg", "long", {"name": name, "params": {"eps": eps, **extra}})
+            for name, extra in (("fgsm", {}), ("pgd", {"steps": 10}), ("noise", {})) for eps in CURVE_EPS]
+
+
+def _attacks() -> list[Cell]:
+    return [Cell("attacks", m, "long", a) for m in ZOO for a in (None, *ATTACKS)]
+
+
+def _ablation() -> list[Cell]:
+    return [Cell("T3", m, "long") for m in ABLATION]
+
+
+GRIDS: dict[str, Callable[[], list[Cell]]] = {"paper": _paper, "curve": _curve, "attacks": _attacks, "ablation": _ablation}
+
+
+def list_grids() -> list[str]:
+    return list(GRIDS)
+
+
+def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None = None) -> list[Cell]:
+    """The distinct cells of grid ``name`` (a cell in two tables runs once), optionally on another
+    ``suite`` or restricted to ``models``."""
+    if name not in GRIDS:
+        raise ValueError(f"unknown grid {name!r}; valid grids: {', '.join(GRIDS)}")
+    out, seen = [], set()
+    for c in GRIDS[name]():
+        if suite:
+            c = Cell(c.table, c.model, suite, c.attack)
+        if models and c.model not in models:
+            continue
+        key = (c.model, c.suite, json.dumps(c.attack, sort_keys=True))
+        if key not in seen:
+            seen.add(key)
+            out.append(c)
+    return out
+
+
+@dataclass
+class GridResult:
+    """What a grid run produced."""
+
+    cells: list[Cell]
+    runs: list[Evaluation] = field(default_factory=list)
+    skipped: list[tuple[Cell, str]] = field(default_factory=list)  # cells not run, with the reason
+
+    @property
+    def run_dirs(self) -> list[Path]:
+        return [r.run_dir for r in self.runs]
+
+    @property
+    def failed(self) -> int:
+        return sum(len(r.failed) for r in self.runs)
+
+
+def run_grid(name: str, out: str | Path, *, reps: int = 3, seed: int = 0, max_routes: int | None = None,
+             suite: str | None = None, models: list[str] | None = None, executor: str = "process",
+             workers: int | None = None, address: str | None = None, train_missing: bool = True,
+             data: str = "data/train", progress: bool = True, log: Callable[[str], None] = print) -> GridResult:
+    """Run every cell of grid ``name`` into ``out`` (see the module docstring). A model without a
+    checkpoint is trained first with the zoo's recipe when ``train_missing`` (on ``data``), and
+    skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite."""
+    from robustdrive.attacks import create_attack
+    from robustdrive.models import load_model
+    from robustdrive.models._zoo import MissingCheckpointError
+    from robustdrive.sim.routes import load_suite
+
+    out = Path(out)
+    cells = grid_cells(name, suite=suite, models=models)
+    result = GridResult(cells)
+    missing: dict[str, str] = {}
+    for i, cell in enumerate(cells, 1):
+        if cell.model in missing:
+            result.skipped.append((cell, missing[cell.model]))
+            continue
+        try:
+            load_model(cell.model)
+        except MissingCheckpointError as exc:
+            if not train_missing:
+                missing[cell.model] = f"no checkpoint ({exc})"
+                result.skipped.append((cell, missing[cell.model]))
+                log(f"[{i}/{len(cells)}] skip {cell.model}: no checkpoint (rerun without --no-train to train it)")
+                continue
+            train_like_zoo(cell.model, data, progress=progress, log=log)
+        attack = None
+        if cell.attack is not None:
+            params = dict(cell.attack["params"])
+            if cell.attack["name"] == "dot" and "path" not in params and "sticker" not in params:
+                from robustdrive.attacks.dot import sticker_for
+
+                params["path"] = str(sticker_for(cell.model, progress=progress))
+            attack = create_attack(cell.attack["name"], params)
+        routes = [r.id for r in load_suite(cell.suite).routes][:max_routes] if max_routes else None
+        config = run_config(cell.model, cell.suite, routes or [r.id for r in load_suite(cell.suite).routes], reps, seed,
+                            "lb1", attack)
+        run_dir = out / default_run_dir(config).name
+        log(f"[{i}/{len(cells)}] {cell.table}: {cell.model} {attack.tag if attack else 'clean'} on {cell.suite} -> {run_dir}")
+        result.runs.append(evaluate(cell.model, cell.suite, attack=attack, routes=routes, reps=reps, seed=seed,
+                                    executor=executor, workers=workers, address=address, out=run_dir, progress=progress))
+    return result
+
+
+def train_like_zoo(model: str, data: str, *, progress: bool = True, log: Callable[[str], None] = print) -> None:
+    """Train ``model`` into the zoo with the recipe of the shipped ``pcsg`` card (same data,
+    epochs, batch, learning rate and seed), as the paper trains its ablation rows."""
+    from robustdrive.models._zoo import read_card
+    from robustdrive.training.trainer import TrainConfig, train
+
+    if not (Path(data) / "manifest.json").exists():
+        raise ValueError(f"{model} has no checkpoint and there is no training data in {data}; collect it with: "
+                         f"robustdrive collect --suite train --frames 14400 --shard-frames 300 --out {data}")
+    recipe = (read_card("pcsg") or {}).get("training", {}).get("config", {})
+    cfg = TrainConfig(model=model, data=data, epochs=int(recipe.get("epochs", 8)), batch=int(recipe.get("batch", 32)),
+                      lr=float(recipe.get("lr", 1e-3)), seed=int(recipe.get("seed", 0)),
+                      val_fraction=float(recipe.get("val_fraction", 0.2)), threads=1)
+    log(f"training {model}: {cfg}")
+    train(cfg, progress=progress, command=f"robustdrive train --model {model} --data {data} --epochs {cfg.epochs} --batch "
+                                          f"{cfg.batch} --lr {cfg.lr} --out models --seed {cfg.seed} --val-fraction {cfg.val_fraction} --threads 1")

@@ -1,0 +1,44 @@
+"""Benchmark grids: the paper's tables as cells, resume instead of recompute, skipped models."""
+
+from __future__ import annotations
+
+import pytest
+
+from robustdrive.bench.grids import ABLATION, TABLE4_MODELS, ZOO, grid_cells, list_grids, run_grid
+
+
+def test_paper_grid_has_the_four_tables():
+    cells = grid_cells("paper")
+    by_table = {t: [c for c in cells if c.table == t] for t in ("T1", "T2", "T3", "T4")}
+    assert [c.model for c in by_table["T1"]] == list(ZOO) and {c.suite for c in by_table["T1"]} == {"long"}
+    assert [c.model for c in by_table["T2"]] == list(ZOO) and {c.suite for c in by_table["T2"]} == {"dense"}
+    # T3 shares pcsg, No CSG and No Penalty with T1 (run once); the lambda rows are its own
+    assert [c.model for c in by_table["T3"]] == [m for m in ABLATION if m not in ZOO]
+    t4 = {(c.model, c.attack["name"] if c.attack else "clean") for c in by_table["T4"]}
+    assert t4 == {(m, a) for m in TABLE4_MODELS for a in ("fgsm", "dot")}
+    assert len(cells) == len({(c.model, c.suite, str(c.attack)) for c in cells})
+
+
+def test_curve_grid_sweeps_eps_for_three_attacks():
+    cells = grid_cells("curve")
+    assert {(c.attack["name"], c.attack["params"]["eps"]) for c in cells} == {
+        (a, e) for a in ("fgsm", "pgd", "noise") for e in (0.0, 0.002, 0.005, 0.01, 0.02, 0.05)}
+
+
+def test_unknown_grid_names_the_valid_ones():
+    with pytest.raises(ValueError, match="valid grids: " + ", ".join(list_grids())):
+        grid_cells("table9")
+
+
+def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path):
+    kw = dict(reps=1, suite="smoke", max_routes=1, models=["pcsg", "pcsg_lambda1_0.3"], executor="serial",
+              train_missing=False, progress=False, log=lambda _m: None)
+    first = run_grid("ablation", tmp_path, **kw)
+    assert [c.model for c, _ in first.skipped] == ["pcsg_lambda1_0.3"]
+    assert len(first.runs) == 1 and first.runs[0].results[0].ok
+    episodes = first.run_dirs[0] / "episodes.jsonl"
+    before = episodes.read_text()
+    again = run_grid("ablation", tmp_path, **kw)
+    assert episodes.read_text() == before, "a rerun must not drive the finished episodes again"
+    assert again.run_dirs == first.run_dirs
+    assert again.runs[0].results[0].to_dict() == first.runs[0].results[0].to_dict()
