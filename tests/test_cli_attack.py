@@ -1,0 +1,75 @@
+"""``robustdrive attack``, ``merge``, ``bench`` and ``report`` from the command line: bad input
+exits 2 with one line naming the valid choices, an attacked run writes its outputs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from cli_runner import cli
+
+
+def error_lines(err: str) -> list[str]:
+    return [ln for ln in err.splitlines() if ln.startswith("robustdrive: error:")]
+
+
+@pytest.mark.parametrize("args,names", [
+    (["--method", "deepfool"], "valid methods: blur, brightness, contrast, dot, fgsm, fog, gaussian_noise, noise, pgd, random_dots, rfgsm"),
+    (["--method", "fgsm", "--model", "resnet"], "valid models: expert, interfuser, latefusion, pcsg"),
+    (["--method", "fgsm", "--suite", "town05"], "valid suites: dense, long, smoke, train"),
+    (["--method", "fgsm", "--eps", "-0.01"], "eps must be in [0, 1]"),
+    (["--method", "fgsm", "--eps", "1.5"], "eps must be in [0, 1]"),
+    (["--method", "fgsm", "--steps", "5"], "its parameters: eps, loss, target"),
+    (["--method", "pgd", "--loss", "ce"], "valid losses: expert_l1, deviation, directional, pcsg_ref"),
+    (["--method", "fgsm", "--model", "expert"], "privileged"),
+])
+def test_bad_attack_input_is_one_clear_line_and_exit_2(capsys, tmp_path, args, names):
+    code, out, err = cli(capsys, "attack", *args, "--out", str(tmp_path / "run"), "--quiet")
+    assert code == 2
+    lines = error_lines(err)
+    assert len(lines) == 1 and names in lines[0]
+    assert "Traceback" not in err
+    assert not (tmp_path / "run" / "episodes.jsonl").exists()
+
+
+def test_a_corrupt_checkpoint_path_is_refused_with_exit_2(capsys, tmp_path):
+    zoo = Path(__file__).resolve().parents[1] / "models"
+    shutil.copy(zoo / "latefusion.json", tmp_path / "latefusion.json")
+    data = bytearray((zoo / "latefusion.safetensors").read_bytes())
+    data[len(data) // 2: len(data) // 2 + 64] = bytes(64)
+    (tmp_path / "latefusion.safetensors").write_bytes(bytes(data))
+    code, _out, err = cli(capsys, "attack", "--method", "fgsm", "--model", str(tmp_path / "latefusion.safetensors"), "--quiet")
+    assert code == 2
+    assert error_lines(err) == [f"robustdrive: error: corrupt checkpoint {tmp_path / 'latefusion.safetensors'}: "
+                                "its SHA-256 differs from the model card's"]
+    (tmp_path / "latefusion.safetensors").write_bytes(b"not a safetensors file")
+    (tmp_path / "latefusion.json").write_text(json.dumps({**json.loads((zoo / "latefusion.json").read_text()), "sha256": None}))
+    code, _out, err = cli(capsys, "attack", "--method", "fgsm", "--model", str(tmp_path / "latefusion.safetensors"), "--quiet")
+    assert code == 2 and "corrupt checkpoint" in error_lines(err)[0]
+
+
+def test_attack_writes_the_run_and_report_reads_it(capsys, tmp_path):
+    run = tmp_path / "noise"
+    code, out, _err = cli(capsys, "attack", "--method", "noise", "--eps", "0.02", "--model", "latefusion", "--routes", "smoke_00",
+                          "--executor", "serial", "--out", str(run), "--quiet")
+    assert code == 0
+    assert "attack: Noise(eps=0.02)" in out
+    assert any(ln.startswith("latefusion") and " noise@0.02 " in ln for ln in out.splitlines())
+    lb = json.loads((run / "simulation_results.json").read_text())
+    assert lb["_checkpoint"]["global_record"]["scores"]["score_composed"] >= 0
+    code, out, _err = cli(capsys, "report", str(run), "--out", str(tmp_path / "rep"), "--no-frames")
+    assert code == 0
+    for name in ("report.md", "report.html", "tables.tex"):
+        assert (tmp_path / "rep" / name).exists()
+    assert "noise@0.02" in (tmp_path / "rep" / "report.md").read_text()
+
+
+def test_bench_and_report_bad_input(capsys, tmp_path):
+    code, _out, err = cli(capsys, "bench", "--grid", "table9", "--out", str(tmp_path))
+    assert code == 2 and "valid grids: paper, curve, attacks, ablation" in error_lines(err)[0]
+    code, _out, err = cli(capsys, "report", str(tmp_path / "nothing"))
+    assert code == 2 and "neither a run directory" in error_lines(err)[0]
+    code, _out, err = cli(capsys, "merge", str(tmp_path / "nothing"), "--out", str(tmp_path / "m"))
+    assert code == 2 and "not a run directory" in error_lines(err)[0]
