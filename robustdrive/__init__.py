@@ -7,13 +7,16 @@ The small public API (re-exports only)::
     rd.list_models()                                      # the model zoo
     policy = rd.load_model("expert")
     res = rd.evaluate("expert", suite="smoke", reps=1)    # DS/RC/IS table + run directory
+    atk = rd.create_attack("fgsm", eps=0.01)               # rd.list_attacks()
+    res = rd.evaluate("pcsg", suite="smoke", attack=atk)   # the same under attack
 """
 
 from __future__ import annotations
 
+from robustdrive.attacks import create_attack, list_attacks
 from robustdrive.bench.evaluate import evaluate
 from robustdrive.models import list_models, load_model
 from robustdrive.sim.make import make_env
 
 __version__ = "0.1.0"
-__all__ = ["evaluate", "list_models", "load_model", "make_env", "__version__"]
+__all__ = ["create_attack", "evaluate", "list_attacks", "list_models", "load_model", "make_env", "__version__"]
