@@ -13,10 +13,20 @@ The small public API (re-exports only)::
 
 from __future__ import annotations
 
-from robustdrive.attacks import create_attack, list_attacks
+from typing import Any
+
 from robustdrive.bench.evaluate import evaluate
 from robustdrive.models import list_models, load_model
 from robustdrive.sim.make import make_env
 
 __version__ = "0.1.0"
 __all__ = ["create_attack", "evaluate", "list_attacks", "list_models", "load_model", "make_env", "__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    """``create_attack`` and ``list_attacks`` import torch, so they load on first use."""
+    if name in ("create_attack", "list_attacks"):
+        from robustdrive import attacks
+
+        return getattr(attacks, name)
+    raise AttributeError(f"module 'robustdrive' has no attribute {name!r}")
