@@ -76,7 +76,7 @@ def cmd_zoo(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    return _run_evaluation(args, attack=None)
+    return _run_evaluation(args, None, args.out)
 
 
 ATTACK_FLAGS = ("eps", "steps", "alpha", "restarts", "loss", "target", "severity", "n_dots")  # --flag -> attack parameter
@@ -104,7 +104,11 @@ def cmd_attack(args: argparse.Namespace) -> int:
     except (ValueError, TypeError) as exc:
         raise UsageError(str(exc)) from None
     print(f"attack: {attack!r}")
-    return _run_evaluation(args, attack=attack)
+    if args.with_clean:
+        code = _run_evaluation(args, None, None)
+        if code == EXIT_USAGE:
+            return code
+    return _run_evaluation(args, attack, args.out)
 
 
 def _sticker(args: argparse.Namespace) -> Path:
@@ -149,7 +153,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for cell, why in res.skipped:
         print(f"skipped {cell.table} {cell.model} {cell.attack['name'] if cell.attack else 'clean'}: {why}", file=sys.stderr)
     if res.runs and not args.no_report:
-        files = _write_report(res.run_dirs, out / "report", title=f"robustdrive bench --grid {args.grid}")
+        notes = [f"grid {args.grid}: {len(res.cells)} cells, {args.reps} repetition(s)"
+                 + (f", the first {args.max_routes} routes of each suite" if args.max_routes else ", every route")
+                 + (f", every cell on suite {args.suite}" if args.suite else "")]
+        notes += [f"not run: {c.table} {c.model} {c.attack['name'] if c.attack else 'clean'} ({why})" for c, why in res.skipped]
+        files = _write_report(res.run_dirs, out / "report", title=f"robustdrive bench --grid {args.grid}", notes=notes)
         print(f"report: {files.markdown}, {files.html}, {files.latex}")
     print(f"{len(res.runs)} runs in {out}; {res.failed} failed episodes, {len(res.skipped)} cells skipped")
     return EXIT_FAILED_EPISODES if res.failed else EXIT_OK
@@ -172,24 +180,27 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _write_report(run_dirs: list[Path], out: Path, title: str | None = None, frames: bool = True):
+def _write_report(run_dirs: list[Path], out: Path, title: str | None = None, frames: bool = True,
+                  notes: list[str] | None = None):
     from robustdrive.report import write_report
 
     try:
         return write_report(run_dirs, out, title=title, command=" ".join(["robustdrive", *map(shlex.quote, sys.argv[1:])]),
-                            frames=frames)
+                            frames=frames, notes=notes)
     except (ValueError, OSError) as exc:
         raise UsageError(str(exc)) from None
 
 
-def _run_evaluation(args: argparse.Namespace, attack) -> int:
+def _run_evaluation(args: argparse.Namespace, attack, out: str | None) -> int:
+    """Run eval/attack from ``args`` into ``out`` (None: the default run directory)."""
     from robustdrive.bench.evaluate import evaluate
     from robustdrive.bench.store import StoreLockedError
 
     routes = [r.strip() for r in args.routes.split(",") if r.strip()] if args.routes else None
     try:
         ev = evaluate(args.model, args.suite, attack=attack, routes=routes, reps=args.reps, seed=args.seed,
-                      executor=args.executor, workers=args.workers, address=args.address, out=args.out,
+                      executor=args.executor, workers=args.workers, address=args.address,
+                      out=out,
                       scoring=args.scoring, shard=args.shard, progress=not args.quiet)
     except (ValueError, ImportError, StoreLockedError) as exc:
         raise UsageError(str(exc)) from None
@@ -385,6 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sticker", default=None, help="dot: a sticker JSON (default: the committed one for --model, fitted if absent)")
     s.add_argument("--model", default="pcsg", help="zoo model name or a .safetensors path (default pcsg)")
     s.add_argument("--suite", default="smoke", help="route suite (default smoke)")
+    s.add_argument("--with-clean", action="store_true", help="also run (or reuse) the clean run under runs/, to print it beside")
     _add_run_flags(s)
     s.set_defaults(fn=cmd_attack)
 

@@ -79,7 +79,8 @@ def _frames_choice(pool: Pool, table: pd.DataFrame) -> tuple[str, str, str, list
 
 
 def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, command: str | None = None,
-                 paper_claims: bool = True, frames: bool = True, route_maps: bool = True) -> ReportFiles:
+                 paper_claims: bool = True, frames: bool = True, route_maps: bool = True,
+                 notes: list[str] | None = None) -> ReportFiles:
     """Read ``run_dirs`` (each with an ``episodes.jsonl``), pool their episodes and write the
     report into ``out``: ``report.md``, ``report.html`` (self-contained), ``tables.tex``,
     ``summary.csv`` and ``figures/*.png``.
@@ -87,7 +88,8 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
     ``command`` is printed in the header (the command line that made the report);
     ``paper_claims`` adds the "paper vs this simulator" section; ``frames`` the example frames
     (they load a model and drive the sim; skipped, with a note, when that is impossible);
-    ``route_maps`` the town maps with infraction markers.
+    ``route_maps`` the town maps with infraction markers; ``notes`` (e.g. a grid's skipped cells)
+    are listed under the header.
     """
     out = Path(out).resolve()
     fig_dir = out / "figures"
@@ -96,6 +98,7 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
         old.unlink()
     pool = load_runs([Path(d) for d in run_dirs])
     table = summary_table(pool)
+    run_notes = list(notes or [])
     notes = list(pool.notes)
     title = title or "robustdrive report: " + ", ".join(dict.fromkeys(table.model)) + " on " + ", ".join(dict.fromkeys(table.suite))
     written: list[Path] = []
@@ -109,6 +112,9 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
                      [[os.fspath(r.path), r.config_hash, str(r.config.get("model", "")), str(r.config.get("attack", "")),
                        str(r.config.get("suite", "")), str(len(r.results)), str(r.config.get("scoring", "lb1"))] for r in pool.runs],
                      set(), "The run directories pooled into this report."))
+    if run_notes:
+        doc.append(Heading(2, "Notes on these runs"))
+        doc.append(Bullets(run_notes))
 
     # ---------------------------------------------------------------- scores
     doc.append(Heading(2, "Driving, route completion and infraction scores"))
