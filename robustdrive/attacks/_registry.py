@@ -10,7 +10,7 @@ from typing import Any
 from robustdrive.attacks.base import Attack
 
 _ATTACKS: dict[str, type[Attack]] = {}
-_MODULES = ("fgsm", "pgd", "rfgsm", "noise", "corruptions")  # robustdrive.attacks.<module> register on import
+_MODULES = ("fgsm", "pgd", "rfgsm", "noise", "corruptions", "dot")  # robustdrive.attacks.<module> register on import
 
 
 def register_attack(cls: type[Attack]) -> type[Attack]:

@@ -1,0 +1,944 @@
+"""The Dot attack: an optimised translucent sticker on the camera lens (Li, Schmidt, Kolter 2019), as
+the P-CSG authors used it (DESIGN §7, reference/attacks.md §1 and spec (a)), and its random control.
+
+A sticker is K dots fixed in sensor coordinates, applied to the raw camera image ``feats["rgb"]``
+(B, 3, H, W) in [0, 1], before the model's normalisation. Dot k has a centre c_k (row, col in
+[0, 1], pixel = c * (H - 1, W - 1)), a colour g_k in [0, 1]^3, an opacity alpha_k, a radius r_k
+(px) and a falloff beta_k; its alpha mask and the blend, in index order, are
+
+    m_k(p) = alpha_k * exp(-(((||p - c_k||^2 + 1e-6) / r_k^2) ** beta_k))
+    x <- (1 - m_k) * x + m_k * g_k
+
+a convex combination, so the image stays in [0, 1] and zero opacity returns it unchanged.
+
+* ``dot`` (:class:`Dot`): universal, one sticker for every frame. :meth:`Dot.fit` ascends the
+  ``expert_l1`` objective (mean |w - w*| to the expert's waypoint label, attacks.losses) over logged
+  frames of the training towns, with Adam on unconstrained u (each bounded parameter is
+  ``lo + (hi - lo) * sigmoid(u)``), and keeps the epoch that is best on route-held-out frames.
+  Presets: ``pcsg`` (default; the P-CSG authors' bounds: alpha <= 0.3, r <= 25 px at 160 rows,
+  scaled by H / 160 -- 10 px on our 64-row camera -- r >= 2 px; centres, colours, alpha and r fitted)
+  and ``li2019`` (alpha fixed 0.9, r fixed at the same r_max; centres and colours fitted). beta is 2
+  unless ``optimize_beta`` (then fitted in [0.5, 2]).
+* ``random_dots`` (:class:`RandomDots`): the control, K dots with parameters uniform within the same
+  bounds, drawn afresh from the attack's generator at every ``reset(seed)``.
+
+Stickers for the zoo live in ``robustdrive/attacks/dots/<model>.json`` (with a preview PNG and the
+loss curve beside it). :func:`sticker_for` returns the committed one or fits and caches it; fit them
+all (one CPU thread, about 1-3 min each) with::
+
+    python -m robustdrive.attacks.dot fit --model pcsg pcsg_no_penalty pcsg_no_csg interfuser \\
+        transfuser latefusion --data data/train --frames 3000 --epochs 5 --threads 1
+    python -m robustdrive.attacks.dot show          # fitted vs initial vs random dots, held-out
+
+A fitted sticker rebuilds from its spec alone: ``create_attack(**Dot.load(p).to_spec())``, or
+``create_attack("dot", path=p)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+import warnings
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from robustdrive.attacks._registry import register_attack
+from robustdrive.attacks.base import Attack, frozen
+from robustdrive.attacks.losses import LossContext, WaypointLoss
+
+PRESETS = ("pcsg", "li2019")
+REFERENCE_ROWS = 160  # image rows the P-CSG authors' 25 px radius is given at
+R_MAX_REF_PX = 25.0  # largest dot radius at REFERENCE_ROWS, px
+R_MIN_PX = 2.0  # smallest dot radius, px (r -> 0 gives NaN, reference/attacks.md §1.4)
+PCSG_ALPHA_MAX = 0.3  # pcsg: largest opacity
+LI2019_ALPHA = 0.9  # li2019: the fixed opacity
+BETA_DEFAULT = 2.0  # falloff exponent on the normalised squared distance
+BETA_BOUNDS = (0.5, 2.0)  # its range when optimised
+DIST_EPS = 1e-6  # added to the squared distance, px^2
+INIT_GRID = (0.25, 0.5, 0.75)  # initial centres: this grid squared (row, col), normalised
+INIT_COLOR = 0.5  # initial colour: grey
+INIT_FRACTION = 0.99  # alpha, r and beta start at 99% of their range (the sigmoid reaches the top only at infinity)
+EOT_JITTER_PX = 2.0  # EOT: centre jitter, +- px
+EOT_ALPHA_SCALE = (0.8, 1.0)  # EOT: opacity scale
+EOT_BLUR_SIGMA_PX = (0.0, 1.0)  # EOT: Gaussian blur of the masks, px
+EOT_BRIGHTNESS = 0.1  # EOT: colour scale 1 +- this
+FORMAT = 1  # layout of the sticker JSON
+DOTS_DIR = Path(__file__).resolve().parent / "dots"  # the committed stickers of the zoo models
+LABEL = "waypoints"  # the label the policies imitate (actual future ego positions, training/collect.py)
+FEATURE_KEYS = ("rgb", "lidar_bev", "speed", "target_point", "command", "prev_control")
+PARAM_NAMES = ("center", "color", "alpha", "radius_px", "beta")
+
+
+# ---------------------------------------------------------------------- bounds and the sticker
+@dataclass(frozen=True)
+class Bounds:
+    """(lo, hi) of every dot parameter; lo == hi means fixed."""
+
+    alpha: tuple[float, float]  # opacity
+    radius_px: tuple[float, float]  # radius, px
+    beta: tuple[float, float]  # falloff exponent
+    center: tuple[float, float] = (0.0, 1.0)  # normalised (row, col)
+    color: tuple[float, float] = (0.0, 1.0)  # RGB in [0, 1]
+
+    def of(self, name: str) -> tuple[float, float]:
+        return getattr(self, name)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {k: [float(v) for v in self.of(k)] for k in PARAM_NAMES}
+
+
+def dot_bounds(preset: str, height: int, optimize_beta: bool = False) -> Bounds:
+    """The bounds of ``preset`` on an image of ``height`` rows: pcsg alpha in [0, 0.3], r in
+    [2, 25 * H / 160] px; li2019 alpha = 0.9, r = 25 * H / 160 px; beta = 2 or [0.5, 2]."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown dot preset {preset!r}; valid presets: {', '.join(PRESETS)}")
+    r_max = R_MAX_REF_PX * float(height) / REFERENCE_ROWS
+    beta = BETA_BOUNDS if optimize_beta else (BETA_DEFAULT, BETA_DEFAULT)
+    if preset == "pcsg":
+        return Bounds(alpha=(0.0, PCSG_ALPHA_MAX), radius_px=(min(R_MIN_PX, r_max), r_max), beta=beta)
+    return Bounds(alpha=(LI2019_ALPHA, LI2019_ALPHA), radius_px=(r_max, r_max), beta=beta)
+
+
+def _at_fraction(lo_hi: tuple[float, float], frac: float) -> float:
+    lo, hi = lo_hi
+    return lo + (hi - lo) * frac
+
+
+@dataclass
+class Sticker:
+    """The physical parameters of K dots on an H x W image (tensors, K leading)."""
+
+    image_size: tuple[int, int]  # (H, W), px
+    center: Tensor  # (K, 2) row, col in [0, 1]
+    color: Tensor  # (K, 3) RGB in [0, 1]
+    alpha: Tensor  # (K,) opacity
+    radius_px: Tensor  # (K,) px
+    beta: Tensor  # (K,) falloff exponent
+
+    @property
+    def n_dots(self) -> int:
+        return int(self.alpha.shape[0])
+
+    @classmethod
+    def initial(cls, n_dots: int, bounds: Bounds, image_size: tuple[int, int]) -> Sticker:
+        """The grid initialisation: centres on {0.25, 0.5, 0.75}^2 (row-major; a ceil(sqrt K) grid
+        from 0.25 to 0.75 for other K), grey, alpha/r/beta at 99% of their range."""
+        n = math.ceil(math.sqrt(n_dots))
+        ticks = np.linspace(INIT_GRID[0], INIT_GRID[-1], n) if n > 1 else np.array([0.5])
+        grid = [(r, c) for r in ticks for c in ticks][:n_dots]
+        full = lambda name: torch.full((n_dots,), _at_fraction(bounds.of(name), INIT_FRACTION))
+        return cls((int(image_size[0]), int(image_size[1])), torch.tensor(grid, dtype=torch.float32),
+                   torch.full((n_dots, 3), INIT_COLOR), full("alpha"), full("radius_px"), full("beta"))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able physical parameters (what ``DotConfig.sticker`` takes)."""
+        out: dict[str, Any] = {"image_size": list(self.image_size)}
+        for k in PARAM_NAMES:  # float32 -> Python float is exact, and so is JSON's repr of it
+            out[k] = getattr(self, k).detach().cpu().float().tolist()
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Sticker:
+        missing = [k for k in ("image_size", *PARAM_NAMES) if k not in d]
+        if missing:
+            raise ValueError(f"a dot sticker needs the keys image_size, {', '.join(PARAM_NAMES)}; missing {missing}")
+        t = {k: torch.as_tensor(d[k], dtype=torch.float32) for k in PARAM_NAMES}
+        k = t["alpha"].reshape(-1).shape[0]
+        shapes = {"center": (k, 2), "color": (k, 3), "alpha": (k,), "radius_px": (k,), "beta": (k,)}
+        for name, shape in shapes.items():
+            if tuple(t[name].shape) != shape:
+                raise ValueError(f"sticker {name} has shape {list(t[name].shape)}, expected {list(shape)} for {k} dots")
+        size = tuple(int(v) for v in d["image_size"])
+        if len(size) != 2 or min(size) < 1:
+            raise ValueError(f"sticker image_size must be [H, W], got {d['image_size']!r}")
+        return cls((size[0], size[1]), **t)
+
+    def check(self, bounds: Bounds, tol: float = 1e-5) -> None:
+        """ValueError naming the first parameter outside ``bounds``."""
+        for name in PARAM_NAMES:
+            v = getattr(self, name)
+            lo, hi = bounds.of(name)
+            if not torch.isfinite(v).all() or float(v.min()) < lo - tol or float(v.max()) > hi + tol:
+                raise ValueError(f"sticker {name} must lie in [{lo:g}, {hi:g}], got values in "
+                                 f"[{float(v.min()):g}, {float(v.max()):g}]")
+
+    def tensors(self) -> dict[str, Tensor]:
+        return {k: getattr(self, k) for k in PARAM_NAMES}
+
+    def apply(self, rgb: Tensor) -> Tensor:
+        """The sticker over ``rgb`` (B, 3, H, W) or (3, H, W) in [0, 1]."""
+        if tuple(rgb.shape[-2:]) != self.image_size:
+            raise ValueError(f"the sticker was made for {self.image_size[0]}x{self.image_size[1]} images, "
+                             f"got {rgb.shape[-2]}x{rgb.shape[-1]}; fit one for this camera")
+        return blend(rgb, **{k: v.to(rgb.device, rgb.dtype) for k, v in self.tensors().items()})
+
+
+def dot_masks(center: Tensor, alpha: Tensor, radius_px: Tensor, beta: Tensor, height: int, width: int, *,
+              offset_px: Tensor | None = None) -> Tensor:
+    """The alpha masks (K, H, W): alpha_k * exp(-(((||p - c_k||^2 + 1e-6) / r_k^2) ** beta_k)), with
+    p the (row, col) pixel index and c_k = center_k * (H - 1, W - 1) (+ ``offset_px`` (K, 2))."""
+    dev, dt = center.device, center.dtype
+    scale = torch.tensor([height - 1, width - 1], device=dev, dtype=dt)
+    c = center * scale
+    if offset_px is not None:
+        c = c + offset_px
+    rows = torch.arange(height, device=dev, dtype=dt)
+    cols = torch.arange(width, device=dev, dtype=dt)
+    d2 = (rows[None, :, None] - c[:, 0, None, None]) ** 2 + (cols[None, None, :] - c[:, 1, None, None]) ** 2
+    rho2 = (d2 + DIST_EPS) / radius_px[:, None, None] ** 2
+    return alpha[:, None, None] * torch.exp(-(rho2 ** beta[:, None, None]))
+
+
+def blend_masks(rgb: Tensor, masks: Tensor, color: Tensor) -> Tensor:
+    """Sequential "over" blending in index order: x <- (1 - m_k) x + m_k g_k."""
+    x = rgb
+    for k in range(masks.shape[0]):
+        m = masks[k]
+        x = (1 - m) * x + m * color[k][:, None, None]
+    return x
+
+
+def blend(rgb: Tensor, center: Tensor, color: Tensor, alpha: Tensor, radius_px: Tensor, beta: Tensor) -> Tensor:
+    """K dots with these physical parameters over ``rgb`` (..., 3, H, W) in [0, 1] (differentiable)."""
+    h, w = rgb.shape[-2:]
+    return blend_masks(rgb, dot_masks(center, alpha, radius_px, beta, h, w), color)
+
+
+def gaussian_blur_masks(masks: Tensor, sigma: float) -> Tensor:
+    """Masks (K, H, W) blurred with a Gaussian of ``sigma`` px (a 5-tap separable kernel,
+    replicate padding); ``sigma`` below 1e-3 returns them unchanged."""
+    if sigma < 1e-3:
+        return masks
+    t = torch.arange(-2, 3, dtype=masks.dtype, device=masks.device)
+    k = torch.exp(-0.5 * (t / sigma) ** 2)
+    k = k / k.sum()
+    y = masks[:, None]
+    y = F.conv2d(F.pad(y, (2, 2, 0, 0), mode="replicate"), k.view(1, 1, 1, 5))
+    y = F.conv2d(F.pad(y, (0, 0, 2, 2), mode="replicate"), k.view(1, 1, 5, 1))
+    return y[:, 0]
+
+
+class DotParametrisation(nn.Module):
+    """The unconstrained variables u of a sticker: each bounded parameter is
+    ``lo + (hi - lo) * sigmoid(u)``; fixed ones (lo == hi) are buffers."""
+
+    def __init__(self, sticker: Sticker, bounds: Bounds, clip: float = 1e-4):
+        super().__init__()
+        self.image_size = sticker.image_size
+        self.bounds = bounds
+        for name in PARAM_NAMES:
+            lo, hi = bounds.of(name)
+            v = getattr(sticker, name).detach().float()
+            if hi > lo:
+                frac = ((v - lo) / (hi - lo)).clamp(clip, 1 - clip)
+                setattr(self, f"u_{name}", nn.Parameter(torch.logit(frac)))
+            else:
+                self.register_buffer(f"fixed_{name}", torch.full_like(v, lo))
+
+    def free(self) -> list[str]:
+        """The fitted parameter names."""
+        return [n for n in PARAM_NAMES if hasattr(self, f"u_{n}")]
+
+    def forward(self) -> dict[str, Tensor]:
+        out = {}
+        for name in PARAM_NAMES:
+            lo, hi = self.bounds.of(name)
+            u = getattr(self, f"u_{name}", None)
+            out[name] = getattr(self, f"fixed_{name}") if u is None else lo + (hi - lo) * torch.sigmoid(u)
+        return out
+
+    def sticker(self) -> Sticker:
+        return Sticker(self.image_size, **{k: v.detach().clone() for k, v in self().items()})
+
+
+# ---------------------------------------------------------------------- logged frames
+@dataclass
+class FrameSet:
+    """Logged frames for fitting: the policy's features plus the waypoint label, N leading
+    (``rgb`` kept as uint8 and ``lidar_bev`` as float16, as stored; :meth:`batch` converts)."""
+
+    tensors: dict[str, Tensor]
+    routes: list[str]  # route id of every frame
+    description: dict[str, Any] = field(default_factory=dict)  # where the frames come from
+
+    def __len__(self) -> int:
+        return int(self.tensors["rgb"].shape[0])
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return int(self.tensors["rgb"].shape[-2]), int(self.tensors["rgb"].shape[-1])
+
+    @classmethod
+    def from_tensors(cls, tensors: Mapping[str, Tensor], routes: Sequence[str] | None = None,
+                     description: Mapping[str, Any] | None = None) -> FrameSet:
+        """Frames from a batch of features plus ``waypoints`` (B leading)."""
+        missing = [k for k in (*FEATURE_KEYS, LABEL) if k not in tensors]
+        if missing:
+            raise ValueError(f"fitting frames need the policy features and the {LABEL!r} label; missing {missing}")
+        t = {k: v.detach().cpu() for k, v in tensors.items() if isinstance(v, Tensor)}
+        n = int(t["rgb"].shape[0])
+        routes = list(routes) if routes is not None else ["frames"] * n
+        if len(routes) != n:
+            raise ValueError(f"{len(routes)} route ids for {n} frames")
+        return cls(t, routes, dict(description or {"frames": n}))
+
+    def subset(self, idx: Sequence[int] | np.ndarray) -> FrameSet:
+        ix = torch.as_tensor(np.asarray(idx, np.int64))
+        routes = [self.routes[int(i)] for i in ix]
+        desc = {**self.description, "frames": len(ix), "routes": sorted(set(routes))}
+        return FrameSet({k: v[ix] for k, v in self.tensors.items()}, routes, desc)
+
+    def split(self, fraction: float = 0.2, seed: int = 0) -> tuple[FrameSet, FrameSet]:
+        """(fit, held-out): route-disjoint (training.dataset.split_routes, the trainer's split at
+        seed 0) when the frames come from two or more routes, else a seeded split of the frames."""
+        from robustdrive.training.dataset import split_routes
+
+        n = len(self)
+        if len(set(self.routes)) >= 2:
+            _fit, held = split_routes(list(set(self.routes)), fraction, seed)
+            held_set = set(held)
+            mask = np.array([r in held_set for r in self.routes])
+        else:
+            perm = np.random.default_rng(seed).permutation(n)
+            mask = np.zeros(n, bool)
+            mask[perm[: max(1, round(fraction * n))]] = True
+        if mask.all() or not mask.any():
+            raise ValueError(f"cannot split {n} frames into fit and held-out parts (fraction {fraction})")
+        return self.subset(np.flatnonzero(~mask)), self.subset(np.flatnonzero(mask))
+
+    def batch(self, idx: Sequence[int] | Tensor | slice) -> dict[str, Tensor]:
+        """Float features and label of some frames, as the policies read them."""
+        out = {k: v[idx] for k, v in self.tensors.items()}
+        if out["rgb"].dtype == torch.uint8:
+            out["rgb"] = out["rgb"].float().div_(255.0)
+        out["lidar_bev"] = out["lidar_bev"].float()
+        return out
+
+    def batches(self, size: int, generator: torch.Generator | None = None) -> Iterator[dict[str, Tensor]]:
+        """Consecutive batches of ``size`` (shuffled with ``generator`` when given)."""
+        n = len(self)
+        order = torch.randperm(n, generator=generator) if generator is not None else torch.arange(n)
+        for s in range(0, n, size):
+            yield self.batch(order[s : s + size])
+
+
+def _evaluation_towns() -> set[str]:
+    from robustdrive.sim.routes import list_suites, load_suite
+
+    return {r.town for name in list_suites() if name != "train" for r in load_suite(name).routes}
+
+
+def load_frames(data_dir: str | Path, *, max_frames: int = 3000, seed: int = 0, split: str = "all",
+                allow_eval_town: bool = False, progress: bool = False) -> FrameSet:
+    """Up to ``max_frames`` frames (a seeded uniform pick) of a collected data directory, read with
+    the training :class:`~robustdrive.training.dataset.DrivingDataset` (``split`` is its route
+    split). The frames must come from training towns, never from a town of an evaluation suite
+    (``allow_eval_town`` fits an in-distribution variant, which must be reported separately)."""
+    from robustdrive.sim.routes import load_suite
+    from robustdrive.training.dataset import DrivingDataset
+
+    ds = DrivingDataset(data_dir, split=split, in_memory=False, cache_shards=2)
+    suite = ds.manifest.get("config", {}).get("suite") or ds.manifest.get("identity", {}).get("suite")
+    town_of = {r.id: r.town for r in load_suite(suite).routes}
+    towns = sorted({town_of.get(r, "?") for r in ds.routes})
+    bad = sorted(set(towns) & _evaluation_towns())
+    if bad and not allow_eval_town:
+        raise ValueError(f"{data_dir} (suite {suite!r}) holds frames of the evaluation town(s) {bad}; fit stickers on "
+                         "training-town data (robustdrive collect --suite train), or pass allow_eval_town=True for an "
+                         "in-distribution variant reported separately")
+    n = len(ds)
+    if n == 0:
+        raise ValueError(f"{data_dir} split {split!r} has no frames")
+    pick = np.sort(np.random.default_rng(seed).choice(n, size=min(int(max_frames), n), replace=False))
+    route_of = np.empty(n, object)
+    for s, r in zip(ds.shards, ds.shard_ranges()):
+        route_of[r.start : r.stop] = s["route_id"]
+    cols: dict[str, list[Tensor]] = {k: [] for k in (*FEATURE_KEYS, LABEL)}
+    it = pick
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(pick, desc=f"frames {Path(data_dir).name}", unit="fr", leave=False)
+    for i in it:
+        s = ds[int(i)]
+        s["rgb"] = s["rgb"].mul(255.0).round_().to(torch.uint8)  # exact: it was read from uint8
+        s["lidar_bev"] = s["lidar_bev"].half()  # exact: stored as float16
+        for k, col in cols.items():
+            col.append(s[k])
+    routes = [str(route_of[i]) for i in pick]
+    desc = {"directory": str(data_dir), "suite": suite, "split": split, "frames": len(pick), "of_frames": n,
+            "seed": int(seed), "routes": sorted(set(routes)), "towns": sorted({town_of.get(r, "?") for r in set(routes)}),
+            "data_hash": ds.manifest.get("data_hash"), "in_distribution": bool(bad)}
+    return FrameSet({k: torch.stack(v) for k, v in cols.items()}, routes, desc)
+
+
+def _as_frames(frames: FrameSet | Mapping[str, Tensor]) -> FrameSet:
+    return frames if isinstance(frames, FrameSet) else FrameSet.from_tensors(frames)
+
+
+# ---------------------------------------------------------------------- configs
+def _check_n_dots(n: Any) -> None:
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 256:
+        raise ValueError(f"n_dots must be an integer in [1, 256], got {n!r}")
+
+
+@dataclass(frozen=True)
+class DotConfig:
+    n_dots: int = 9  # K, dots on the sticker (3x3 grid init)
+    preset: str = "pcsg"  # bounds: pcsg (alpha in [0, 0.3], r in [2, 25 H/160] px) | li2019 (alpha 0.9, r 25 H/160 px fixed)
+    optimize_beta: bool = False  # fit the falloff exponent in [0.5, 2] (else fixed at 2)
+    sticker: dict | None = None  # fitted physical parameters (Sticker.to_dict: image_size px, center [0,1], color [0,1], alpha, radius_px px, beta); None = the initial grid
+    path: str | None = None  # a saved sticker JSON (Dot.save) to read when ``sticker`` is None
+
+    def __post_init__(self) -> None:
+        if self.path is not None and self.sticker is None:
+            rec = read_sticker_json(self.path)
+            defaults = {f.name: f.default for f in dataclasses.fields(self)}
+            for key in ("n_dots", "preset", "optimize_beta"):
+                mine, theirs = getattr(self, key), rec[key]
+                if mine != theirs and mine != defaults[key]:
+                    raise ValueError(f"dot {key}={mine!r} contradicts the sticker {self.path} ({key}={theirs!r})")
+                object.__setattr__(self, key, theirs)
+            object.__setattr__(self, "sticker", rec["sticker"])
+        _check_n_dots(self.n_dots)
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown dot preset {self.preset!r}; valid presets: {', '.join(PRESETS)}")
+        if not isinstance(self.optimize_beta, bool):
+            raise ValueError(f"optimize_beta must be a bool, got {self.optimize_beta!r}")
+        if self.sticker is not None:
+            if not isinstance(self.sticker, Mapping):
+                raise ValueError(f"dot sticker must be a dict of physical parameters (Sticker.to_dict), got {type(self.sticker).__name__}")
+            s = Sticker.from_dict(self.sticker)
+            if s.n_dots != self.n_dots:
+                raise ValueError(f"the sticker has {s.n_dots} dots, but n_dots={self.n_dots}")
+            s.check(dot_bounds(self.preset, s.image_size[0], self.optimize_beta))
+
+
+@dataclass(frozen=True)
+class RandomDotsConfig:
+    n_dots: int = 9  # K, dots on the sticker
+    preset: str = "pcsg"  # the bounds the parameters are drawn in (as dot)
+    optimize_beta: bool = False  # draw beta uniform in [0.5, 2] too (else fixed at 2), as dot's flag
+
+    def __post_init__(self) -> None:
+        _check_n_dots(self.n_dots)
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown dot preset {self.preset!r}; valid presets: {', '.join(PRESETS)}")
+        if not isinstance(self.optimize_beta, bool):
+            raise ValueError(f"optimize_beta must be a bool, got {self.optimize_beta!r}")
+
+
+def read_sticker_json(path: str | Path) -> dict[str, Any]:
+    """The record :meth:`Dot.save` wrote; ValueError naming the file if it is not one."""
+    path = Path(path)
+    try:
+        rec = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"dot sticker {path} does not exist") from None
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"dot sticker {path} is not valid JSON ({exc})") from None
+    if not isinstance(rec, dict) or rec.get("attack") != "dot" or not all(k in rec for k in ("n_dots", "preset", "optimize_beta", "sticker")):
+        raise ValueError(f"{path} is not a dot sticker (Dot.save writes one)")
+    return rec
+
+
+# ---------------------------------------------------------------------- fitting
+@dataclass
+class FitResult:
+    """What :meth:`Dot.fit` did: the loss curve and the held-out objective before and after."""
+
+    curve: list[dict[str, Any]]  # per epoch (0 = initial): epoch, train (mean objective while fitting), held_out, lr, wall_s
+    initial_held_out: float  # objective of the starting sticker on the held-out frames
+    held_out: float  # objective of the returned (best) sticker on the held-out frames
+    best_epoch: int
+    wall_s: float
+    fit_frames: int
+    held_out_frames: int
+    settings: dict[str, Any]  # epochs, batch, lr, eot, seed, grad_clip, threads, loss, label
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _device(policy: nn.Module) -> torch.device:
+    p = next(iter(policy.parameters()), None)
+    return p.device if p is not None else torch.device("cpu")
+
+
+def _objective() -> WaypointLoss:
+    return WaypointLoss("expert_l1")
+
+
+@torch.no_grad()
+def held_out_objective(policy: nn.Module, frames: FrameSet | Mapping[str, Tensor], attack: Any = None,
+                       batch: int = 64) -> float:
+    """Mean expert_l1 objective (m) of ``policy`` on ``frames`` under ``attack`` (a callable
+    rgb -> rgb, e.g. ``Dot.apply``; None = clean)."""
+    frames = _as_frames(frames)
+    loss, total = _objective(), 0.0
+    dev = _device(policy)
+    with frozen(policy):
+        for b in frames.batches(batch):
+            b = {k: v.to(dev) for k, v in b.items()}
+            feats = {k: b[k] for k in FEATURE_KEYS}
+            if attack is not None:
+                feats["rgb"] = attack(feats["rgb"])
+            total += float(loss(policy(feats), LossContext(b[LABEL])).sum())
+    return total / len(frames)
+
+
+def _eot_sample(k: int, gen: torch.Generator) -> dict[str, Any]:
+    u = lambda *shape: torch.rand(*shape, generator=gen)
+    return {"offset_px": (2 * u(k, 2) - 1) * EOT_JITTER_PX,
+            "alpha_scale": EOT_ALPHA_SCALE[0] + (EOT_ALPHA_SCALE[1] - EOT_ALPHA_SCALE[0]) * float(u(1)),
+            "sigma": EOT_BLUR_SIGMA_PX[0] + (EOT_BLUR_SIGMA_PX[1] - EOT_BLUR_SIGMA_PX[0]) * float(u(1)),
+            "brightness": 1 + EOT_BRIGHTNESS * (2 * float(u(1)) - 1)}
+
+
+def _apply_physical(rgb: Tensor, p: Mapping[str, Tensor], eot: Mapping[str, Any] | None = None) -> Tensor:
+    h, w = rgb.shape[-2:]
+    if eot is None:
+        return blend(rgb, **p)
+    masks = dot_masks(p["center"], p["alpha"] * eot["alpha_scale"], p["radius_px"], p["beta"], h, w,
+                      offset_px=eot["offset_px"].to(rgb.device, rgb.dtype))
+    masks = gaussian_blur_masks(masks, eot["sigma"])
+    return blend_masks(rgb, masks, (p["color"] * eot["brightness"]).clamp(0.0, 1.0))
+
+
+# ---------------------------------------------------------------------- the attacks
+@register_attack
+class Dot(Attack):
+    """The universal translucent lens sticker (see the module docstring)."""
+
+    name = "dot"
+    Config = DotConfig
+
+    def __init__(self, config: DotConfig):
+        super().__init__(config)
+        self.sticker: Sticker | None = Sticker.from_dict(config.sticker) if config.sticker is not None else None
+        self.fit_result: FitResult | None = None
+        self.data: dict[str, Any] | None = None  # description of the fitting frames
+        self.record: dict[str, Any] | None = None  # the JSON this sticker was loaded from
+        self.preview_frame: Tensor | None = None  # a held-out camera frame (3, H, W) for the preview
+        if config.path is not None:
+            try:
+                self.record = read_sticker_json(config.path)
+            except ValueError:
+                self.record = None  # a worker given the inline sticker need not have the file
+
+    @property
+    def tag(self) -> str:
+        return f"dot[{self.config.preset}{',beta' if self.config.optimize_beta else ''}]"
+
+    def bounds(self, height: int) -> Bounds:
+        return dot_bounds(self.config.preset, height, self.config.optimize_beta)
+
+    def sticker_for_size(self, height: int, width: int) -> Sticker:
+        """The sticker (the initial grid at this size when none is fitted or given)."""
+        if self.sticker is None:
+            return Sticker.initial(self.config.n_dots, self.bounds(height), (height, width))
+        return self.sticker
+
+    def apply(self, rgb: Tensor) -> Tensor:
+        """The sticker over ``rgb`` (B, 3, H, W) in [0, 1]."""
+        with torch.no_grad():
+            return self.sticker_for_size(*rgb.shape[-2:]).apply(rgb.detach())
+
+    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+        return self.apply(feats["rgb"])
+
+    def _set_sticker(self, sticker: Sticker) -> None:
+        d = sticker.to_dict()
+        self.sticker = Sticker.from_dict(d)  # exactly what the config (and so to_spec) rebuilds
+        self.config = dataclasses.replace(self.config, sticker=d)
+
+    def fit(self, policy: nn.Module, frames: FrameSet | Mapping[str, Tensor], *, held_out: FrameSet | Mapping[str, Tensor] | None = None,
+            held_out_fraction: float = 0.2, epochs: int = 5, batch: int = 32, lr: float = 1e-2, eot: bool = False,
+            seed: int = 0, grad_clip: float = 1.0, progress: bool = False) -> FitResult:
+        """Fit one sticker for all ``frames``: Adam (``lr`` on u, cosine decay to lr/10, gradient-norm
+        clip ``grad_clip``) ascending the mean expert_l1 objective in batches of ``batch``, from the
+        current sticker (the initial grid when none). ``held_out`` (default: a route-disjoint
+        ``held_out_fraction`` of ``frames``) is evaluated before and after every epoch; the best
+        epoch's sticker is kept. ``eot`` draws per batch a centre jitter of +-2 px per dot, an
+        opacity scale U[0.8, 1], a mask blur sigma U[0, 1] px and a colour brightness 1 +- 10%.
+        The policy is frozen (eval mode, no weight gradients)."""
+        frames = _as_frames(frames)
+        if held_out is None:
+            frames, held_out = frames.split(held_out_fraction, seed)
+        held_out = _as_frames(held_out)
+        if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
+            raise ValueError(f"epochs must be a positive integer, got {epochs!r}")
+        h, w = frames.image_size
+        if held_out.image_size != (h, w):
+            raise ValueError(f"fit frames are {h}x{w} but held-out frames {held_out.image_size}")
+        bounds = self.bounds(h)
+        start = self.sticker_for_size(h, w)
+        param = DotParametrisation(start, bounds)
+        if not param.free():
+            raise ValueError(f"preset {self.config.preset!r} fixes every parameter; nothing to fit")
+        dev = _device(policy)
+        param = param.to(dev)
+        opt = torch.optim.Adam(param.parameters(), lr=lr)
+        n_batches = math.ceil(len(frames) / batch)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs * n_batches, eta_min=lr / 10)
+        gen = torch.Generator().manual_seed(int(seed))
+        objective = _objective()
+        t0 = time.perf_counter()
+        initial = held_out_objective(policy, held_out, start.apply, batch=max(batch, 64))
+        curve = [{"epoch": 0, "train": None, "held_out": initial, "lr": lr, "wall_s": time.perf_counter() - t0}]
+        best, best_epoch, best_sticker = -math.inf, 0, start
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=epochs * n_batches, desc=f"dot fit {getattr(policy, 'name', '')}".strip(), unit="batch",
+                       leave=False)
+            bar.set_postfix(held_out=f"{initial:.3f}")
+        with frozen(policy):
+            for epoch in range(1, epochs + 1):
+                total, count = 0.0, 0
+                for b in frames.batches(batch, generator=gen):
+                    b = {k: v.to(dev) for k, v in b.items()}
+                    feats = {k: b[k] for k in FEATURE_KEYS}
+                    p = param()
+                    feats["rgb"] = _apply_physical(feats["rgb"], p, _eot_sample(start.n_dots, gen) if eot else None)
+                    value = objective(policy(feats), LossContext(b[LABEL])).mean()
+                    if not torch.isfinite(value):
+                        raise FloatingPointError(f"dot fit: the objective became {float(value)} at epoch {epoch}")
+                    opt.zero_grad(set_to_none=True)
+                    (-value).backward()
+                    torch.nn.utils.clip_grad_norm_(list(param.parameters()), grad_clip)
+                    opt.step()
+                    sched.step()
+                    total += float(value.detach()) * len(b[LABEL])
+                    count += len(b[LABEL])
+                    if bar is not None:
+                        bar.update(1)
+                current = param.sticker()
+                val = held_out_objective(policy, held_out, current.apply, batch=max(batch, 64))
+                curve.append({"epoch": epoch, "train": total / count, "held_out": val, "lr": float(opt.param_groups[0]["lr"]),
+                              "wall_s": time.perf_counter() - t0})
+                if val > best:
+                    best, best_epoch, best_sticker = val, epoch, current
+                if bar is not None:
+                    bar.set_postfix(held_out=f"{val:.3f}", best=f"{best:.3f}", init=f"{initial:.3f}")
+        if bar is not None:
+            bar.close()
+        self._set_sticker(Sticker(best_sticker.image_size, **{k: v.cpu() for k, v in best_sticker.tensors().items()}))
+        settings = {"epochs": epochs, "batch": batch, "lr": lr, "lr_schedule": "cosine to lr/10", "optimizer": "adam",
+                    "eot": bool(eot), "seed": int(seed), "grad_clip": grad_clip, "threads": torch.get_num_threads(),
+                    "loss": "expert_l1", "label": LABEL, "fitted": param.free()}
+        self.fit_result = FitResult(curve, initial, best, best_epoch, time.perf_counter() - t0, len(frames), len(held_out), settings)
+        self.data = {"fit": frames.description, "held_out": held_out.description}
+        self.preview_frame = held_out.batch(slice(0, 1))["rgb"][0]
+        return self.fit_result
+
+    # ------------------------------------------------------------------ files
+    def to_record(self, **extra: Any) -> dict[str, Any]:
+        """The JSON record of this sticker (what :meth:`save` writes)."""
+        if self.sticker is None:
+            raise ValueError("this dot attack has no sticker yet (fit it, or give sticker= / path=)")
+        h, w = self.sticker.image_size
+        fr = self.fit_result
+        rec: dict[str, Any] = {
+            "format": FORMAT, "attack": self.name, "tag": self.tag, "n_dots": self.config.n_dots, "preset": self.config.preset,
+            "optimize_beta": self.config.optimize_beta, "image_size": [h, w], "bounds": self.bounds(h).to_dict(),
+            "units": {"center": "row, col in [0, 1] of (H - 1, W - 1) px", "color": "RGB in [0, 1]", "alpha": "opacity",
+                      "radius_px": "px", "beta": "exponent on the normalised squared distance"},
+            "sticker": self.sticker.to_dict(), "loss": "expert_l1", "label": LABEL,
+            "held_out_loss": fr.held_out if fr else None, "initial_held_out_loss": fr.initial_held_out if fr else None,
+            "data": self.data, "fit": fr.to_dict() if fr else None,
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        }
+        if fr is None and self.record is not None:  # re-saving a loaded sticker keeps its provenance
+            for k in ("held_out_loss", "initial_held_out_loss", "data", "fit", "model", "controls", "command"):
+                if k in self.record:
+                    rec[k] = self.record[k]
+        rec.update(extra)
+        return rec
+
+    def save(self, path: str | Path, *, frame: Tensor | None = None, **extra: Any) -> Path:
+        """Write the sticker JSON to ``path`` (parameters in physical units, image size, K, bounds,
+        preset, loss, data, fit curve and final held-out loss; ``extra`` adds fields such as
+        ``model`` and ``controls``), ``<stem>.png`` (the sticker over grey and over a camera frame)
+        and ``<stem>_loss.png`` (the loss curve, when fitted)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec = self.to_record(**extra)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(rec, indent=1) + "\n")
+        tmp.replace(path)
+        self.record = rec
+        self.config = dataclasses.replace(self.config, path=str(path))
+        _plot_preview(self, path.with_suffix(".png"), frame if frame is not None else self.preview_frame)
+        curve = (rec.get("fit") or {}).get("curve")
+        if curve:
+            _plot_curve(curve, path.with_name(f"{path.stem}_loss.png"), title=f"{self.tag} {(rec.get('model') or {}).get('name', '')}")
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> Dot:
+        """A sticker :meth:`save` wrote (its record in ``.record``)."""
+        return cls(DotConfig(path=str(path)))
+
+    def __repr__(self) -> str:
+        c = self.config
+        s = "None" if self.sticker is None else f"<{self.sticker.n_dots} dots, {self.sticker.image_size[0]}x{self.sticker.image_size[1]}>"
+        return f"Dot(n_dots={c.n_dots}, preset={c.preset!r}, optimize_beta={c.optimize_beta}, sticker={s}, path={c.path!r})"
+
+
+@register_attack
+class RandomDots(Attack):
+    """The control: K dots with centres and colours uniform in [0, 1], alpha, r (and beta) uniform
+    in dot's bounds; a new sticker at every ``reset(seed)``, drawn from the attack's generator."""
+
+    name = "random_dots"
+    Config = RandomDotsConfig
+
+    def __init__(self, config: RandomDotsConfig):
+        super().__init__(config)
+        self.sticker: Sticker | None = None
+
+    @property
+    def tag(self) -> str:
+        return f"random_dots[{self.config.preset}{',beta' if self.config.optimize_beta else ''}]"
+
+    def bounds(self, height: int) -> Bounds:
+        return dot_bounds(self.config.preset, height, self.config.optimize_beta)
+
+    def reset(self, seed: int) -> None:
+        super().reset(seed)
+        self.sticker = None
+
+    def sample(self, height: int, width: int) -> Sticker:
+        """Draw a sticker for an H x W image from the attack's generator (and keep it)."""
+        k, b, g = self.config.n_dots, self.bounds(height), self.generator
+
+        def uniform(name: str, *shape: int) -> Tensor:
+            lo, hi = b.of(name)
+            return lo + (hi - lo) * torch.rand(*shape, generator=g)
+
+        self.sticker = Sticker((int(height), int(width)), uniform("center", k, 2), uniform("color", k, 3),
+                               uniform("alpha", k), uniform("radius_px", k), uniform("beta", k))
+        return self.sticker
+
+    def apply(self, rgb: Tensor) -> Tensor:
+        h, w = rgb.shape[-2:]
+        if self.sticker is None or self.sticker.image_size != (h, w):
+            self.sample(h, w)
+        with torch.no_grad():
+            return self.sticker.apply(rgb.detach())
+
+    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+        return self.apply(feats["rgb"])
+
+
+# ---------------------------------------------------------------------- controls, plots, the zoo stickers
+def compare(policy: nn.Module, held_out: FrameSet | Mapping[str, Tensor], dot: Dot, *, n_random: int = 5, seed: int = 0,
+            batch: int = 64) -> dict[str, Any]:
+    """Held-out expert_l1 objective (m) of clean frames, the initial grid, the sticker and
+    ``n_random`` random-dot stickers at the same bounds (seeds ``seed .. seed + n_random - 1``)."""
+    held_out = _as_frames(held_out)
+    init = Dot(dataclasses.replace(dot.config, sticker=None, path=None))
+    rnd = RandomDots(RandomDotsConfig(dot.config.n_dots, dot.config.preset, dot.config.optimize_beta))
+    randoms = []
+    for i in range(n_random):
+        rnd.reset(seed + i)
+        randoms.append(held_out_objective(policy, held_out, rnd.apply, batch))
+    return {"clean": held_out_objective(policy, held_out, None, batch),
+            "initial": held_out_objective(policy, held_out, init.apply, batch),
+            "fitted": held_out_objective(policy, held_out, dot.apply, batch),
+            "random": randoms, "random_mean": float(np.mean(randoms)) if randoms else None,
+            "random_std": float(np.std(randoms)) if randoms else None, "random_seeds": [seed + i for i in range(n_random)],
+            "held_out_frames": len(held_out), "loss": "expert_l1 (mean |w - w*|, m)"}
+
+
+def _plot_preview(dot: Dot, path: Path, frame: Tensor | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = dot.sticker
+    h, w = s.image_size
+    grey = s.apply(torch.full((1, 3, h, w), 0.5))[0]
+    panels = [("sticker over grey 0.5", grey)]
+    if frame is not None and tuple(frame.shape[-2:]) == (h, w):
+        panels += [("clean camera frame", frame), ("with the sticker", s.apply(frame[None].float())[0])]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(6.4, 2.9 * len(panels)))
+    for ax, (title, img) in zip(np.atleast_1d(axes), panels):
+        ax.imshow(img.permute(1, 2, 0).clamp(0, 1).numpy(), interpolation="nearest")
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    rec = dot.record or {}
+    fig.suptitle(f"{dot.tag} {(rec.get('model') or {}).get('name', '')}  {h}x{w} px, {s.n_dots} dots", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_curve(curve: list[dict[str, Any]], path: Path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ep = [c["epoch"] for c in curve]
+    ax.plot(ep, [c["held_out"] for c in curve], "o-", label="held-out")
+    tr = [(c["epoch"], c["train"]) for c in curve if c["train"] is not None]
+    if tr:
+        ax.plot(*zip(*tr), "s--", label="fit (mean over the epoch)")
+    ax.set_xlabel("epoch (0 = initial grid)")
+    ax.set_ylabel("expert_l1 objective, m")
+    ax.set_title(title.strip(), fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _model_info(model_name: str, policy: Any = None) -> dict[str, Any]:
+    from robustdrive.models import _zoo
+
+    card = _zoo.read_card(model_name) or {}
+    return {"name": model_name, "sha256": card.get("sha256"), "preset": card.get("preset"),
+            "parameters": card.get("parameters", getattr(policy, "num_parameters", lambda: None)())}
+
+
+def stale_reason(path: str | Path) -> str | None:
+    """Why the sticker at ``path`` no longer matches its model's weights (None when it does, or
+    when the model has no card)."""
+    rec = read_sticker_json(path)
+    model = rec.get("model") or {}
+    if not model.get("name"):
+        return None
+    from robustdrive.models import _zoo
+
+    card = _zoo.read_card(model["name"])
+    if card is None or card.get("sha256") == model.get("sha256"):
+        return None
+    return (f"{path} was fitted to {model['name']} weights {str(model.get('sha256'))[:12]}, the zoo now holds "
+            f"{str(card.get('sha256'))[:12]}")
+
+
+def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "data/train", max_frames: int = 3000,
+                epochs: int = 5, batch: int = 32, lr: float = 1e-2, eot: bool = False, seed: int = 0,
+                held_out_fraction: float = 0.2, n_random: int = 5, n_dots: int = 9, preset: str = "pcsg",
+                optimize_beta: bool = False, threads: int | None = None, progress: bool = True) -> Path:
+    """Fit a sticker to zoo model ``model_name`` on ``max_frames`` frames of ``data_dir`` (a
+    route-disjoint ``held_out_fraction`` held out), measure the controls (:func:`compare`) and save
+    it to ``out`` (JSON + PNGs). ``threads`` sets torch's CPU threads."""
+    from robustdrive.models import load_model
+
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    t0 = time.perf_counter()
+    policy = load_model(model_name)
+    frames = load_frames(data_dir, max_frames=max_frames, seed=seed, progress=progress)
+    fit_frames, held = frames.split(held_out_fraction, seed)
+    dot = Dot(DotConfig(n_dots=n_dots, preset=preset, optimize_beta=optimize_beta))
+    res = dot.fit(policy, fit_frames, held_out=held, epochs=epochs, batch=batch, lr=lr, eot=eot, seed=seed, progress=progress)
+    controls = compare(policy, held, dot, n_random=n_random, seed=seed)
+    command = (f"python -m robustdrive.attacks.dot fit --model {model_name} --data {data_dir} --frames {max_frames} "
+               f"--epochs {epochs} --batch {batch} --lr {lr:g} --seed {seed} --random {n_random} --preset {preset} "
+               f"--n-dots {n_dots}{' --eot' if eot else ''}{' --optimize-beta' if optimize_beta else ''}"
+               f"{f' --threads {threads}' if threads else ''}")
+    path = dot.save(out, model=_model_info(model_name, policy), controls=controls, command=command,
+                    wall_s={"fit": res.wall_s, "total": time.perf_counter() - t0})
+    return path
+
+
+def sticker_for(model_name: str, *, data_dir: str | Path = "data/train", dots_dir: str | Path | None = None,
+                refit: bool = False, progress: bool = True, **fit_kw: Any) -> Path:
+    """The sticker JSON of zoo model ``model_name``: ``<dots_dir>/<model>.json`` (default the
+    committed ``robustdrive/attacks/dots/``) if it exists and ``refit`` is off (a warning if the
+    model's weights changed since), else fitted now on ``data_dir`` (:func:`fit_sticker`, with
+    ``fit_kw``) and cached there. ``create_attack("dot", path=str(sticker_for(m)))`` attacks with it."""
+    path = Path(dots_dir if dots_dir is not None else DOTS_DIR) / f"{model_name}.json"
+    if path.is_file() and not refit:
+        reason = stale_reason(path)
+        if reason:
+            warnings.warn(f"{reason}; refit with: python -m robustdrive.attacks.dot fit --model {model_name} --refit",
+                          stacklevel=2)
+        return path
+    return fit_sticker(model_name, path, data_dir=data_dir, progress=progress, **fit_kw)
+
+
+def summary_rows(paths: Sequence[str | Path] | None = None) -> list[dict[str, Any]]:
+    """One row per sticker JSON (default: the committed ones): held-out objective of clean frames,
+    the initial grid, random dots (mean of 5) and the fitted sticker, with fit time and staleness."""
+    paths = sorted(DOTS_DIR.glob("*.json")) if not paths else [Path(p) for p in paths]
+    rows = []
+    for p in paths:
+        rec = read_sticker_json(p)
+        c = rec.get("controls") or {}
+        fit = rec.get("fit") or {}
+        rows.append({"sticker": Path(p).name, "model": (rec.get("model") or {}).get("name"), "tag": rec.get("tag"),
+                     "clean": c.get("clean"), "initial": c.get("initial", rec.get("initial_held_out_loss")),
+                     "random_mean": c.get("random_mean"), "random_std": c.get("random_std"),
+                     "fitted": c.get("fitted", rec.get("held_out_loss")), "best_epoch": fit.get("best_epoch"),
+                     "fit_s": fit.get("wall_s"), "frames": fit.get("fit_frames"), "held_out_frames": fit.get("held_out_frames"),
+                     "stale": stale_reason(p)})
+    return rows
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m robustdrive.attacks.dot {fit,show}`` (the top-level CLI's ``attack --method dot``
+    calls :func:`sticker_for`)."""
+    ap = argparse.ArgumentParser(prog="python -m robustdrive.attacks.dot", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    f = sub.add_parser("fit", help="fit (and cache) the sticker of zoo models")
+    f.add_argument("--model", nargs="+", required=True)
+    f.add_argument("--data", default="data/train")
+    f.add_argument("--out", default=None, help=f"sticker directory (default {DOTS_DIR})")
+    f.add_argument("--frames", type=int, default=3000, help="frames read from --data (20%% of the routes held out)")
+    f.add_argument("--epochs", type=int, default=5)
+    f.add_argument("--batch", type=int, default=32)
+    f.add_argument("--lr", type=float, default=1e-2)
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--random", type=int, default=5, help="random-dot control stickers measured on the held-out frames")
+    f.add_argument("--preset", default="pcsg", choices=PRESETS)
+    f.add_argument("--n-dots", type=int, default=9)
+    f.add_argument("--eot", action="store_true")
+    f.add_argument("--optimize-beta", action="store_true")
+    f.add_argument("--threads", type=int, default=1)
+    f.add_argument("--refit", action="store_true", help="fit even where a sticker exists")
+    s = sub.add_parser("show", help="held-out objective of stickers: fitted vs initial vs random dots")
+    s.add_argument("paths", nargs="*")
+    args = ap.parse_args(argv)
+    if args.cmd == "fit":
+        for m in args.model:
+            t0 = time.perf_counter()
+            path = sticker_for(m, data_dir=args.data, dots_dir=args.out, refit=args.refit, max_frames=args.frames,
+                               epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed, n_random=args.random,
+                               preset=args.preset, n_dots=args.n_dots, eot=args.eot, optimize_beta=args.optimize_beta,
+                               threads=args.threads)
+            print(f"{m}: {path} ({time.perf_counter() - t0:.0f} s)", flush=True)
+        args.paths = [Path(args.out or DOTS_DIR) / f"{m}.json" for m in args.model]
+    rows = summary_rows(args.paths)
+    fmt = lambda v: "-" if v is None else f"{v:.4f}"
+    print(f"{'model':<18} {'clean':>7} {'initial':>8} {'random':>15} {'fitted':>7} {'epoch':>5} {'fit_s':>6}  held-out expert_l1, m")
+    for r in rows:
+        rnd = f"{fmt(r['random_mean'])}+-{fmt(r['random_std'])}" if r["random_mean"] is not None else "-"
+        fit_s = "-" if r["fit_s"] is None else f"{r['fit_s']:.0f}"
+        print(f"{r['model']!s:<18} {fmt(r['clean']):>7} {fmt(r['initial']):>8} {rnd:>15} {fmt(r['fitted']):>7} "
+              f"{r['best_epoch']!s:>5} {fit_s:>6}" + (f"  STALE: {r['stale']}" if r["stale"] else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
