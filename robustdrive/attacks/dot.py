@@ -126,6 +126,7 @@ class Sticker:
     alpha: Tensor  # (K,) opacity
     radius_px: Tensor  # (K,) px
     beta: Tensor  # (K,) falloff exponent
+    _masks: dict = field(default_factory=dict, repr=False, compare=False)  # (device, dtype) -> (masks, colours), see apply
 
     @property
     def n_dots(self) -> int:
@@ -182,7 +183,12 @@ class Sticker:
         if tuple(rgb.shape[-2:]) != self.image_size:
             raise ValueError(f"the sticker was made for {self.image_size[0]}x{self.image_size[1]} images, "
                              f"got {rgb.shape[-2]}x{rgb.shape[-1]}; fit one for this camera")
-        return blend(rgb, **{k: v.to(rgb.device, rgb.dtype) for k, v in self.tensors().items()})
+        key = (rgb.device, rgb.dtype)
+        if key not in self._masks:  # the masks are the same for every frame: compute them once (without a graph)
+            t = {k: v.detach().to(rgb.device, rgb.dtype) for k, v in self.tensors().items()}
+            self._masks[key] = (dot_masks(t["center"], t["alpha"], t["radius_px"], t["beta"], *self.image_size), t["color"])
+        masks, color = self._masks[key]
+        return blend_masks(rgb, masks, color)
 
 
 def dot_masks(center: Tensor, alpha: Tensor, radius_px: Tensor, beta: Tensor, height: int, width: int, *,
