@@ -73,9 +73,10 @@ def list_grids() -> list[str]:
     return list(GRIDS)
 
 
-def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None = None) -> list[Cell]:
+def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None = None,
+               attacks: list[str] | None = None) -> list[Cell]:
     """The distinct cells of grid ``name`` (a cell in two tables runs once), optionally on another
-    ``suite`` or restricted to ``models``."""
+    ``suite`` or restricted to ``models`` and to ``attacks`` (names; "clean" for the clean cells)."""
     if name not in GRIDS:
         raise ValueError(f"unknown grid {name!r}; valid grids: {', '.join(GRIDS)}")
     out, seen = [], set()
@@ -83,6 +84,8 @@ def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None 
         if suite:
             c = Cell(c.table, c.model, suite, c.attack)
         if models and c.model not in models:
+            continue
+        if attacks and (c.attack["name"] if c.attack else "clean") not in attacks:
             continue
         key = (c.model, c.suite, json.dumps(c.attack, sort_keys=True))
         if key not in seen:
@@ -109,19 +112,21 @@ class GridResult:
 
 
 def run_grid(name: str, out: str | Path, *, reps: int = 3, seed: int = 0, max_routes: int | None = None,
-             suite: str | None = None, models: list[str] | None = None, executor: str = "process",
+             suite: str | None = None, models: list[str] | None = None, attacks: list[str] | None = None,
+             executor: str = "process",
              workers: int | None = None, address: str | None = None, train_missing: bool = True,
              data: str = "data/train", progress: bool = True, log: Callable[[str], None] = print) -> GridResult:
     """Run every cell of grid ``name`` into ``out`` (see the module docstring). A model without a
     checkpoint is trained first with the zoo's recipe when ``train_missing`` (on ``data``), and
-    skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite."""
+    skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite; ``suite``,
+    ``models`` and ``attacks`` narrow the grid (:func:`grid_cells`)."""
     from robustdrive.attacks import create_attack
     from robustdrive.models import load_model
     from robustdrive.models._zoo import MissingCheckpointError
     from robustdrive.sim.routes import load_suite
 
     out = Path(out)
-    cells = grid_cells(name, suite=suite, models=models)
+    cells = grid_cells(name, suite=suite, models=models, attacks=attacks)
     result = GridResult(cells)
     missing: dict[str, str] = {}
     for i, cell in enumerate(cells, 1):

@@ -42,3 +42,9 @@ def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path):
     assert episodes.read_text() == before, "a rerun must not drive the finished episodes again"
     assert again.run_dirs == first.run_dirs
     assert again.runs[0].results[0].to_dict() == first.runs[0].results[0].to_dict()
+
+
+def test_a_grid_narrows_to_attacks_and_models():
+    cells = grid_cells("attacks", suite="smoke", models=["pcsg"], attacks=["clean", "fgsm", "random_dots"])
+    assert [(c.model, c.suite, c.attack["name"] if c.attack else "clean") for c in cells] == [
+        ("pcsg", "smoke", "clean"), ("pcsg", "smoke", "fgsm"), ("pcsg", "smoke", "random_dots")]
