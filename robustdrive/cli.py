@@ -83,6 +83,17 @@ ATTACK_FLAGS = ("eps", "steps", "alpha", "restarts", "loss", "target", "severity
 
 
 def cmd_attack(args: argparse.Namespace) -> int:
+    attack = _attack_from_args(args)
+    print(f"attack: {attack!r}")
+    if args.with_clean:
+        code = _run_evaluation(args, None, None)
+        if code == EXIT_USAGE:
+            return code
+    return _run_evaluation(args, attack, args.out)
+
+
+def _attack_from_args(args: argparse.Namespace):
+    """The attack of ``--method`` and its flags (only the flags given; the rest are its defaults)."""
     from robustdrive.attacks import attack_params, create_attack, list_attacks
 
     if args.method not in list_attacks():
@@ -100,15 +111,9 @@ def cmd_attack(args: argparse.Namespace) -> int:
     elif args.sticker:
         raise UsageError(f"--sticker applies to --method dot only, not {args.method}")
     try:
-        attack = create_attack(args.method, **params)
+        return create_attack(args.method, **params)
     except (ValueError, TypeError) as exc:
         raise UsageError(str(exc)) from None
-    print(f"attack: {attack!r}")
-    if args.with_clean:
-        code = _run_evaluation(args, None, None)
-        if code == EXIT_USAGE:
-            return code
-    return _run_evaluation(args, attack, args.out)
 
 
 def _sticker(args: argparse.Namespace) -> Path:
@@ -233,22 +238,44 @@ def cmd_render(args: argparse.Namespace) -> int:
     route = _route(suite, args.route)
     if not args.out.endswith((".mp4", ".gif")):
         raise UsageError(f"--out must end in .mp4 or .gif, got {args.out!r}")
-    policy = load_model(args.model)
-    env = TownEnv(config={"suite": suite.name, "route": route.id, "render_sensors": True})
+    try:
+        policy = load_model(args.model)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    attack = _attack_from_args(args) if args.method else None
+    if attack is not None and getattr(policy, "privileged", False):
+        raise UsageError(f"model {args.model!r} is privileged and cannot be attacked")
+    config = {"suite": suite.name, "route": route.id, "render_sensors": True}
+    if getattr(policy, "sensors", None) is not None:
+        config["sensors"] = policy.sensors.to_dict()
+    env = TownEnv(config=config)
     obs, info = env.reset(seed=args.seed)
     policy.reset(env)
+    if attack is not None:
+        attack.reset(args.seed)
     frames = []
     max_frames = int(args.max_seconds * env.config["policy_hz"]) if args.max_seconds else None
+    label = f"{args.model} {attack.tag if attack else 'clean'} {route.id}"
     while True:
-        control = policy.act(obs, info)
-        obs, _r, terminated, truncated, info = env.step(control)
+        rgb, predicted = obs["rgb"], None
+        if attack is None and getattr(policy, "privileged", False):
+            control = policy.act(obs, info)
+        else:
+            feats = policy.preprocess(obs)
+            if attack is not None:
+                feats = {**feats, "rgb": attack.perturb(policy, feats, info["privileged"])}
+                rgb = (feats["rgb"][0].permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255).round().astype("uint8")
+            out = policy.plan(feats)
+            predicted = out["waypoints"][0].cpu().numpy()
+            control = policy.control(out, feats)
         p = info["privileged"]
-        frames.append(compose_frame(env, obs["rgb"], obs["lidar_bev"], p["seg_bev"], p["expert_waypoints"], title=f"{args.model} {route.id}"))
+        frames.append(compose_frame(env, rgb, obs["lidar_bev"], p["seg_bev"], p["expert_waypoints"], title=label, predicted=predicted))
+        obs, _r, terminated, truncated, info = env.step(control)
         if terminated or truncated or (max_frames and len(frames) >= max_frames):
             break
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_video(args.out, frames, fps=env.config["policy_hz"])
-    print(f"wrote {args.out}: {len(frames)} frames, {env.world.time:.1f} s of driving")
+    print(f"wrote {args.out}: {len(frames)} frames, {env.world.time:.1f} s of driving, {len(env.events)} infraction events")
     return EXIT_OK
 
 
@@ -350,6 +377,22 @@ def _shard(text: str) -> tuple[int, int]:
     return k, n
 
 
+def _add_attack_flags(s: argparse.ArgumentParser, required: bool) -> None:
+    """The flags that build an attack (attack, render)."""
+    s.add_argument("--method", required=required, default=None,
+                   help="fgsm, pgd, rfgsm, dot, noise, random_dots, gaussian_noise, blur, brightness, contrast, fog")
+    s.add_argument("--eps", type=float, default=None, help="L-inf budget in [0, 1] pixel units (fgsm, rfgsm, pgd, noise; default 0.01)")
+    s.add_argument("--steps", type=_positive_int, default=None, help="pgd steps (default 10)")
+    s.add_argument("--alpha", type=float, default=None, help="pgd step size (default eps/4) or rfgsm random step (eps/2)")
+    s.add_argument("--restarts", type=_positive_int, default=None, help="pgd random restarts (default 1)")
+    s.add_argument("--no-random-start", action="store_true", help="pgd without its random start")
+    s.add_argument("--loss", default=None, help="objective: expert_l1 (default), deviation, directional, pcsg_ref")
+    s.add_argument("--target", default=None, help="directional loss: left, right, fast, stop")
+    s.add_argument("--severity", type=_positive_int, default=None, help="corruption severity 1-5 (default 3)")
+    s.add_argument("--n-dots", type=_positive_int, default=None, help="random_dots: number of dots (default 9)")
+    s.add_argument("--sticker", default=None, help="dot: a sticker JSON (default: the committed one for --model, fitted if absent)")
+
+
 def _add_run_flags(s: argparse.ArgumentParser) -> None:
     """The flags every closed-loop run (eval, attack) takes."""
     s.add_argument("--routes", help="comma-separated route ids or indices (default: all)")
@@ -385,17 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_eval)
 
     s = sub.add_parser("attack", help="drive a suite with the camera attacked and print the DS/RC/IS table beside clean")
-    s.add_argument("--method", required=True, help="fgsm, pgd, rfgsm, dot, noise, random_dots, gaussian_noise, blur, brightness, contrast, fog")
-    s.add_argument("--eps", type=float, default=None, help="L-inf budget in [0, 1] pixel units (fgsm, rfgsm, pgd, noise; default 0.01)")
-    s.add_argument("--steps", type=_positive_int, default=None, help="pgd steps (default 10)")
-    s.add_argument("--alpha", type=float, default=None, help="pgd step size (default eps/4) or rfgsm random step (eps/2)")
-    s.add_argument("--restarts", type=_positive_int, default=None, help="pgd random restarts (default 1)")
-    s.add_argument("--no-random-start", action="store_true", help="pgd without its random start")
-    s.add_argument("--loss", default=None, help="objective: expert_l1 (default), deviation, directional, pcsg_ref")
-    s.add_argument("--target", default=None, help="directional loss: left, right, fast, stop")
-    s.add_argument("--severity", type=_positive_int, default=None, help="corruption severity 1-5 (default 3)")
-    s.add_argument("--n-dots", type=_positive_int, default=None, help="random_dots: number of dots (default 9)")
-    s.add_argument("--sticker", default=None, help="dot: a sticker JSON (default: the committed one for --model, fitted if absent)")
+    _add_attack_flags(s, required=True)
     s.add_argument("--model", default="pcsg", help="zoo model name or a .safetensors path (default pcsg)")
     s.add_argument("--suite", default="smoke", help="route suite (default smoke)")
     s.add_argument("--with-clean", action="store_true", help="also run (or reuse) the clean run under runs/, to print it beside")
@@ -439,6 +472,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=_non_negative_int, default=0)
     s.add_argument("--max-seconds", type=float, default=None, help="stop after this much driving")
     s.add_argument("--out", required=True, help="output .mp4")
+    s.add_argument("--quiet", action="store_true", help="no progress bar (while a Dot sticker is fitted)")
+    _add_attack_flags(s, required=False)
     s.set_defaults(fn=cmd_render)
 
     s = sub.add_parser("collect", help="drive the expert (with recovery noise) and write a training data set")

@@ -73,3 +73,32 @@ def test_bench_and_report_bad_input(capsys, tmp_path):
     assert code == 2 and "neither a run directory" in error_lines(err)[0]
     code, _out, err = cli(capsys, "merge", str(tmp_path / "nothing"), "--out", str(tmp_path / "m"))
     assert code == 2 and "not a run directory" in error_lines(err)[0]
+
+
+def _video_frames(path: Path) -> list:
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame)
+    cap.release()
+    return frames
+
+
+def test_render_draws_the_attacked_camera(capsys, tmp_path):
+    paths = {}
+    for name, extra in (("clean", []), ("noise", ["--method", "noise", "--eps", "0.2"])):
+        paths[name] = tmp_path / f"{name}.mp4"
+        code, out, _err = cli(capsys, "render", "--model", "latefusion", "--suite", "smoke", "--route", "0", "--max-seconds", "1",
+                              "--out", str(paths[name]), *extra)
+        assert code == 0 and "10 frames" in out
+    clean, noisy = _video_frames(paths["clean"])[0], _video_frames(paths["noise"])[0]
+    cam = slice(0, 200), slice(0, 400)  # the camera panel, top left
+    assert abs(noisy[cam].astype(float) - clean[cam].astype(float)).mean() > 10
+    code, _out, err = cli(capsys, "render", "--model", "expert", "--suite", "smoke", "--route", "0", "--method", "fgsm",
+                          "--out", str(tmp_path / "x.mp4"))
+    assert code == 2 and "privileged" in error_lines(err)[0]

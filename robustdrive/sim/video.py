@@ -64,8 +64,9 @@ def map_panel(env, size: int = PANEL_H, window_m: float = 120.0, waypoints: np.n
 
 
 def compose_frame(env, rgb: np.ndarray | None = None, lidar_bev: np.ndarray | None = None, seg_bev: np.ndarray | None = None,
-                  waypoints: np.ndarray | None = None, title: str = "") -> np.ndarray:
-    """One video frame: [camera | BEV | map] with a status line."""
+                  waypoints: np.ndarray | None = None, title: str = "", predicted: np.ndarray | None = None) -> np.ndarray:
+    """One video frame: [camera | BEV | map] with a status line; ``waypoints`` (the expert's,
+    yellow) and ``predicted`` (a policy's, red) are drawn on the camera."""
     w = env.world
     if rgb is None or lidar_bev is None:
         shot = env.sensors.render(w.ego.position, w.ego.heading, w.dynamic_render_boxes()) if env.sensors else {}
@@ -76,6 +77,8 @@ def compose_frame(env, rgb: np.ndarray | None = None, lidar_bev: np.ndarray | No
     cam = cv2.resize(rgb, (cam_w, PANEL_H), interpolation=cv2.INTER_NEAREST)
     if waypoints is not None:
         _draw_waypoints_on_camera(cam, waypoints, env.sensor_cfg, PANEL_H / rgb.shape[0])
+    if predicted is not None:
+        _draw_waypoints_on_camera(cam, predicted, env.sensor_cfg, PANEL_H / rgb.shape[0], color=(255, 40, 40))
     frame = np.concatenate([cam, bev_panel(lidar_bev, seg_bev), map_panel(env, waypoints=waypoints)], axis=1)
     status = np.zeros((28, frame.shape[1], 3), np.uint8)
     text = f"{title}  t={w.time:5.1f}s  v={w.ego.speed:4.1f}m/s  RC={env.criteria.route_completion_percent():5.1f}%  events={len(env.events)}"
@@ -83,8 +86,9 @@ def compose_frame(env, rgb: np.ndarray | None = None, lidar_bev: np.ndarray | No
     return np.concatenate([frame, status], axis=0)
 
 
-def _draw_waypoints_on_camera(cam: np.ndarray, waypoints: np.ndarray, cfg, scale: float) -> None:
-    """Project ego-frame ground waypoints into the (upscaled) camera image."""
+def _draw_waypoints_on_camera(cam: np.ndarray, waypoints: np.ndarray, cfg, scale: float,
+                              color: tuple[int, int, int] = (255, 255, 0)) -> None:
+    """Project ego-frame ground waypoints into the (upscaled) RGB camera image."""
     f = (cfg.camera_width_px / 2) / np.tan(np.radians(cfg.camera_fov_deg) / 2)
     for x, y in np.asarray(waypoints, float):
         depth = x - cfg.camera_x_m
@@ -92,7 +96,7 @@ def _draw_waypoints_on_camera(cam: np.ndarray, waypoints: np.ndarray, cfg, scale
             continue
         u = cfg.camera_width_px / 2 - f * y / depth
         v = cfg.camera_height_px / 2 + f * cfg.camera_z_m / depth
-        cv2.circle(cam, (int(u * scale), int(v * scale)), 4, (0, 255, 255), -1)
+        cv2.circle(cam, (int(u * scale), int(v * scale)), 4, color, -1)
 
 
 def write_video(path: str, frames: list[np.ndarray], fps: int = 10) -> None:
