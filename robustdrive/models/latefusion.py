@@ -4,6 +4,12 @@ concat(x, target) as TransFuser cvpr2021's ``late_fusion``; L1 to the expert's w
 
 TransFuser's own LateFusion sums the pooled vectors and uses no speed; ``fusion="sum"`` with
 ``use_speed=False`` gives that variant.
+
+With the speed input, behaviour cloning learns "standing -> keep standing" (a quarter of the frames
+stand, 3% pull away) and the policy never leaves its first red light. The cpu and paper presets
+therefore train with ``speed_dropout`` 0.5 (the speed input is 0 m/s in half of the training
+samples, so the camera and LiDAR have to tell when to go) and ``pullaway_repeat`` 4 (the
+pull-away frames four times an epoch); see robustdrive.training.trainer.
 """
 
 from __future__ import annotations
@@ -36,6 +42,9 @@ class LateFusionConfig:
     use_speed: bool = True  # append the speed to the fused vector
     join_dims: tuple[int, ...] = (128, 64)  # fusion MLP widths; last = GRU hidden (paper 256, 128, 64)
     controller: PIDConfig = field(default_factory=PIDConfig.latefusion)
+    # training recipe against inertia (read by robustdrive.training.trainer; driving always sees the true speed):
+    speed_dropout: float = 0.5  # P(a training sample's speed input is replaced by 0 m/s)
+    pullaway_repeat: int = 4  # visits per epoch of the frames where the expert pulls away from standstill
 
 
 PAPER = {"image_encoder": "resnet34", "lidar_encoder": "resnet18", "feat_dim": 512, "join_dims": (256, 128, 64)}

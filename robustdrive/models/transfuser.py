@@ -62,6 +62,9 @@ class TransFuserConfig:
     bev_class_weights: tuple[float, ...] = (1.0, 1.0, 3.0, 1.0)  # objects x3 (TransFuser+ [1, 1, 3])
     detect_classes: tuple[int, ...] = (0,)  # box classes detected (TransFuser+: vehicles)
     controller: PIDConfig = field(default_factory=PIDConfig.transfuser)
+    # training recipe against inertia (read by robustdrive.training.trainer; driving always sees the true speed):
+    speed_dropout: float = 0.0  # P(a training sample's speed input is replaced by 0 m/s); transfuser: 0.5
+    pullaway_repeat: int = 1  # visits per epoch of the frames where the expert pulls away from standstill; transfuser: 4
 
 
 PAPER_TF = {"image_encoder": "resnet34", "lidar_encoder": "resnet18", "n_layer": 8, "image_anchors": (8, 8), "lidar_anchors": (8, 8),
@@ -263,8 +266,11 @@ def _build(name: str, preset: str, sensors: SensorConfig | Mapping[str, Any] | N
 
 @register_model
 def transfuser(preset: str = "cpu", sensors: SensorConfig | Mapping[str, Any] | None = None, **overrides: Any) -> TransFuser:
-    """TransFuser (cvpr2021): GPT fusion at four scales, summed features, GRU with x + target, TF21 PID."""
-    return _build("transfuser", preset, sensors, {}, PAPER_TF, PAPER_SENSORS_TF, overrides)
+    """TransFuser (cvpr2021): GPT fusion at four scales, summed features, GRU with x + target, TF21 PID;
+    trained with speed dropout 0.5 and the pull-away frames repeated 4x (its velocity embedding
+    otherwise teaches it to stay at standstill: inertia)."""
+    base = {"speed_dropout": 0.5, "pullaway_repeat": 4}
+    return _build("transfuser", preset, sensors, base, PAPER_TF, PAPER_SENSORS_TF, overrides)
 
 
 @register_model

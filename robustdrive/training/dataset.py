@@ -28,6 +28,8 @@ LABEL_KEYS = ("waypoints", "expert_waypoints", "seg_front", "seg_bev", "depth_fr
               "stop_sign", "headings", "boxes", "boxes_mask")
 SPLITS = ("train", "val", "all")
 N_COMMANDS = 4
+PULLAWAY_MAX_SPEED = 0.5  # m/s: a pull-away frame starts (nearly) at standstill ...
+PULLAWAY_MIN_AHEAD_M = 1.0  # ... and the expert's last waypoint (2 s ahead) is more than this far forward, m
 
 
 def split_routes(routes: list[str], val_fraction: float = 0.2, seed: int = 0) -> tuple[list[str], list[str]]:
@@ -69,6 +71,16 @@ def to_sample(raw: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         "boxes": t["boxes"].float(),
         "boxes_mask": t["boxes_mask"].bool(),
     }
+
+
+def is_pullaway(speed: np.ndarray | torch.Tensor, waypoints: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+    """Frames where the expert pulls away from standstill: ``speed < 0.5 m/s`` and its last waypoint
+    (2 s ahead) more than 1 m forward. ``speed`` (N,), ``waypoints`` (N, 4, 2); a bool mask (N,).
+
+    They are few (about 3% of the frames; a quarter of the frames stand still), and a policy with
+    a speed input learns "standing -> keep standing" from the rest (inertia, causal confusion):
+    the trainer can repeat them (``pullaway_repeat``) and reports its validation metrics on them."""
+    return (speed < PULLAWAY_MAX_SPEED) & (waypoints[..., -1, 0] > PULLAWAY_MIN_AHEAD_M)
 
 
 def photometric(rgb: torch.Tensor, strength: float = 0.2) -> torch.Tensor:
@@ -133,6 +145,13 @@ class DrivingDataset(Dataset):
         """Sample indices of each shard (for shard-aware samplers)."""
         return [range(int(a), int(b)) for a, b in zip(self._starts[:-1], self._starts[1:])]
 
+    def pullaway_mask(self) -> np.ndarray:
+        """Bool (len,): the frames where the expert pulls away from standstill (:func:`is_pullaway`)."""
+        if self._all is not None:
+            return np.asarray(is_pullaway(self._all["speed"], self._all["waypoints"]), bool)
+        parts = [is_pullaway(a["speed"], a["waypoints"]) for a in (self._read(i) for i in range(len(self.shards)))]
+        return np.concatenate(parts).astype(bool) if parts else np.zeros(0, bool)
+
     def _read(self, i: int) -> dict[str, np.ndarray]:
         s = self.shards[i]
         arrays, meta = read_shard(self.root / s["file"], self.sensors)
@@ -176,23 +195,34 @@ class ShardGroupedSampler(Sampler[int]):
     """A seeded shuffle that visits the shards in random groups of ``group`` and shuffles the frames
     within each group: with ``group`` at least the dataset's shard cache, every shard is decompressed
     once per epoch. ``group=None`` shuffles all frames together (for in-memory data).
-    Call :meth:`set_epoch` before each epoch for a new, reproducible order."""
+    ``repeats`` (ints >= 1, one per frame) visits frame i ``repeats[i]`` times per epoch
+    (oversampling, e.g. the pull-away frames). Call :meth:`set_epoch` before each epoch for a new,
+    reproducible order."""
 
-    def __init__(self, dataset: DrivingDataset, seed: int = 0, group: int | None = None) -> None:
+    def __init__(self, dataset: DrivingDataset, seed: int = 0, group: int | None = None,
+                 repeats: np.ndarray | None = None) -> None:
         self.ranges = dataset.shard_ranges()
         self.seed = seed
         self.group = group or max(1, len(self.ranges))
         self.epoch = 0
+        n = sum(len(r) for r in self.ranges)
+        if repeats is not None:
+            repeats = np.asarray(repeats, np.int64)
+            if repeats.shape != (n,) or (repeats < 1).any():
+                raise ValueError(f"repeats must hold one integer >= 1 per frame ({n}), got shape {repeats.shape}")
+        self.repeats = repeats
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
     def __len__(self) -> int:
-        return sum(len(r) for r in self.ranges)
+        return int(self.repeats.sum()) if self.repeats is not None else sum(len(r) for r in self.ranges)
 
     def __iter__(self) -> Iterator[int]:
         rng = np.random.default_rng([self.seed, self.epoch])
         order = rng.permutation(len(self.ranges))
         for g in range(0, len(order), self.group):
             idx = np.concatenate([np.arange(self.ranges[i].start, self.ranges[i].stop) for i in order[g : g + self.group]])
+            if self.repeats is not None:
+                idx = np.repeat(idx, self.repeats[idx])
             yield from (int(i) for i in rng.permutation(idx))

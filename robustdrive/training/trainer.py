@@ -10,7 +10,20 @@ weights as an uninterrupted run. The result is ``<out>/<name>.safetensors`` and 
 reads them (architecture from ``describe()``, plus data, command, timings and validation metrics;
 ``closed_loop`` is left null for the evaluation to fill).
 
-Validation metrics: the loss terms; waypoint ADE/FDE (m); and, for the outputs a model has,
+Inertia (causal confusion): a policy that reads its own speed learns "standing -> keep standing"
+from the many standstill frames, and then never pulls away at a green light. Two options of the
+training recipe break that shortcut: ``speed_dropout`` (the probability that a training sample's
+speed input is replaced by 0 m/s, so "speed 0" no longer implies "stand still" and the scene has to
+tell; the validation pass and driving see the true speed) and ``pullaway_repeat`` (the pull-away
+frames, :func:`~robustdrive.training.dataset.is_pullaway`, are visited that many times per epoch,
+as keyframe oversampling). Their defaults come from the model's config (fields of the same name,
+recorded in the card), a TrainConfig value overrides them; the card's ``training.recipe`` holds the
+values used.
+
+Validation metrics: the loss terms; waypoint ADE/FDE (m); on the pull-away frames (when the split
+has any) their ADE ``pullaway_ade_m`` and ``pullaway_go``, the share of them where the predicted
+last waypoint is more than 1 m ahead, and on the frames that stand and stay ``standstill_go``, the
+same share (false starts); and, for the outputs a model has,
 traffic-light accuracy (``out["light"]``: (B, 4) logits over none/red/yellow/green, or (B, 2) over
 not-red/red-or-yellow), stop-sign accuracy (``out["stop_sign"]``: a (B,) logit or (B, 2) logits)
 and segmentation mIoU (``out["seg_front"]``, ``out["seg_bev"]``: (B, 4, h, w) logits; labels are
@@ -30,6 +43,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -37,13 +51,15 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from robustdrive.models._zoo import save_checkpoint
-from robustdrive.training.dataset import INPUT_KEYS, DrivingDataset, ShardGroupedSampler
+from robustdrive.training.dataset import (INPUT_KEYS, PULLAWAY_MAX_SPEED, PULLAWAY_MIN_AHEAD_M, DrivingDataset,
+                                          ShardGroupedSampler, is_pullaway)
 from robustdrive.models._zoo import file_sha256
 from robustdrive.training.shards import MANIFEST, read_manifest
 
 CHECKPOINT_FORMAT = 1
 N_SEG_CLASSES = 4  # classes of seg_front / seg_bev labels
 RESUME_KEYS = ("model", "batch", "lr", "weight_decay", "seed", "val_fraction", "split_seed", "augment")
+RECIPE_DEFAULTS = {"speed_dropout": 0.0, "pullaway_repeat": 1}  # training recipe options and their neutral values
 
 
 class TrainConfigMismatch(ValueError):
@@ -66,6 +82,8 @@ class TrainConfig:
     split_seed: int = 0  # which routes are held out (fixed across training seeds)
     augment: bool = False  # photometric camera augmentation
     threads: int = 0  # torch CPU threads; 0: half the usable CPUs, at most 4
+    speed_dropout: float | None = None  # P(speed input -> 0 m/s) per training sample; None: the model config's (else 0)
+    pullaway_repeat: int | None = None  # visits of each pull-away frame per epoch; None: the model config's (else 1)
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch"):
@@ -78,6 +96,34 @@ class TrainConfig:
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
         if self.threads < 0:
             raise ValueError(f"threads must be >= 0, got {self.threads!r}")
+        _check_recipe(self.speed_dropout, self.pullaway_repeat)
+
+
+def _check_recipe(speed_dropout: Any, pullaway_repeat: Any) -> None:
+    if speed_dropout is not None and not (isinstance(speed_dropout, (int, float)) and 0.0 <= speed_dropout <= 1.0):
+        raise ValueError(f"speed_dropout must be in [0, 1], got {speed_dropout!r}")
+    if pullaway_repeat is not None and (isinstance(pullaway_repeat, bool) or not isinstance(pullaway_repeat, int) or pullaway_repeat < 1):
+        raise ValueError(f"pullaway_repeat must be a positive integer, got {pullaway_repeat!r}")
+
+
+def training_recipe(cfg: TrainConfig, model: nn.Module) -> dict[str, Any]:
+    """The recipe options of a run: the TrainConfig's value, else the model config's field of the
+    same name, else the neutral default (no speed dropout, no oversampling)."""
+    model_cfg = getattr(model, "config", None)
+    recipe = {}
+    for key, neutral in RECIPE_DEFAULTS.items():
+        value = getattr(cfg, key)
+        recipe[key] = value if value is not None else getattr(model_cfg, key, neutral)
+    _check_recipe(recipe["speed_dropout"], recipe["pullaway_repeat"])
+    return {"speed_dropout": float(recipe["speed_dropout"]), "pullaway_repeat": int(recipe["pullaway_repeat"])}
+
+
+def drop_speed(speed: Tensor, p: float) -> Tensor:
+    """``speed`` with each entry replaced by 0 with probability ``p`` (torch's global generator, so a
+    seeded run is reproducible and resumes identically)."""
+    if p <= 0:
+        return speed
+    return torch.where(torch.rand(speed.shape) < p, torch.zeros_like(speed), speed)
 
 
 @dataclass
@@ -121,6 +167,14 @@ class _Metrics:
         err = torch.linalg.vector_norm(out["waypoints"].detach().float() - batch["waypoints"], dim=-1)
         self.add("ade_m", float(err.mean(dim=1).sum()), b)
         self.add("fde_m", float(err[:, -1].sum()), b)
+        pull = is_pullaway(batch["speed"], batch["waypoints"])
+        stay = (batch["speed"] < PULLAWAY_MAX_SPEED) & ~pull
+        go = out["waypoints"].detach()[:, -1, 0] > PULLAWAY_MIN_AHEAD_M
+        if pull.any():
+            self.add("pullaway_ade_m", float(err.mean(dim=1)[pull].sum()), float(pull.sum()))
+            self.add("pullaway_go", float(go[pull].sum()), float(pull.sum()))
+        if stay.any():
+            self.add("standstill_go", float(go[stay].sum()), float(stay.sum()))
         light = out.get("light")
         if isinstance(light, Tensor) and light.dim() == 2 and light.shape[1] in (2, 4):
             target = batch["light_state"] if light.shape[1] == 4 else ((batch["light_state"] == 1) | (batch["light_state"] == 2)).long()
@@ -196,8 +250,11 @@ def _loader(ds: DrivingDataset, batch: int, sampler: ShardGroupedSampler | None)
     return DataLoader(ds, batch_size=batch, sampler=sampler, shuffle=False, num_workers=0)
 
 
-def _identity(cfg: TrainConfig, manifest: dict[str, Any]) -> dict[str, Any]:
-    return {**{k: getattr(cfg, k) for k in RESUME_KEYS}, "data_hash": manifest["data_hash"]}
+def _identity(cfg: TrainConfig, manifest: dict[str, Any], recipe: dict[str, Any]) -> dict[str, Any]:
+    """What a checkpoint must match to be continued; recipe options only when not neutral, so
+    checkpoints written before they existed still resume."""
+    changed = {k: v for k, v in recipe.items() if v != RECIPE_DEFAULTS[k]}
+    return {**{k: getattr(cfg, k) for k in RESUME_KEYS}, **changed, "data_hash": manifest["data_hash"]}
 
 
 def train(cfg: TrainConfig, *, progress: bool = True, command: str | None = None,
@@ -236,7 +293,8 @@ def _train(cfg: TrainConfig, data: Path, manifest: dict[str, Any], train_ds: Dri
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / f"{name}.ckpt.pt"
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    identity = _identity(cfg, manifest)
+    recipe = training_recipe(cfg, model)
+    identity = _identity(cfg, manifest, recipe)
     history: list[dict[str, Any]] = []
     train_time = 0.0
     start = 0
@@ -252,7 +310,10 @@ def _train(cfg: TrainConfig, data: Path, manifest: dict[str, Any], train_ds: Dri
         torch.set_rng_state(ck["rng"])
         start, history, train_time = int(ck["epoch"]), list(ck["history"]), float(ck["train_time_s"])
     group = None if train_ds.in_memory else train_ds.cache_shards
-    sampler = ShardGroupedSampler(train_ds, seed=cfg.seed, group=group)
+    repeats = None
+    if recipe["pullaway_repeat"] > 1:
+        repeats = np.where(train_ds.pullaway_mask(), recipe["pullaway_repeat"], 1)
+    sampler = ShardGroupedSampler(train_ds, seed=cfg.seed, group=group, repeats=repeats)
     train_loader = _loader(train_ds, cfg.batch, sampler)
     val_loader = _loader(val_ds, cfg.batch, None) if val_ds is not None else None
     for epoch in range(start, cfg.epochs):
@@ -262,7 +323,9 @@ def _train(cfg: TrainConfig, data: Path, manifest: dict[str, Any], train_ds: Dri
         t0 = time.perf_counter()
         with tqdm(train_loader, disable=not progress, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", leave=False) as bar:
             for batch in bar:
-                losses = model.loss(model({k: batch[k] for k in INPUT_KEYS}), batch)
+                feats = {k: batch[k] for k in INPUT_KEYS}
+                feats["speed"] = drop_speed(feats["speed"], recipe["speed_dropout"])
+                losses = model.loss(model(feats), batch)
                 optimizer.zero_grad(set_to_none=True)
                 losses["total"].backward()
                 optimizer.step()
@@ -272,8 +335,11 @@ def _train(cfg: TrainConfig, data: Path, manifest: dict[str, Any], train_ds: Dri
                 bar.set_postfix(loss=f"{float(losses['total'].detach()):.3f}")
         epoch_s = time.perf_counter() - t0
         train_time += epoch_s
-        record = {"epoch": epoch + 1, "train": {("loss" if k == "total" else f"loss_{k}"): v / len(train_ds) for k, v in sorted(sums.items())},
-                  "train_s": round(epoch_s, 3), "samples_per_s": round(len(train_ds) / epoch_s, 2)}
+        seen = len(sampler)
+        record = {"epoch": epoch + 1, "train": {("loss" if k == "total" else f"loss_{k}"): v / seen for k, v in sorted(sums.items())},
+                  "train_s": round(epoch_s, 3), "samples_per_s": round(seen / epoch_s, 2)}
+        if seen != len(train_ds):
+            record["samples"] = seen
         if val_loader is not None:
             record["val"] = evaluate_policy(model, val_loader)
         history.append(record)
@@ -285,10 +351,10 @@ def _train(cfg: TrainConfig, data: Path, manifest: dict[str, Any], train_ds: Dri
         _atomic_torch_save({"format": CHECKPOINT_FORMAT, "identity": identity, "epoch": epoch + 1, "model": model.state_dict(),
                             "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(), "history": history,
                             "train_time_s": train_time}, ckpt_path)
-    samples = len(train_ds) * len(history)
+    samples = sum(h.get("samples", len(train_ds)) for h in history)
     extra = {
         "model": cfg.model,
-        "training": {"config": dataclasses.asdict(cfg), "epochs": len(history), "time_s": round(train_time, 3),
+        "training": {"config": dataclasses.asdict(cfg), "recipe": recipe, "epochs": len(history), "time_s": round(train_time, 3),
                      "samples_per_s": round(samples / train_time, 2) if train_time > 0 else 0.0,
                      "threads": torch.get_num_threads(), "torch": torch.__version__, "optimizer": "AdamW"},
         "data": {"dir": str(data), "manifest_sha256": file_sha256(data / MANIFEST), "data_hash": manifest["data_hash"],
