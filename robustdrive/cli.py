@@ -180,7 +180,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         else:
             raise UsageError(f"{d} is neither a run directory (episodes.jsonl) nor a directory of runs")
     out = Path(args.out) if args.out else (Path(args.runs[0]) / "report")
-    files = _write_report(run_dirs, out, title=args.title, frames=not args.no_frames)
+    files = _write_report(run_dirs, out, title=args.title, frames=not args.no_frames, notes=args.note)
     for note in files.notes:
         print(f"note: {note}")
     print(f"wrote {files.markdown}, {files.html}, {files.latex} and {len(files.figures)} figures from {len(run_dirs)} runs")
@@ -463,6 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="report directory (default <first run>/report)")
     s.add_argument("--title", default=None, help="report title")
     s.add_argument("--no-frames", action="store_true", help="no example-frame figure (it loads a model and drives the simulator)")
+    s.add_argument("--note", action="append", default=None, help="a line for the report's notes (e.g. the command that made the runs); repeatable")
     s.set_defaults(fn=cmd_report)
 
     s = sub.add_parser("render", help="write a video of one episode (camera, BEV, map)")
