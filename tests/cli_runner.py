@@ -1,4 +1,4 @@
-"""Run the ``robustdrive`` CLI in-process for tests."""
+"""Run the ``robustdrive`` CLI in-process for tests, and read back the videos it writes."""
 
 from __future__ import annotations
 
@@ -13,3 +13,18 @@ def cli(capsys, *args: str) -> tuple[int, str, str]:
         code = exc.code
     out, err = capsys.readouterr()
     return code, out, err
+
+
+def video_frames(path) -> list:
+    """Every frame of a video file (BGR uint8), as OpenCV decodes it."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame)
+    cap.release()
+    return frames

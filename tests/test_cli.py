@@ -6,10 +6,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import pandas as pd
 import pytest
-from cli_runner import cli
+from cli_runner import cli, video_frames
 
 from robustdrive.cli import main
 
@@ -177,14 +176,7 @@ def test_render_writes_an_mp4(tmp_path, capsys):
     code, stdout, _ = cli(capsys, "render", "--model", "expert", "--suite", "smoke", "--route", "0", "--max-seconds", "3", "--out", str(out))
     assert code == 0
     assert f"wrote {out}: 30 frames, 3.0 s of driving" in stdout
-    cap = cv2.VideoCapture(str(out))
-    frames = []
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        frames.append(frame)
-    cap.release()
+    frames = video_frames(out)
     assert len(frames) == 30
     assert frames[0].ndim == 3 and frames[0].shape[2] == 3 and frames[0].shape[1] >= 640
     assert frames[0].std() > 5

@@ -8,7 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from cli_runner import cli
+from cli_runner import cli, video_frames
 
 
 def error_lines(err: str) -> list[str]:
@@ -75,20 +75,6 @@ def test_bench_and_report_bad_input(capsys, tmp_path):
     assert code == 2 and "not a run directory" in error_lines(err)[0]
 
 
-def _video_frames(path: Path) -> list:
-    import cv2
-
-    cap = cv2.VideoCapture(str(path))
-    frames = []
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        frames.append(frame)
-    cap.release()
-    return frames
-
-
 def test_render_draws_the_attacked_camera(capsys, tmp_path):
     paths = {}
     for name, extra in (("clean", []), ("noise", ["--method", "noise", "--eps", "0.2"])):
@@ -96,7 +82,7 @@ def test_render_draws_the_attacked_camera(capsys, tmp_path):
         code, out, _err = cli(capsys, "render", "--model", "latefusion", "--suite", "smoke", "--route", "0", "--max-seconds", "1",
                               "--out", str(paths[name]), *extra)
         assert code == 0 and "10 frames" in out
-    clean, noisy = _video_frames(paths["clean"])[0], _video_frames(paths["noise"])[0]
+    clean, noisy = video_frames(paths["clean"])[0], video_frames(paths["noise"])[0]
     cam = slice(0, 200), slice(0, 400)  # the camera panel, top left
     assert abs(noisy[cam].astype(float) - clean[cam].astype(float)).mean() > 10
     code, _out, err = cli(capsys, "render", "--model", "expert", "--suite", "smoke", "--route", "0", "--method", "fgsm",

@@ -18,6 +18,8 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor, nn
 
+from robustdrive.attacks.losses import WaypointLoss
+
 
 class Attack(ABC):
     """A perturbation of the camera image in [0, 1] pixel space."""
@@ -64,6 +66,26 @@ class Attack(ABC):
     def __repr__(self) -> str:
         args = ", ".join(f"{f.name}={getattr(self.config, f.name)!r}" for f in dataclasses.fields(self.config))
         return f"{type(self).__name__}({args})"
+
+
+class GradientAttack(Attack):
+    """An attack that ascends a :class:`~robustdrive.attacks.losses.WaypointLoss` (the config's
+    ``loss`` and ``target``) through the policy's input gradient."""
+
+    needs_gradient = True
+
+    def __init__(self, config: Any):
+        super().__init__(config)
+        self.objective = WaypointLoss(config.loss, config.target)
+
+    @property
+    def tag_prefix(self) -> str:
+        return self.name
+
+    @property
+    def tag(self) -> str:
+        suffix = "" if self.config.loss == "expert_l1" else f"[{self.config.loss}]"
+        return f"{self.tag_prefix}@{self.config.eps:g}{suffix}"
 
 
 @contextlib.contextmanager

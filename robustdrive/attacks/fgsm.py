@@ -9,7 +9,7 @@ from typing import Any
 from torch import Tensor, nn
 
 from robustdrive.attacks._registry import register_attack
-from robustdrive.attacks.base import Attack, check_eps, frozen, input_gradient, project_linf
+from robustdrive.attacks.base import GradientAttack, check_eps, frozen, input_gradient, project_linf
 from robustdrive.attacks.losses import WaypointLoss
 
 
@@ -27,21 +27,11 @@ class FGSMConfig:
 
 
 @register_attack
-class FGSM(Attack):
+class FGSM(GradientAttack):
     """One signed-gradient step of size eps on the camera image, recomputed every frame."""
 
     name = "fgsm"
     Config = FGSMConfig
-    needs_gradient = True
-
-    def __init__(self, config: FGSMConfig):
-        super().__init__(config)
-        self.objective = WaypointLoss(config.loss, config.target)
-
-    @property
-    def tag(self) -> str:
-        suffix = "" if self.config.loss == "expert_l1" else f"[{self.config.loss}]"
-        return f"fgsm@{self.config.eps:g}{suffix}"
 
     def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
         x = feats["rgb"].detach()

@@ -11,7 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from robustdrive.attacks._registry import register_attack
-from robustdrive.attacks.base import Attack, check_eps, frozen, input_gradient, project_linf
+from robustdrive.attacks.base import GradientAttack, check_eps, frozen, input_gradient, project_linf
 from robustdrive.attacks.losses import WaypointLoss
 
 
@@ -39,21 +39,14 @@ class PGDConfig:
 
 
 @register_attack
-class PGD(Attack):
+class PGD(GradientAttack):
     """Projected gradient ascent on the camera image, recomputed every frame."""
 
     name = "pgd"
     Config = PGDConfig
-    needs_gradient = True
-
-    def __init__(self, config: PGDConfig):
-        super().__init__(config)
-        self.objective = WaypointLoss(config.loss, config.target)
-
     @property
-    def tag(self) -> str:
-        suffix = "" if self.config.loss == "expert_l1" else f"[{self.config.loss}]"
-        return f"pgd{self.config.steps}@{self.config.eps:g}{suffix}"
+    def tag_prefix(self) -> str:
+        return f"pgd{self.config.steps}"
 
     def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
         c = self.config

@@ -11,7 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from robustdrive.attacks._registry import register_attack
-from robustdrive.attacks.base import Attack, check_eps, frozen, input_gradient, project_linf
+from robustdrive.attacks.base import GradientAttack, check_eps, frozen, input_gradient, project_linf
 from robustdrive.attacks.losses import WaypointLoss
 
 
@@ -30,21 +30,11 @@ class RFGSMConfig:
 
 
 @register_attack
-class RFGSM(Attack):
+class RFGSM(GradientAttack):
     """Random-sign start, then a signed-gradient step; projected onto the eps ball."""
 
     name = "rfgsm"
     Config = RFGSMConfig
-    needs_gradient = True
-
-    def __init__(self, config: RFGSMConfig):
-        super().__init__(config)
-        self.objective = WaypointLoss(config.loss, config.target)
-
-    @property
-    def tag(self) -> str:
-        suffix = "" if self.config.loss == "expert_l1" else f"[{self.config.loss}]"
-        return f"rfgsm@{self.config.eps:g}{suffix}"
 
     def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
         eps = self.config.eps

@@ -10,20 +10,23 @@ import pytest
 import torch
 
 from robustdrive.attacks import create_attack, list_attacks
-from robustdrive.attacks.dot import (DOTS_DIR, Dot, DotConfig, DotParametrisation, RandomDots, Sticker, dot_bounds,
-                                     held_out_objective, load_frames, read_sticker_json, sticker_for)
+from robustdrive.attacks.dot import (
+    DOTS_DIR,
+    Dot,
+    DotConfig,
+    DotParametrisation,
+    RandomDots,
+    Sticker,
+    dot_bounds,
+    held_out_objective,
+    load_frames,
+    read_sticker_json,
+    sticker_for,
+)
 from robustdrive.models import load_model
 from robustdrive.training.collect import CollectConfig, collect
 
 H, W = 64, 160  # the default camera
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 C = (32 / 63, 80 / 159)  # normalised centre of pixel (32, 80): c * (H - 1, W - 1)

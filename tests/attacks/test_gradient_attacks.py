@@ -10,14 +10,6 @@ from robustdrive.attacks import WaypointLoss, create_attack
 from ._frames import clone, real_frame
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def expert_l1(policy, feats, privileged, rgb):
     loss = WaypointLoss("expert_l1")
     with torch.no_grad():

@@ -1,19 +1,9 @@
-"""Shared fixtures of the model tests: one-thread torch (the machine is shared) and random
-batches built to the data contract of robustdrive.models.policy."""
+"""Random batches built to the data contract of robustdrive.models.policy, for the model tests."""
 
 from __future__ import annotations
 
 import pytest
 import torch
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small models on a busy 2-core machine run fastest on one thread; restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def random_batch(model, b: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
