@@ -88,3 +88,21 @@ def test_render_draws_the_attacked_camera(capsys, tmp_path):
     code, _out, err = cli(capsys, "render", "--model", "expert", "--suite", "smoke", "--route", "0", "--method", "fgsm",
                           "--out", str(tmp_path / "x.mp4"))
     assert code == 2 and "privileged" in error_lines(err)[0]
+
+
+def test_dot_uses_the_committed_sticker_of_the_model(capsys, tmp_path):
+    from robustdrive.attacks.dot import DOTS_DIR, read_sticker_json
+
+    code, out, _err = cli(capsys, "attack", "--method", "dot", "--model", "latefusion", "--routes", "smoke_00",
+                          "--executor", "serial", "--out", str(tmp_path / "dot"), "--quiet")
+    assert code == 0 and any(" dot[pcsg] " in ln for ln in out.splitlines() if ln.startswith("latefusion"))
+    header = json.loads((tmp_path / "dot" / "episodes.jsonl").read_text().splitlines()[0])
+    shipped = read_sticker_json(DOTS_DIR / "latefusion.json")
+    assert header["config"]["attack_spec"]["params"]["sticker"]["color"] == shipped["sticker"]["color"]
+
+
+def test_sticker_flag_errors(capsys, tmp_path):
+    code, _out, err = cli(capsys, "attack", "--method", "dot", "--sticker", str(tmp_path / "none.json"), "--quiet")
+    assert code == 2 and "does not exist" in error_lines(err)[0]
+    code, _out, err = cli(capsys, "attack", "--method", "fgsm", "--sticker", str(tmp_path / "none.json"), "--quiet")
+    assert code == 2 and "--sticker applies to --method dot only" in error_lines(err)[0]
