@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from robustdrive.bench.grids import ABLATION, TABLE4_MODELS, ZOO, grid_cells, list_grids, run_grid
+from robustdrive.bench.grids import ABLATION, LAMBDA_ROWS, TABLE4_MODELS, ZOO, grid_cells, list_grids, run_grid
 
 
 def test_paper_grid_has_the_four_tables():
@@ -31,10 +31,15 @@ def test_unknown_grid_names_the_valid_ones():
 
 
 def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path):
-    kw = dict(reps=1, suite="smoke", max_routes=1, models=["pcsg", "pcsg_lambda1_0.3"], executor="serial",
+    from robustdrive.models._zoo import checkpoint_paths
+
+    missing = [m for m in LAMBDA_ROWS if not checkpoint_paths(m)[0].exists()]
+    if not missing:
+        pytest.skip("every lambda row has a checkpoint: no missing model to skip")
+    kw = dict(reps=1, suite="smoke", max_routes=1, models=["pcsg", missing[0]], executor="serial",
               train_missing=False, progress=False, log=lambda _m: None)
     first = run_grid("ablation", tmp_path, **kw)
-    assert [c.model for c, _ in first.skipped] == ["pcsg_lambda1_0.3"]
+    assert [c.model for c, _ in first.skipped] == [missing[0]]
     assert len(first.runs) == 1 and first.runs[0].results[0].ok
     episodes = first.run_dirs[0] / "episodes.jsonl"
     before = episodes.read_text()
