@@ -140,7 +140,7 @@ def cmd_merge(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     print(ev)
     print(f"merged {len(args.runs)} runs into {ev.run_dir}: {len(ev.results)} episodes")
-    return EXIT_FAILED_EPISODES if ev.failed else EXIT_OK
+    return _exit_status(ev.failed)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -221,10 +221,7 @@ def _run_evaluation(args: argparse.Namespace, attack, out: str | None) -> int:
         print(f"recorded the clean closed-loop result in the {args.model} model card")
     d = ev.run_dir
     print(f"results: {d}/episodes.jsonl, {d}/simulation_results.json, {d}/summary.csv")
-    for r in ev.failed:
-        last = r.error.strip().splitlines()[-1] if r.error else "unknown error"
-        print(f"failed: {r.episode_id}: {last}", file=sys.stderr)
-    return EXIT_FAILED_EPISODES if ev.failed else EXIT_OK
+    return _exit_status(ev.failed)
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -305,10 +302,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     print(f"{res.frames} frames from {len(m['shards'])} shards of {len(m['routes'])} routes in {res.root}; manifest {res.root}/manifest.json")
     print(f"this run: {res.collected_frames} new frames in {res.wall_s:.1f} s ({res.frames_per_s:.1f} frames/s); "
           f"{st['bytes'] / 2**20:.1f} MiB on disk, {st['bytes_per_10k_frames'] / 2**20:.0f} MiB per 10k frames")
-    for r in res.failed:
-        last = r.error.strip().splitlines()[-1] if r.error else "unknown error"
-        print(f"failed: {r.episode_id}: {last}", file=sys.stderr)
-    return EXIT_FAILED_EPISODES if res.failed else EXIT_OK
+    return _exit_status(res.failed)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -339,6 +333,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------- helpers
+def _exit_status(failed: list) -> int:
+    """Name each failed episode with the last line of its error; exit 1 when there is one."""
+    for r in failed:
+        last = r.error.strip().splitlines()[-1] if r.error else "unknown error"
+        print(f"failed: {r.episode_id}: {last}", file=sys.stderr)
+    return EXIT_FAILED_EPISODES if failed else EXIT_OK
+
+
 def _suite(name: str):
     from robustdrive.sim.routes import load_suite
 
