@@ -286,10 +286,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
     if not isinstance(sensors, dict):
         raise UsageError(f"--sensors must be a JSON object of SensorConfig fields, got {args.sensors!r}")
     command = _command_line(args, ["--suite", "--frames", "--out", "--seed", "--noise", "--every", "--shard-frames", "--sensors",
-                                   "--executor", "--workers", "--address"])
+                                   "--driver", "--executor", "--workers", "--address"])
     try:
         cfg = CollectConfig(suite=args.suite, frames=args.frames, seed=args.seed, noise=args.noise, every=args.every,
-                            shard_frames=args.shard_frames, sensors=sensors)
+                            shard_frames=args.shard_frames, sensors=sensors, driver=args.driver)
         res = collect(cfg, args.out, executor=args.executor, workers=args.workers, address=args.address,
                       progress=not args.quiet, command=command)
     except (ValueError, ImportError, CollectLockedError) as exc:
@@ -314,7 +314,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     command = _command_line(args, ["--model", "--data", "--epochs", "--batch", "--lr", "--out", "--seed", "--val-fraction",
                                    "--augment", "--threads"])
     try:
-        cfg = TrainConfig(model=args.model, data=args.data, epochs=args.epochs, batch=args.batch, lr=args.lr, out=args.out,
+        cfg = TrainConfig(model=args.model, data=args.data[0], extra_data=tuple(args.data[1:]), epochs=args.epochs, batch=args.batch, lr=args.lr, out=args.out,
                           seed=args.seed, val_fraction=args.val_fraction, augment=args.augment, threads=args.threads)
         res = train(cfg, progress=not args.quiet, command=command)
     except ValueError as exc:
@@ -364,7 +364,10 @@ def _command_line(args: argparse.Namespace, flags: list[str]) -> str:
         value = getattr(args, flag[2:].replace("-", "_"))
         if value is None or value is False:
             continue
-        tokens += [flag] if value is True else [flag, str(value)]
+        if isinstance(value, list):
+            tokens += [flag, *map(str, value)]
+        else:
+            tokens += [flag] if value is True else [flag, str(value)]
     return shlex.join(tokens)
 
 
@@ -479,7 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_attack_flags(s, required=False)
     s.set_defaults(fn=cmd_render)
 
-    s = sub.add_parser("collect", help="drive the expert (with recovery noise) and write a training data set")
+    s = sub.add_parser("collect", help="drive the expert (with recovery noise), or a learner it labels (DAgger), and write a training data set")
     s.add_argument("--suite", required=True, help="route suite, e.g. train")
     s.add_argument("--frames", type=_positive_int, required=True, help="total frames to keep (a rerun with more extends)")
     s.add_argument("--out", required=True, help="data directory; rerunning resumes")
@@ -488,6 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--every", type=_positive_int, default=2, help="keep every n-th policy frame (default 2: 5 Hz)")
     s.add_argument("--shard-frames", type=_positive_int, default=None, help="most frames per (route, repetition) (default: whole episodes)")
     s.add_argument("--sensors", default=None, help="SensorConfig overrides as JSON, e.g. '{\"camera_width_px\": 128}'")
+    s.add_argument("--driver", default=None, help="zoo model that drives while the expert labels its states (DAgger; no steering noise)")
     s.add_argument("--executor", default="process", help="serial, process (default) or ray (needs a shared --out)")
     s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
     s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
@@ -496,7 +500,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("train", help="train a policy on a collected data set; writes <out>/<model>.safetensors and .json")
     s.add_argument("--model", required=True)
-    s.add_argument("--data", required=True, help="data directory from robustdrive collect")
+    s.add_argument("--data", required=True, nargs="+", help="data directory from robustdrive collect; more directories "
+                   "(e.g. DAgger rounds from collect --driver) are aggregated with it")
     s.add_argument("--epochs", type=_positive_int, default=10, help="total epochs (default 10; a rerun continues)")
     s.add_argument("--batch", type=_positive_int, default=32, help="batch size (default 32)")
     s.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate (default 1e-3)")

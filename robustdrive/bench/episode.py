@@ -14,7 +14,7 @@ from robustdrive.scoring import score_route
 _POLICIES: dict[str, object] = {}
 
 
-def _policy(name: str):
+def worker_policy(name: str):
     """The policy of this process (loaded once per worker, as DESIGN §8 asks)."""
     if name not in _POLICIES:
         from robustdrive.models import load_model
@@ -83,7 +83,7 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
     from robustdrive.sim.env import TownEnv
 
     t0 = time.perf_counter()
-    policy = _policy(spec.model)
+    policy = worker_policy(spec.model)
     attack = make_episode_attack(spec)
     if attack is not None and getattr(policy, "privileged", False):
         raise ValueError(f"model {spec.model!r} is privileged (it reads the simulator's state, not the camera) and cannot be attacked")

@@ -211,6 +211,7 @@ class TownEnv(gym.Env):
             "stop_line_x": float(stop_line_x),
             "stop_sign": bool(self.criteria.stop_sign_pending()),
             "expert_waypoints": plan.waypoints,
+            "expert_headings": plan.headings,
             "boxes": self._boxes(),
             "route_progress": float(w.progress_m),
             "route_completion": float(self.criteria.route_completion_percent()),

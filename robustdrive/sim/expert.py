@@ -49,6 +49,7 @@ class Plan:
     curvature: float  # commanded path curvature, positive left [1/m]
     curvature_ff: float  # its feed-forward part (the route's own curvature)
     waypoints: np.ndarray  # (T, 2) ego frame
+    headings: np.ndarray  # (T + 1,) route heading now and at each waypoint, relative to now [rad]
     reason: str  # the binding constraint: "cruise", "curve", "vehicle", "light", "stop", "junction", "pedestrian", "crosswalk", "end"
 
 
@@ -230,12 +231,13 @@ class Expert:
             a = float(idm_acceleration(v, v0, max(gap, 0.01), v - lead_v, self._idm))
             if a < accel:
                 accel, reason = a, why
-        waypoints = self._rollout(s_ego, v, v0, obstacles)
+        waypoints, headings = self._rollout(s_ego, v, v0, obstacles)
         curvature, curvature_ff = self._path_curvature(s_ego, v)
-        return Plan(accel, curvature, curvature_ff, waypoints, reason)
+        return Plan(accel, curvature, curvature_ff, waypoints, headings, reason)
 
-    def _rollout(self, s_ego: float, v: float, v0: float, obstacles) -> np.ndarray:
-        """Integrate the longitudinal plan for the waypoint horizon and place it on the route."""
+    def _rollout(self, s_ego: float, v: float, v0: float, obstacles) -> tuple[np.ndarray, np.ndarray]:
+        """Integrate the longitudinal plan for the waypoint horizon and place it on the route:
+        the waypoints (T, 2) in the ego frame and the route headings (T + 1,) along them."""
         cfg = self.cfg
         dt = 0.25
         steps = int(round(cfg.waypoint_dt_s * cfg.n_waypoints / dt))
@@ -249,9 +251,13 @@ class Expert:
             travelled += speeds * dt
             if k % int(round(cfg.waypoint_dt_s / dt)) == 0:
                 out.append(travelled)
-        world_pts = self._reference(s_ego + np.array(out), s_ego)
+        s_pts = s_ego + np.array(out)
+        world_pts = self._reference(s_pts, s_ego)
         ego = self.world.ego
-        return world_to_ego(world_pts, ego.position, ego.heading).astype(np.float32)
+        path = self.world.path
+        route_headings = np.interp(np.concatenate([[s_ego], s_pts]), path.accum, path.headings_unwrapped)
+        headings = np.asarray(yaw_world_to_ego(route_headings, route_headings[0]), np.float32) + np.float32(0.0)
+        return world_to_ego(world_pts, ego.position, ego.heading).astype(np.float32), headings
 
     def _path_curvature(self, s_ego: float, v: float) -> tuple[float, float]:
         """Path tracking: the route's own curvature (previewed over the control hold) plus feedback

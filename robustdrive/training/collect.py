@@ -1,7 +1,9 @@
 """Data collection: drive the privileged expert through a suite and store labelled frames.
 
 The expert drives with steering-noise bursts (recovery data: the car drifts off and comes back),
-while its labels stay clean. Every sensor is rendered; every ``every``-th policy frame is kept. One
+while its labels stay clean. With a ``driver`` (a zoo model) the learner drives instead and the
+expert only labels: its plan from the learner's own states is the waypoint target (DAgger, Ross et
+al. 2011, with beta = 0), so the data covers the states the learner's mistakes lead to. Every sensor is rendered; every ``every``-th policy frame is kept. One
 ``.npz`` shard per (route, repetition) holds the observations of DESIGN §3 and the labels of
 :data:`~robustdrive.training.shards.FRAME_KEYS`; ``manifest.json`` lists the shards.
 
@@ -30,6 +32,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from robustdrive.bench.episode import worker_policy
 from robustdrive.bench.executors import Executor, make_executor
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, config_hash
 from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
@@ -83,11 +86,14 @@ class CollectConfig:
     shard_frames: int | None = None  # most frames kept per (route, repetition); None: the whole episode
     sensors: dict[str, Any] = field(default_factory=dict)  # SensorConfig overrides
     traffic: dict[str, Any] | None = None  # TrafficConfig overrides; None: the suite's traffic
+    driver: str | None = None  # zoo model (or .safetensors path) that drives, labelled by the expert (DAgger); None: the expert
 
     def __post_init__(self) -> None:
         from robustdrive.sim.routes import load_suite
 
         load_suite(self.suite)
+        if self.driver is not None:
+            driver_sha256(self.driver)
         for name in ("frames", "every"):
             if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
@@ -105,12 +111,31 @@ class CollectConfig:
         return SensorConfig.from_dict({**SensorConfig().to_dict(), **self.sensors}).to_dict()
 
     def identity(self) -> dict[str, Any]:
-        """The fields that decide shard contents (all but ``frames``), with the sensors expanded."""
+        """The fields that decide shard contents (all but ``frames``), with the sensors expanded and
+        the driver's weights checksum (a retrained driver collects new data)."""
         d = dataclasses.asdict(self)
         del d["frames"]
         d["sensors"] = self.sensor_dict
         d["format"] = FORMAT
+        if self.driver is None:
+            del d["driver"]
+        else:
+            d["driver_sha256"] = driver_sha256(self.driver)
         return d
+
+
+def driver_sha256(driver: str) -> str:
+    """The weights checksum of a zoo model or ``.safetensors`` path; ValueError naming the zoo
+    when there is no such model, or when it is the (privileged) expert."""
+    from robustdrive.models._zoo import checkpoint_paths, zoo_dir
+
+    if driver == "expert":
+        raise ValueError("driver 'expert' is the default (leave driver out); a driver is a learned zoo model")
+    path = Path(driver) if driver.endswith(".safetensors") else checkpoint_paths(driver)[0]
+    if not path.is_file():
+        shipped = sorted(p.stem for p in zoo_dir().glob("*.safetensors"))
+        raise ValueError(f"unknown driver {driver!r}; zoo models: {', '.join(shipped)} (or a .safetensors path)")
+    return file_sha256(path)
 
 
 @dataclass
@@ -179,18 +204,25 @@ def future_labels(poses: np.ndarray, k: int, step: int) -> tuple[np.ndarray, np.
 
 
 def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
-    """Drive one (route, repetition) with the noisy expert and label its frames.
+    """Drive one (route, repetition) with the noisy expert, or with the driver ``spec.model``, and
+    label its frames.
 
     ``spec.params``: ``cap`` (most frames to keep), ``every``, ``noise``, ``sensors``, ``traffic``.
     Returns the stacked arrays and whether the episode ran to its end (False: stopped at ``cap``).
-    Frames whose 2 s future the episode end cuts off are dropped.
+    Frames whose 2 s future the episode end cuts off are dropped. A driver's frames take the
+    expert's plan (waypoints and route headings) as their waypoint and heading labels: the
+    learner's own future is not what it should have done.
     """
     from robustdrive.sim.env import TownEnv
 
     p = spec.params
+    learner = None if spec.model == "expert" else worker_policy(spec.model)
+    noise = float(p["noise"]) if learner is None else 0.0
     env = TownEnv(config={"suite": spec.suite, "route": spec.route_id, "render_sensors": True, "sensors": p["sensors"],
-                          "traffic": p["traffic"], "expert": {"steer_noise": float(p["noise"])}})
+                          "traffic": p["traffic"], "expert": {"steer_noise": noise}})
     obs, info = env.reset(seed=spec.rng_seed)
+    if learner is not None:
+        learner.reset(env)
     hold = env.config["physics_hz"] // env.config["policy_hz"]
     step = round(WAYPOINT_DT_S * env.config["policy_hz"])
     cap, every = int(p["cap"]), int(p["every"])
@@ -202,9 +234,13 @@ def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
         poses.append(info["privileged"]["ego_pose"])
         if k % every == 0 and len(kept) < cap:
             kept[k] = _frame(obs, info)
+            if learner is not None:
+                kept[k]["waypoints"] = kept[k]["expert_waypoints"].copy()
+                kept[k]["headings"] = np.array(info["privileged"]["expert_headings"], np.float32)
         if k >= last_needed:
             break
-        obs, _reward, terminated, truncated, info = env.step(env.expert.control(env.expert_plan))
+        control = env.expert.control(env.expert_plan) if learner is None else learner.act(obs, info)
+        obs, _reward, terminated, truncated, info = env.step(control)
         if terminated or truncated:
             complete = True
             if info["frame"] == (k + 1) * hold:  # not when the episode ended inside a control hold (off the grid)
@@ -214,7 +250,8 @@ def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
     frames = []
     for k, fr in kept.items():
         if k + step * N_WAYPOINTS < len(pose_arr):
-            fr["waypoints"], fr["headings"] = future_labels(pose_arr, k, step)
+            if learner is None:
+                fr["waypoints"], fr["headings"] = future_labels(pose_arr, k, step)
             frames.append(fr)
     if not frames:
         return empty_arrays(env.sensor_cfg.to_dict()), complete
@@ -344,7 +381,7 @@ def _collect(cfg: CollectConfig, root: Path, route_ids: list[str], identity: dic
                 if len(wave) == n_wave:
                     break
                 if key not in skip and not _usable(known.get(key), need, cfg.shard_frames):
-                    wave.append(EpisodeSpec("expert", "clean", cfg.suite, key[0], key[1], cfg.seed, chash, {**params, "cap": cap}))
+                    wave.append(EpisodeSpec(cfg.driver or "expert", "clean", cfg.suite, key[0], key[1], cfg.seed, chash, {**params, "cap": cap}))
             for result in pool.map_unordered(collect_shard, wave):
                 key = (result.spec.route_id, result.spec.repetition)
                 if result.ok:

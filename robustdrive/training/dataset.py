@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from robustdrive.bench.spec import config_hash
 from robustdrive.training.shards import FRAME_KEYS, DataDirError, frame_shapes, read_manifest, read_shard
 
 INPUT_KEYS = ("rgb", "lidar_bev", "speed", "target_point", "command", "prev_control")
@@ -92,17 +93,27 @@ def photometric(rgb: torch.Tensor, strength: float = 0.2) -> torch.Tensor:
 
 
 class DrivingDataset(Dataset):
-    """The frames of the routes in one split of a data directory (see the module docstring)."""
+    """The frames of the routes in one split of one or more data directories (see the module
+    docstring). Several directories (e.g. the expert's data and DAgger rounds) are aggregated:
+    they must share the sensors, and are split by route name together, so a validation route is
+    held out of every directory."""
 
-    def __init__(self, root: str | Path, split: str = "train", *, val_fraction: float = 0.2, split_seed: int = 0,
-                 val_routes: list[str] | None = None, augment: bool = False, in_memory: bool | None = None,
-                 ram_budget_mb: float = 4096.0, cache_shards: int = 4) -> None:
+    def __init__(self, root: str | Path | Sequence[str | Path], split: str = "train", *, val_fraction: float = 0.2,
+                 split_seed: int = 0, val_routes: list[str] | None = None, augment: bool = False,
+                 in_memory: bool | None = None, ram_budget_mb: float = 4096.0, cache_shards: int = 4) -> None:
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; valid splits: {', '.join(SPLITS)}")
-        self.root = Path(root)
-        self.manifest = read_manifest(self.root)
+        self.roots = [Path(r) for r in ([root] if isinstance(root, (str, Path)) else root)]
+        if not self.roots:
+            raise ValueError("no data directory given")
+        self.root = self.roots[0]
+        self.manifests = [read_manifest(r) for r in self.roots]
+        self.manifest = self.manifests[0]
         self.sensors = self.manifest["identity"]["sensors"]
-        routes = list(self.manifest["routes"])
+        for r, m in zip(self.roots[1:], self.manifests[1:]):
+            if m["identity"]["sensors"] != self.sensors:
+                raise DataDirError(f"{r} was collected with other sensors than {self.root}; aggregated data sets must share them")
+        routes = sorted({rid for m in self.manifests for rid in m["routes"]})
         if val_routes is not None:
             unknown = sorted(set(val_routes) - set(routes))
             if unknown:
@@ -116,11 +127,13 @@ class DrivingDataset(Dataset):
                                "split needs at least 2 routes (collect more, or use split='all' / val_fraction=0)")
         self.split = split
         self.routes = sorted(chosen)
-        self.shards = [s for s in self.manifest["shards"] if s["route_id"] in set(chosen) and s["frames"] > 0]
-        missing = [s["file"] for s in self.shards if not (self.root / s["file"]).is_file()]
-        if missing:
-            raise DataDirError(f"{self.root} lacks {len(missing)} shard(s) listed in its manifest, e.g. {missing[0]}; "
-                               "rerun the collect command to restore them")
+        self.shards = [{**s, "root": r, "path": r / s["file"]} for r, m in zip(self.roots, self.manifests)
+                       for s in m["shards"] if s["route_id"] in set(chosen) and s["frames"] > 0]
+        for r in self.roots:
+            missing = [s["file"] for s in self.shards if s["root"] == r and not s["path"].is_file()]
+            if missing:
+                raise DataDirError(f"{r} lacks {len(missing)} shard(s) listed in its manifest, e.g. {missing[0]}; "
+                                   "rerun the collect command to restore them")
         counts = np.array([s["frames"] for s in self.shards], np.int64)
         self._starts = np.concatenate([[0], np.cumsum(counts)])
         self.augment = augment
@@ -132,6 +145,14 @@ class DrivingDataset(Dataset):
         if self.in_memory:
             parts = [self._read(i) for i in range(len(self.shards))]
             self._all = {k: np.concatenate([p[k] for p in parts]) for k in FRAME_KEYS} if parts else {}
+
+    @property
+    def data_hash(self) -> str:
+        """The data set's identity: the manifest's ``data_hash`` for one directory, a hash of all
+        of them (in order) for an aggregate."""
+        if len(self.manifests) == 1:
+            return self.manifest["data_hash"]
+        return config_hash([m["data_hash"] for m in self.manifests])
 
     def __len__(self) -> int:
         return int(self._starts[-1])
@@ -154,9 +175,9 @@ class DrivingDataset(Dataset):
 
     def _read(self, i: int) -> dict[str, np.ndarray]:
         s = self.shards[i]
-        arrays, meta = read_shard(self.root / s["file"], self.sensors)
+        arrays, meta = read_shard(s["path"], self.sensors)
         if meta["frames"] != s["frames"] or meta["route_id"] != s["route_id"]:
-            raise DataDirError(f"shard {self.root / s['file']} holds {meta['frames']} frames of {meta['route_id']}, but the "
+            raise DataDirError(f"shard {s['path']} holds {meta['frames']} frames of {meta['route_id']}, but the "
                                f"manifest lists {s['frames']} of {s['route_id']}; rerun the collect command")
         return arrays
 
@@ -187,7 +208,8 @@ class DrivingDataset(Dataset):
         return sample
 
     def __repr__(self) -> str:
-        return (f"DrivingDataset({str(self.root)!r}, split={self.split!r}, frames={len(self)}, routes={len(self.routes)}, "
+        where = str(self.root) if len(self.roots) == 1 else [str(r) for r in self.roots]
+        return (f"DrivingDataset({where!r}, split={self.split!r}, frames={len(self)}, routes={len(self.routes)}, "
                 f"in_memory={self.in_memory}, disk={self.disk_bytes / 2**20:.1f} MiB)")
 
 

@@ -54,7 +54,7 @@ from robustdrive.models._zoo import save_checkpoint
 from robustdrive.training.dataset import (INPUT_KEYS, PULLAWAY_MAX_SPEED, PULLAWAY_MIN_AHEAD_M, DrivingDataset,
                                           ShardGroupedSampler, is_pullaway)
 from robustdrive.models._zoo import file_sha256
-from robustdrive.training.shards import MANIFEST, read_manifest
+from robustdrive.training.shards import MANIFEST
 
 CHECKPOINT_FORMAT = 1
 N_SEG_CLASSES = 4  # classes of seg_front / seg_bev labels
@@ -72,6 +72,7 @@ class TrainConfig:
 
     model: str  # registry name (robustdrive.models.create_model)
     data: str  # collected data directory (robustdrive collect)
+    extra_data: tuple[str, ...] = ()  # more data directories aggregated with ``data`` (e.g. DAgger rounds), same sensors
     epochs: int = 10  # total epochs (a rerun with more continues)
     batch: int = 32  # samples per optimizer step
     lr: float = 1e-3  # AdamW learning rate
@@ -97,6 +98,9 @@ class TrainConfig:
         if self.threads < 0:
             raise ValueError(f"threads must be >= 0, got {self.threads!r}")
         _check_recipe(self.speed_dropout, self.pullaway_repeat)
+        if isinstance(self.extra_data, (str, Path)):
+            raise TypeError(f"extra_data must be a sequence of directories, got {self.extra_data!r}")
+        object.__setattr__(self, "extra_data", tuple(str(d) for d in self.extra_data))
 
 
 def _check_recipe(speed_dropout: Any, pullaway_repeat: Any) -> None:
@@ -238,6 +242,18 @@ def _check_sensors(model: nn.Module, sensors: dict[str, Any], data: Path) -> Non
                          "sensors (robustdrive collect --sensors JSON)") from None
 
 
+def _data_card(ds: DrivingDataset) -> dict[str, Any]:
+    """The card's account of the training data: the directory, its manifest checksum and data hash,
+    the frames of every directory together, and the aggregated directories when there are more."""
+    card = {"dir": str(ds.root), "manifest_sha256": file_sha256(ds.root / MANIFEST), "data_hash": ds.data_hash,
+            "frames": sum(int(m["frames"]) for m in ds.manifests)}
+    if len(ds.roots) > 1:
+        card["extra"] = [{"dir": str(r), "manifest_sha256": file_sha256(r / MANIFEST), "data_hash": m["data_hash"],
+                          "frames": int(m["frames"]), "driver": m["identity"].get("driver")}
+                         for r, m in zip(ds.roots[1:], ds.manifests[1:])]
+    return card
+
+
 # ---------------------------------------------------------------------- training
 def _threads(cfg: TrainConfig) -> int:
     """Half the usable CPUs, at most 4: on a shared 2-core machine two intra-op threads were 15x
@@ -250,11 +266,11 @@ def _loader(ds: DrivingDataset, batch: int, sampler: ShardGroupedSampler | None)
     return DataLoader(ds, batch_size=batch, sampler=sampler, shuffle=False, num_workers=0)
 
 
-def _identity(cfg: TrainConfig, manifest: dict[str, Any], recipe: dict[str, Any]) -> dict[str, Any]:
+def _identity(cfg: TrainConfig, data_hash: str, recipe: dict[str, Any]) -> dict[str, Any]:
     """What a checkpoint must match to be continued; recipe options only when not neutral, so
     checkpoints written before they existed still resume."""
     changed = {k: v for k, v in recipe.items() if v != RECIPE_DEFAULTS[k]}
-    return {**{k: getattr(cfg, k) for k in RESUME_KEYS}, **changed, "data_hash": manifest["data_hash"]}
+    return {**{k: getattr(cfg, k) for k in RESUME_KEYS}, **changed, "data_hash": data_hash}
 
 
 def train(cfg: TrainConfig, *, progress: bool = True, command: str | None = None,
@@ -266,9 +282,9 @@ def train(cfg: TrainConfig, *, progress: bool = True, command: str | None = None
     of another config, ValueError for an unknown model or sensors that do not match the data.
     """
     data = Path(cfg.data)
-    manifest = read_manifest(data)
-    train_ds = DrivingDataset(data, "train", val_fraction=cfg.val_fraction, split_seed=cfg.split_seed, augment=cfg.augment)
-    val_ds = DrivingDataset(data, "val", val_fraction=cfg.val_fraction, split_seed=cfg.split_seed) if cfg.val_fraction > 0 else None
+    roots = [data, *map(Path, cfg.extra_data)]
+    train_ds = DrivingDataset(roots, "train", val_fraction=cfg.val_fraction, split_seed=cfg.split_seed, augment=cfg.augment)
+    val_ds = DrivingDataset(roots, "val", val_fraction=cfg.val_fraction, split_seed=cfg.split_seed) if cfg.val_fraction > 0 else None
     if model_fn is None:
         from robustdrive.models import create_model
 
@@ -276,25 +292,25 @@ def train(cfg: TrainConfig, *, progress: bool = True, command: str | None = None
     threads_before = torch.get_num_threads()
     torch.set_num_threads(_threads(cfg))
     try:
-        return _train(cfg, data, manifest, train_ds, val_ds, model_fn, progress, command)
+        return _train(cfg, train_ds, val_ds, model_fn, progress, command)
     finally:
         torch.set_num_threads(threads_before)
 
 
-def _train(cfg: TrainConfig, data: Path, manifest: dict[str, Any], train_ds: DrivingDataset, val_ds: DrivingDataset | None,
-           model_fn: Callable[[str], nn.Module], progress: bool, command: str | None) -> TrainResult:
+def _train(cfg: TrainConfig, train_ds: DrivingDataset, val_ds: DrivingDataset | None, model_fn: Callable[[str], nn.Module],
+           progress: bool, command: str | None) -> TrainResult:
     torch.manual_seed(cfg.seed)
     model = model_fn(cfg.model)
     if not isinstance(model, nn.Module) or not callable(getattr(model, "loss", None)) or not any(True for _ in model.parameters()):
         raise ValueError(f"model {cfg.model!r} is not trainable (a learned DrivingPolicy has parameters and a loss)")
-    _check_sensors(model, manifest["identity"]["sensors"], data)
+    _check_sensors(model, train_ds.sensors, train_ds.root)
     name = str(model.name)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / f"{name}.ckpt.pt"
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     recipe = training_recipe(cfg, model)
-    identity = _identity(cfg, manifest, recipe)
+    identity = _identity(cfg, train_ds.data_hash, recipe)
     history: list[dict[str, Any]] = []
     train_time = 0.0
     start = 0
@@ -357,8 +373,7 @@ def _train(cfg: TrainConfig, data: Path, manifest: dict[str, Any], train_ds: Dri
         "training": {"config": dataclasses.asdict(cfg), "recipe": recipe, "epochs": len(history), "time_s": round(train_time, 3),
                      "samples_per_s": round(samples / train_time, 2) if train_time > 0 else 0.0,
                      "threads": torch.get_num_threads(), "torch": torch.__version__, "optimizer": "AdamW"},
-        "data": {"dir": str(data), "manifest_sha256": file_sha256(data / MANIFEST), "data_hash": manifest["data_hash"],
-                 "frames": manifest["frames"], "train_frames": len(train_ds), "val_frames": len(val_ds) if val_ds else 0,
+        "data": {**_data_card(train_ds), "train_frames": len(train_ds), "val_frames": len(val_ds) if val_ds else 0,
                  "train_routes": train_ds.train_routes, "val_routes": train_ds.val_routes},
         "command": command or f"robustdrive.training.train({cfg!r})",
         "validation": history[-1].get("val") if history else None,

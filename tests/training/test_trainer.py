@@ -62,7 +62,7 @@ def test_model_card_and_weights(smoke_data, trained):
     assert trained.card_path.name == "tiny_test.json" and trained.weights.name == "tiny_test.safetensors"
     assert card["closed_loop"] is None and card["model"] == "tiny_test" and card["weights"] == "tiny_test.safetensors"
     assert card["sha256"] == file_sha256(trained.weights)
-    assert card["training"]["config"] == dataclasses.asdict(config(smoke_data, trained.weights.parent))
+    assert card["training"]["config"] == json.loads(json.dumps(dataclasses.asdict(config(smoke_data, trained.weights.parent))))
     assert card["training"]["epochs"] == 3 and card["training"]["time_s"] > 0 and card["training"]["samples_per_s"] > 0
     data = card["data"]
     assert data["dir"] == str(smoke_data) and data["frames"] == 40 and data["train_frames"] == data["val_frames"] == 20

@@ -1,0 +1,98 @@
+"""DAgger collection (a zoo model drives, the expert labels) and training on aggregated data sets."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from robustdrive.models._zoo import checkpoint_paths, file_sha256
+from robustdrive.sim.env import TownEnv
+from robustdrive.training.collect import CollectConfig, collect, future_labels
+from robustdrive.training.dataset import DrivingDataset
+from robustdrive.training.trainer import TrainConfig, train
+
+from ._tiny import make_tiny
+from .conftest import SMOKE
+
+DAGGER = dataclasses.replace(SMOKE, frames=20, shard_frames=10, driver="latefusion")
+
+
+@pytest.fixture(scope="module")
+def dagger_data(tmp_path_factory):
+    return collect(DAGGER, tmp_path_factory.mktemp("data") / "dagger", executor="serial", progress=False).root
+
+
+def load(path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_driver_frames_are_labelled_with_the_expert_plan(dagger_data):
+    manifest = json.loads((dagger_data / "manifest.json").read_text())
+    assert manifest["identity"]["driver"] == "latefusion"
+    assert manifest["identity"]["driver_sha256"] == file_sha256(checkpoint_paths("latefusion")[0])
+    for shard in manifest["shards"]:
+        z = load(dagger_data / shard["file"])
+        np.testing.assert_array_equal(z["waypoints"], z["expert_waypoints"])
+        assert z["headings"].shape == (len(z["speed"]), 5) and np.all(z["headings"][:, 0] == 0.0)
+
+
+def test_the_learner_drives_not_the_expert(smoke_data, dagger_data):
+    """Same routes, seeds and first frame as the expert's data set; then the drives part."""
+    for route in ("smoke_00", "smoke_01"):
+        ours, theirs = load(dagger_data / f"shards/{route}_rep0.npz"), load(smoke_data / f"shards/{route}_rep0.npz")
+        np.testing.assert_array_equal(ours["rgb"][0], theirs["rgb"][0])
+        assert np.abs(ours["speed"] - theirs["speed"][:10]).max() > 0.5
+
+
+def test_plan_headings_match_the_route_the_expert_then_drives():
+    """The expert's planned route headings are the headings it then has: exact on the straights; in
+    a turn the road leads the car by the tracking lag, but both turn by the same total angle."""
+    env = TownEnv(config={"suite": "smoke", "route": "smoke_01", "render_sensors": False})
+    obs, info = env.reset(seed=0)
+    poses, planned = [], []
+    for _ in range(400):
+        poses.append(info["privileged"]["ego_pose"])
+        planned.append(info["privileged"]["expert_headings"])
+        obs, _r, terminated, truncated, info = env.step(env.expert.control(env.expert_plan))
+        if terminated or truncated:
+            break
+    poses = np.array(poses)
+    turns = [(planned[k], future_labels(poses, k, 5)[1]) for k in range(0, len(poses) - 21, 5)]
+    err = np.array([np.abs(p - f).max() for p, f in turns])
+    planned_turn, actual_turn = (sum(t[i][1] - t[i][0] for t in turns) for i in (0, 1))
+    assert abs(actual_turn) > 3.0  # the route turns
+    assert np.median(err) < 0.01 and abs(planned_turn - actual_turn) < 0.15 * abs(actual_turn)
+
+
+def test_unknown_or_privileged_driver_is_refused():
+    with pytest.raises(ValueError, match="unknown driver 'nope'; zoo models: .*latefusion.*pcsg"):
+        dataclasses.replace(DAGGER, driver="nope")
+    with pytest.raises(ValueError, match="driver 'expert' is the default"):
+        dataclasses.replace(DAGGER, driver="expert")
+
+
+def test_aggregated_data_sets_split_by_route_together(smoke_data, dagger_data):
+    both = [smoke_data, dagger_data]
+    single = DrivingDataset(smoke_data, "all")
+    agg = DrivingDataset(both, "all")
+    assert len(agg) == len(single) + len(DrivingDataset(dagger_data, "all"))
+    assert agg.data_hash != single.data_hash and single.data_hash == single.manifest["data_hash"]
+    train_ds, val_ds = DrivingDataset(both, "train"), DrivingDataset(both, "val")
+    assert train_ds.val_routes == val_ds.val_routes and not set(train_ds.routes) & set(val_ds.routes)
+    assert {s["root"] for s in val_ds.shards} == {smoke_data, dagger_data}
+
+
+def test_training_on_an_aggregate_records_every_directory(smoke_data, dagger_data, tmp_path):
+    cfg = TrainConfig(model="tiny_test", data=str(smoke_data), extra_data=(str(dagger_data),), epochs=1, batch=8, out=str(tmp_path))
+    res = train(cfg, progress=False, model_fn=make_tiny)
+    data = res.card["data"]
+    assert data["frames"] == 60 and data["train_frames"] + data["val_frames"] == 60
+    assert data["extra"] == [{"dir": str(dagger_data), "manifest_sha256": file_sha256(dagger_data / "manifest.json"),
+                              "data_hash": json.loads((dagger_data / "manifest.json").read_text())["data_hash"],
+                              "frames": 20, "driver": "latefusion"}]
+    with pytest.raises(TypeError, match="extra_data must be a sequence"):
+        TrainConfig(model="tiny_test", data=str(smoke_data), extra_data=str(dagger_data))
