@@ -26,18 +26,23 @@ def worker_policy(name: str):
 class AttackMeter:
     """Per-episode attack statistics: L-inf of the perturbation, the attack objective before and
     after, the expert-L1 error of the clean and attacked predictions, the waypoint deviation of the
-    attacked from the clean prediction, and the time per frame."""
+    attacked from the clean prediction, and the time per frame.
 
-    def __init__(self) -> None:
+    The clean-prediction statistics need the policy's clean outputs. Gradient attacks compute them
+    anyway; for the others (stickers, noise, corruptions) a clean forward pass is paid only every
+    ``reference_every``-th frame, so measuring does not double the cost of the episode."""
+
+    def __init__(self, reference_every: int = 10) -> None:
         from robustdrive.attacks.losses import WaypointLoss
 
         self.expert_l1 = WaypointLoss("expert_l1")
+        self.reference_every = reference_every
+        self.frame = 0
         self.values: dict[str, list[float]] = {k: [] for k in ("linf", "loss_before", "loss_after", "expert_l1_clean",
                                                                "expert_l1_attacked", "waypoint_deviation_m", "attack_ms")}
 
     def add(self, policy: Any, attack: Any, feats: Mapping[str, Any], adv_out: Mapping[str, Any], adv_rgb: Any,
             privileged: Mapping[str, Any], attack_s: float) -> None:
-        clean_out = attack.clean_out if attack.clean_out is not None else policy.plan(feats)
         v = self.values
         v["linf"].append(float((adv_rgb - feats["rgb"]).abs().max()))
         v["attack_ms"].append(1000.0 * attack_s)
@@ -47,14 +52,19 @@ class AttackMeter:
             v["loss_after"].append(attack.loss_after)
         elif attack.objective is not None and attack.ctx is not None:
             v["loss_after"].append(float(attack.objective(adv_out, attack.ctx).mean()))
-        ctx = self.expert_l1.prepare(policy, feats, privileged)
-        v["expert_l1_clean"].append(float(self.expert_l1(clean_out, ctx).mean()))
-        v["expert_l1_attacked"].append(float(self.expert_l1(adv_out, ctx).mean()))
-        dev = (adv_out["waypoints"] - clean_out["waypoints"]).norm(dim=-1).mean()
-        v["waypoint_deviation_m"].append(float(dev))
+        clean_out = attack.clean_out
+        if clean_out is None and self.frame % self.reference_every == 0:
+            clean_out = policy.plan(feats)
+        self.frame += 1
+        if clean_out is not None:  # the clean/attacked comparisons are made on the same frames
+            ctx = self.expert_l1.prepare(policy, feats, privileged)
+            v["expert_l1_attacked"].append(float(self.expert_l1(adv_out, ctx).mean()))
+            v["expert_l1_clean"].append(float(self.expert_l1(clean_out, ctx).mean()))
+            dev = (adv_out["waypoints"] - clean_out["waypoints"]).norm(dim=-1).mean()
+            v["waypoint_deviation_m"].append(float(dev))
 
     def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"frames": len(self.values["linf"])}
+        out: dict[str, Any] = {"frames": len(self.values["linf"]), "reference_frames": len(self.values["expert_l1_clean"])}
         for k, vals in self.values.items():
             out[f"{k}_mean"] = float(np.mean(vals)) if vals else None
         out["linf_max"] = float(np.max(self.values["linf"])) if self.values["linf"] else None

@@ -66,3 +66,25 @@ def test_attacked_run_prints_the_clean_row_beside_it(runs):
 def test_a_privileged_model_cannot_be_attacked(tmp_path):
     with pytest.raises(ValueError, match="privileged"):
         evaluate("expert", "smoke", attack=create_attack("fgsm"), executor="serial", out=tmp_path, progress=False)
+
+
+def test_the_meter_pays_a_clean_forward_only_every_tenth_frame_for_a_non_gradient_attack():
+    from robustdrive.bench.episode import AttackMeter
+    from tests.attacks._frames import real_frame
+
+    policy, feats, privileged = real_frame()
+    calls = []
+    plan = policy.plan
+    policy.plan = lambda f: calls.append(1) or plan(f)
+    try:
+        attack = create_attack("noise", eps=0.02)
+        attack.reset(0)
+        meter = AttackMeter(reference_every=10)
+        for _ in range(25):
+            adv = attack.perturb(policy, feats, privileged)
+            meter.add(policy, attack, feats, plan({**feats, "rgb": adv}), adv, privileged, 0.001)
+    finally:
+        del policy.plan
+    st = meter.summary()
+    assert len(calls) == 3 and st["frames"] == 25 and st["reference_frames"] == 3
+    assert st["linf_max"] == pytest.approx(0.02, abs=1e-6) and st["waypoint_deviation_m_mean"] > 0
