@@ -10,7 +10,7 @@ import pytest
 
 from robustdrive.models._zoo import checkpoint_paths, file_sha256
 from robustdrive.sim.env import TownEnv
-from robustdrive.training.collect import CollectConfig, collect, future_labels
+from robustdrive.training.collect import collect, future_labels
 from robustdrive.training.dataset import DrivingDataset
 from robustdrive.training.trainer import TrainConfig, train
 
