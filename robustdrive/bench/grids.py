@@ -122,7 +122,7 @@ def run_grid(name: str, out: str | Path, *, reps: int = 3, seed: int = 0, max_ro
     ``models`` and ``attacks`` narrow the grid (:func:`grid_cells`)."""
     from robustdrive.attacks import create_attack
     from robustdrive.models import load_model
-    from robustdrive.models._zoo import MissingCheckpointError
+    from robustdrive.models._zoo import MissingCheckpointError, read_card
     from robustdrive.sim.routes import load_suite
 
     out = Path(out)
@@ -151,8 +151,9 @@ def run_grid(name: str, out: str | Path, *, reps: int = 3, seed: int = 0, max_ro
                 params["path"] = str(sticker_for(cell.model, progress=progress))
             attack = create_attack(cell.attack["name"], params)
         routes = [r.id for r in load_suite(cell.suite).routes][:max_routes] if max_routes else None
+        card = read_card(cell.model)
         config = run_config(cell.model, cell.suite, routes or [r.id for r in load_suite(cell.suite).routes], reps, seed,
-                            "lb1", attack)
+                            "lb1", attack, card["sha256"] if card else None)
         run_dir = out / default_run_dir(config).name
         log(f"[{i}/{len(cells)}] {cell.table}: {cell.model} {attack.tag if attack else 'clean'} on {cell.suite} -> {run_dir}")
         result.runs.append(evaluate(cell.model, cell.suite, attack=attack, routes=routes, reps=reps, seed=seed,
@@ -161,8 +162,9 @@ def run_grid(name: str, out: str | Path, *, reps: int = 3, seed: int = 0, max_ro
 
 
 def train_like_zoo(model: str, data: str, *, progress: bool = True, log: Callable[[str], None] = print) -> None:
-    """Train ``model`` into the zoo with the recipe of the shipped ``pcsg`` card (same data,
-    epochs, batch, learning rate and seed), as the paper trains its ablation rows."""
+    """Train ``model`` into the zoo with the recipe of the shipped ``pcsg`` card (same data, with
+    its aggregated DAgger directories, epochs, batch, learning rate and seed), as the paper trains
+    its ablation rows."""
     from robustdrive.models._zoo import read_card
     from robustdrive.training.trainer import TrainConfig, train
 
@@ -170,7 +172,8 @@ def train_like_zoo(model: str, data: str, *, progress: bool = True, log: Callabl
         raise ValueError(f"{model} has no checkpoint and there is no training data in {data}; collect it with: "
                          f"robustdrive collect --suite train --frames 14400 --shard-frames 300 --out {data}")
     recipe = (read_card("pcsg") or {}).get("training", {}).get("config", {})
-    cfg = TrainConfig(model=model, data=data, epochs=int(recipe.get("epochs", 8)), batch=int(recipe.get("batch", 32)),
+    cfg = TrainConfig(model=model, data=data, extra_data=tuple(recipe.get("extra_data", ())),
+                      epochs=int(recipe.get("epochs", 8)), batch=int(recipe.get("batch", 32)),
                       lr=float(recipe.get("lr", 1e-3)), seed=int(recipe.get("seed", 0)),
                       val_fraction=float(recipe.get("val_fraction", 0.2)), threads=1)
     log(f"training {model}: {cfg}")
