@@ -121,7 +121,7 @@ def input_gradient(policy: nn.Module, feats: Mapping[str, Tensor], rgb: Tensor, 
     """One forward and backward at image ``rgb``: the objective per sample (B,), its gradient with
     respect to the image, and the detached outputs. Gradients reach the image only."""
     x = rgb.detach().clone().requires_grad_(True)
-    out = policy({**feats, "rgb": x})
+    out = policy({**feats, "rgb": x}, aux=False)
     value = objective(out, ctx)
     (grad,) = torch.autograd.grad(value.sum(), x)
     return value.detach(), grad, detached(out)

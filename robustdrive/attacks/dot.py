@@ -501,7 +501,7 @@ def held_out_objective(policy: nn.Module, frames: FrameSet | Mapping[str, Tensor
             feats = {k: b[k] for k in FEATURE_KEYS}
             if attack is not None:
                 feats["rgb"] = attack(feats["rgb"])
-            total += float(loss(policy(feats), LossContext(b[LABEL])).sum())
+            total += float(loss(policy(feats, aux=False), LossContext(b[LABEL])).sum())
     return total / len(frames)
 
 
@@ -620,7 +620,7 @@ class Dot(Attack):
                     feats = {k: b[k] for k in FEATURE_KEYS}
                     p = param()
                     feats["rgb"] = _apply_physical(feats["rgb"], p, _eot_sample(start.n_dots, gen) if eot else None)
-                    value = objective(policy(feats), LossContext(b[LABEL])).mean()
+                    value = objective(policy(feats, aux=False), LossContext(b[LABEL])).mean()
                     if not torch.isfinite(value):
                         raise FloatingPointError(f"dot fit: the objective became {float(value)} at epoch {epoch}")
                     opt.zero_grad(set_to_none=True)

@@ -70,7 +70,7 @@ class WaypointLoss:
         if self.name == "deviation":
             if clean_out is None:
                 with torch.no_grad():
-                    clean_out = policy(feats)
+                    clean_out = policy(feats, aux=False)
             return LossContext(_waypoints(clean_out).detach())
         if self.name == "pcsg_ref":
             k = torch.arange(1, 5, dtype=torch.float32, device=dev)

@@ -67,7 +67,7 @@ class PGD(GradientAttack):
                         value, grad, out = input_gradient(policy, feats, x_adv, self.objective, ctx)
                     else:
                         with torch.no_grad():
-                            value = self.objective(policy({**feats, "rgb": x_adv}), ctx)
+                            value = self.objective(policy({**feats, "rgb": x_adv}, aux=False), ctx)
                     if first_value is None:
                         first_value = value
                         self.clean_out = None if c.random_start else out

@@ -187,7 +187,7 @@ class InterFuser(DrivingPolicy):
         glob = fmap.mean(dim=(2, 3))[:, None] + self.view_embed[view] + self.global_embed
         return torch.cat([cells, glob], dim=1)
 
-    def forward(self, feats: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    def forward(self, feats: Mapping[str, Tensor], aux: bool = True) -> dict[str, Tensor]:
         cfg = self.config
         rgb = self.normalize_rgb(feats["rgb"])
         h, w = rgb.shape[-2:]

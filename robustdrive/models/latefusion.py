@@ -67,7 +67,7 @@ class LateFusion(DrivingPolicy):
         self.join = MLP([fused, *cfg.join_dims], last_act=True)
         self.decoder = GRUWaypointDecoder(cfg.join_dims[-1], 4, goal="concat")
 
-    def forward(self, feats: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    def forward(self, feats: Mapping[str, Tensor], aux: bool = True) -> dict[str, Tensor]:
         cfg = self.config
         img = self.image(self.normalize_rgb(feats["rgb"]))
         lid = self.lidar(feats["lidar_bev"])

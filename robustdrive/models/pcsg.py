@@ -119,7 +119,7 @@ class PCSG(DrivingPolicy):
         self.register_buffer("seg_w", torch.tensor(cfg.seg_class_weights), persistent=False)
         self.register_buffer("light_w", torch.tensor(cfg.light_class_weights), persistent=False)
 
-    def forward(self, feats: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    def forward(self, feats: Mapping[str, Tensor], aux: bool = True) -> dict[str, Tensor]:
         cfg = self.config
         img = self.image(self.normalize_rgb(feats["rgb"]))
         lid = self.lidar(feats["lidar_bev"])
@@ -134,8 +134,9 @@ class PCSG(DrivingPolicy):
             mu_s, var_s = L.merge_gaussians(mu_r, var_r, mu_l, var_l)
             parts.append(sample_gaussian(mu_s, var_s, self.training))
             out.update(mu_rgb=mu_r, logvar_rgb=lv_r, mu_lidar=mu_l, logvar_lidar=lv_l, mu_shared=mu_s, var_shared=var_s)
-            out["seg_front"] = self.front_decoder(sample_gaussian(mu_l, var_l, self.training))
-            out["seg_bev"] = self.bev_decoder(sample_gaussian(mu_r, var_r, self.training))
+            if aux:
+                out["seg_front"] = self.front_decoder(sample_gaussian(mu_l, var_l, self.training))
+                out["seg_bev"] = self.bev_decoder(sample_gaussian(mu_r, var_r, self.training))
         light = self.light_head(unique)
         p_light = light.softmax(dim=1)
         out["light"] = light

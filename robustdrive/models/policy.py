@@ -130,8 +130,10 @@ class DrivingPolicy(nn.Module, ABC):
         return {k: v.to(dev) for k, v in feats.items()}
 
     @abstractmethod
-    def forward(self, feats: Mapping[str, Tensor]) -> dict[str, Tensor]:
-        """Features -> outputs with a batch dim: at least ``waypoints`` (B, 4, 2), ego frame m."""
+    def forward(self, feats: Mapping[str, Tensor], aux: bool = True) -> dict[str, Tensor]:
+        """Features -> outputs with a batch dim: at least ``waypoints`` (B, 4, 2), ego frame m.
+        ``aux=False`` skips the heads that only training reads (dense segmentation, depth and
+        detection decoders); the outputs the controller reads are the same either way."""
 
     @abstractmethod
     def loss(self, out: Mapping[str, Tensor], batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
@@ -165,7 +167,7 @@ class DrivingPolicy(nn.Module, ABC):
     def plan(self, feats: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """The outputs for one (possibly perturbed) frame of features, without a graph."""
         with torch.no_grad():
-            return self(feats)
+            return self(feats, aux=False)
 
     def control(self, out: Mapping[str, Tensor], feats: Mapping[str, Tensor]) -> np.ndarray:
         """Run the episode's controller on the outputs of ``plan``: ``[steer, throttle, brake]``."""

@@ -174,7 +174,7 @@ class TransFuser(DrivingPolicy):
                                             "offset": ConvHead(a, a, 2), "yaw_class": ConvHead(a, a, N_YAW_BINS), "yaw_res": ConvHead(a, a, 1)})
             self.register_buffer("bev_w", torch.tensor(cfg.bev_class_weights), persistent=False)
 
-    def forward(self, feats: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    def forward(self, feats: Mapping[str, Tensor], aux: bool = True) -> dict[str, Tensor]:
         cfg = self.config
         speed = feats["speed"]
         x, y = self.image.stem_forward(self.normalize_rgb(feats["rgb"])), self.lidar.stem_forward(feats["lidar_bev"])
@@ -184,7 +184,7 @@ class TransFuser(DrivingPolicy):
             lidar_feats.append(y)
         fused = x.mean(dim=(2, 3)) + y.mean(dim=(2, 3))
         out = {"waypoints": self.decoder(self.join(fused), feats["target_point"])}
-        if cfg.aux:
+        if cfg.aux and aux:
             out["depth"] = torch.sigmoid(self.depth_head(x))[:, 0]
             out["seg_front"] = self.semantic_head(x)
             p2 = self.fpn(lidar_feats)

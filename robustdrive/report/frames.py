@@ -132,7 +132,7 @@ def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DE
     expert_wp = np.asarray(priv["expert_waypoints"], float)
     feats = policy.preprocess(obs)
     with torch.no_grad():
-        clean_wp = policy(feats)["waypoints"][0].cpu().numpy()
+        clean_wp = policy(feats, aux=False)["waypoints"][0].cpu().numpy()
     panels = [_Panel("clean", obs["rgb"], obs["lidar_bev"], priv.get("seg_bev"), clean_wp)]
     for spec in attacks:
         label = spec if isinstance(spec, str) else spec.get("name") if isinstance(spec, dict) else getattr(spec, "__class__", type(spec)).__name__
@@ -144,7 +144,7 @@ def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DE
             adv = atk.perturb(policy, feats, priv)
             adv = adv.detach() if isinstance(adv, torch.Tensor) else torch.as_tensor(np.asarray(adv))
             with torch.no_grad():
-                wp = policy({**feats, "rgb": adv.to(feats["rgb"].device)})["waypoints"][0].cpu().numpy()
+                wp = policy({**feats, "rgb": adv.to(feats["rgb"].device)}, aux=False)["waypoints"][0].cpu().numpy()
             linf = float((adv.to(feats["rgb"].device) - feats["rgb"]).abs().max())
             rgb = (adv[0].clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
             panels.append(_Panel(label, rgb, obs["lidar_bev"], priv.get("seg_bev"), wp, f"L-inf {linf:.3f}"))

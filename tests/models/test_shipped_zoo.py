@@ -34,3 +34,21 @@ def test_shipped_checkpoint_loads_and_plans(name, frame):
     control = model.controller()
     assert control is not None
     assert np.isfinite(card["validation"]["ade_m"])
+
+
+AUX_ONLY = {"pcsg": {"seg_front", "seg_bev"},
+            "transfuser_plus": {"depth", "seg_front", "seg_bev", "heatmap", "size", "offset", "yaw_class", "yaw_res"}}
+
+
+@pytest.mark.parametrize("name", ["pcsg", "transfuser_plus", "interfuser"])
+def test_driving_skips_the_training_only_heads_and_plans_the_same(name, frame):
+    obs, _info = frame
+    model = load_model(name)
+    feats = model.preprocess(obs)
+    with torch.no_grad():
+        full = model(feats)
+    planned = model.plan(feats)
+    assert AUX_ONLY.get(name, set()) <= set(full) and not AUX_ONLY.get(name, set()) & set(planned)
+    assert set(planned) == set(full) - AUX_ONLY.get(name, set())
+    for key, value in planned.items():
+        assert torch.equal(value, full[key]), key
