@@ -54,9 +54,11 @@ def cmd_suites(args: argparse.Namespace) -> int:
         st = suite_statistics(suite)
         ln = st["length_m"]
         print(f"{name}: {suite.description}")
-        print(f"  {st['routes']} routes in {', '.join(st['towns'])}; length {ln['min']:.0f}-{ln['max']:.0f} m (mean {ln['mean']:.0f} m, total {ln['total'] / 1000:.1f} km)")
+        print(f"  {st['routes']} routes in {', '.join(st['towns'])}; length {ln['min']:.0f}-{ln['max']:.0f} m "
+              f"(mean {ln['mean']:.0f} m, total {ln['total'] / 1000:.1f} km)")
         print(f"  per route: {st['signalised_per_route']:.1f} signalised junctions, {st['stop_signs_per_route']:.1f} stop signs, "
-              f"{st['turns_per_route']:.1f} turns, {st['scenarios_per_route']:.1f} scenarios; traffic {st['traffic']['n_vehicles']} vehicles, {st['traffic']['n_walkers']} pedestrians")
+              f"{st['turns_per_route']:.1f} turns, {st['scenarios_per_route']:.1f} scenarios; "
+              f"traffic {st['traffic']['n_vehicles']} vehicles, {st['traffic']['n_walkers']} pedestrians")
         if args.routes:
             for r in suite.routes:
                 kinds = ", ".join(sc.type for sc in r.scenarios) or "-"

@@ -676,7 +676,7 @@ def to_leaderboard_json(
             "scores_std_dev": std,
         }
         labels = _LB1_LABELS
-        values = ["{:.3f}".format(sections[sec][key]) for _, sec, key in labels]
+        values = [f"{sections[sec][key]:.3f}" for _, sec, key in labels]
     else:
         meta["exceptions"] = exceptions
         order = ("score_composed", "score_route", "score_penalty")

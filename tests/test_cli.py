@@ -119,7 +119,8 @@ def test_eval_writes_the_summary_table(serial_run):
     assert (row["model"], row["attack"], row["suite"]) == ("expert", "clean", "smoke")
     assert (row["episodes"], row["failed"], row["reps"]) == (2, 0, 1)
     assert (row["DS"], row["RC"], row["IS"]) == (100.0, 100.0, 1.0)
-    assert row["km_driven"] == pytest.approx(json.loads((out / "simulation_results.json").read_text())["_checkpoint"]["global_record"]["meta"]["total_length"] / 1000)
+    meta = json.loads((out / "simulation_results.json").read_text())["_checkpoint"]["global_record"]["meta"]
+    assert row["km_driven"] == pytest.approx(meta["total_length"] / 1000)
 
 
 def test_eval_prints_the_table(tmp_path, capsys):

@@ -139,7 +139,10 @@ class Sticker:
         n = math.ceil(math.sqrt(n_dots))
         ticks = np.linspace(INIT_GRID[0], INIT_GRID[-1], n) if n > 1 else np.array([0.5])
         grid = [(r, c) for r in ticks for c in ticks][:n_dots]
-        full = lambda name: torch.full((n_dots,), _at_fraction(bounds.of(name), INIT_FRACTION))
+
+        def full(name: str) -> Tensor:
+            return torch.full((n_dots,), _at_fraction(bounds.of(name), INIT_FRACTION))
+
         return cls((int(image_size[0]), int(image_size[1])), torch.tensor(grid, dtype=torch.float32),
                    torch.full((n_dots, 3), INIT_COLOR), full("alpha"), full("radius_px"), full("beta"))
 
@@ -405,7 +408,9 @@ class DotConfig:
     n_dots: int = 9  # K, dots on the sticker (3x3 grid init)
     preset: str = "pcsg"  # bounds: pcsg (alpha in [0, 0.3], r in [2, 25 H/160] px) | li2019 (alpha 0.9, r 25 H/160 px fixed)
     optimize_beta: bool = False  # fit the falloff exponent in [0.5, 2] (else fixed at 2)
-    sticker: dict | None = None  # fitted physical parameters (Sticker.to_dict: image_size px, center [0,1], color [0,1], alpha, radius_px px, beta); None = the initial grid
+    # fitted physical parameters (Sticker.to_dict: image_size px, center [0,1], color [0,1], alpha, radius_px px, beta);
+    # None = the initial grid
+    sticker: dict | None = None
     path: str | None = None  # a saved sticker JSON (Dot.save) to read when ``sticker`` is None
 
     def __post_init__(self) -> None:
@@ -506,7 +511,9 @@ def held_out_objective(policy: nn.Module, frames: FrameSet | Mapping[str, Tensor
 
 
 def _eot_sample(k: int, gen: torch.Generator) -> dict[str, Any]:
-    u = lambda *shape: torch.rand(*shape, generator=gen)
+    def u(*shape: int) -> Tensor:
+        return torch.rand(*shape, generator=gen)
+
     return {"offset_px": (2 * u(k, 2) - 1) * EOT_JITTER_PX,
             "alpha_scale": EOT_ALPHA_SCALE[0] + (EOT_ALPHA_SCALE[1] - EOT_ALPHA_SCALE[0]) * float(u(1)),
             "sigma": EOT_BLUR_SIGMA_PX[0] + (EOT_BLUR_SIGMA_PX[1] - EOT_BLUR_SIGMA_PX[0]) * float(u(1)),
@@ -936,7 +943,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{m}: {path} ({time.perf_counter() - t0:.0f} s)", flush=True)
         args.paths = [Path(args.out or DOTS_DIR) / f"{m}.json" for m in args.model]
     rows = summary_rows(args.paths)
-    fmt = lambda v: "-" if v is None else f"{v:.4f}"
+
+    def fmt(v: float | None) -> str:
+        return "-" if v is None else f"{v:.4f}"
+
     print(f"{'model':<18} {'clean':>7} {'initial':>8} {'random':>15} {'fitted':>7} {'epoch':>5} {'fit_s':>6}  held-out expert_l1, m")
     for r in rows:
         rnd = f"{fmt(r['random_mean'])}+-{fmt(r['random_std'])}" if r["random_mean"] is not None else "-"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from robustdrive.bench.episode import run_episode
 from robustdrive.bench.executors import (
     EXECUTORS,
     Executor,
@@ -12,7 +13,6 @@ from robustdrive.bench.executors import (
     default_workers,
     make_executor,
 )
-from robustdrive.bench.episode import run_episode
 from robustdrive.bench.runner import run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, canonical_json, config_hash
 from robustdrive.bench.store import (

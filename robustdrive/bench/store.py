@@ -13,10 +13,11 @@ from __future__ import annotations
 import json
 import os
 import warnings
+from collections.abc import Iterable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from robustdrive.bench.spec import EpisodeResult, config_hash, json_default, to_jsonable
 

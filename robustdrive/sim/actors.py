@@ -115,7 +115,8 @@ class Signals:
         near_xy = (outer.points[-1] + inner.points[-1]) / 2
         far_xy = junction.center - ARM_VEC[arm] * junction.approach_dist[arm] + right_of(travel) * (outer.width * len(lanes) + 1.5)
         heads = ((float(near_xy[0]), float(near_xy[1]), 5.2), (float(far_xy[0]), float(far_xy[1]), 3.6))
-        light = TrafficLight(len(self.lights), junction.id, arm, lanes, slot, len(junction.arms), junction.light_offset_s, heads, float(np.arctan2(-travel[1], -travel[0])))
+        light = TrafficLight(len(self.lights), junction.id, arm, lanes, slot, len(junction.arms), junction.light_offset_s, heads,
+                             float(np.arctan2(-travel[1], -travel[0])))
         self.lights.append(light)
         for lid in lanes:
             self.light_of_lane[lid] = light.id

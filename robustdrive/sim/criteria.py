@@ -231,7 +231,8 @@ class Criteria:
         if _segments_intersect(tail_near, tail_far, end - side, end + side):
             self._last_red_light = lane.light_id
             msg = f"Agent ran a red light {lane.light_id} at {_fmt(end)}"
-            self._emit("red_light", Event(EventType.TRAFFIC_LIGHT_INFRACTION, msg, {"x": float(end[0]), "y": float(end[1]), "light_id": lane.light_id}, w.frame))
+            info = {"x": float(end[0]), "y": float(end[1]), "light_id": lane.light_id}
+            self._emit("red_light", Event(EventType.TRAFFIC_LIGHT_INFRACTION, msg, info, w.frame))
 
     def _stop_sign(self) -> None:
         w = self.world
@@ -271,7 +272,9 @@ class Criteria:
         if (d > self.cfg.deviation_m or far) and not self.terminated:
             self.terminated = True
             self.failure = "Agent deviated from the route"
-            self._emit("deviation", Event(EventType.ROUTE_DEVIATION, f"Agent deviated from the route at {_fmt(w.ego.position)}", {"x": float(w.ego.position[0]), "y": float(w.ego.position[1])}, w.frame))
+            msg = f"Agent deviated from the route at {_fmt(w.ego.position)}"
+            info = {"x": float(w.ego.position[0]), "y": float(w.ego.position[1])}
+            self._emit("deviation", Event(EventType.ROUTE_DEVIATION, msg, info, w.frame))
 
     def _count_halts(self) -> None:
         """Count standstills before a red light or in a stop sign's zone (not an infraction: it
@@ -292,7 +295,9 @@ class Criteria:
         if self._blocked_s > self.cfg.blocked_time_s and not self.terminated:
             self.terminated = True
             self.failure = "Agent got blocked"
-            self._emit("blocked", Event(EventType.VEHICLE_BLOCKED, f"Agent got blocked at {_fmt(w.ego.position)}", {"x": float(w.ego.position[0]), "y": float(w.ego.position[1])}, w.frame))
+            msg = f"Agent got blocked at {_fmt(w.ego.position)}"
+            info = {"x": float(w.ego.position[0]), "y": float(w.ego.position[1])}
+            self._emit("blocked", Event(EventType.VEHICLE_BLOCKED, msg, info, w.frame))
 
     # ------------------------------------------------------------------ end of route
     def finalize(self) -> list[Event]:
@@ -304,7 +309,8 @@ class Criteria:
         if self._stop.target >= 0 and self._stop.affected and not self._stop.completed:
             sign = w.signals.stops[self._stop.target]
             msg = f"Agent ran a stop with id={self._stop.target} at {_fmt(np.array(sign.position))}"
-            self.events["stop"].append(Event(EventType.STOP_INFRACTION, msg, {"x": sign.position[0], "y": sign.position[1], "stop_id": self._stop.target}, w.frame))
+            info = {"x": sign.position[0], "y": sign.position[1], "stop_id": self._stop.target}
+            self.events["stop"].append(Event(EventType.STOP_INFRACTION, msg, info, w.frame))
         travelled = w.progress_m
         if self._wrong_m > 0 and travelled > 0:
             pct = 100.0 * self._wrong_m / travelled

@@ -84,7 +84,8 @@ class TownEnv(gym.Env):
         c = {**self.config, **config}
         suite = load_suite(c["suite"])
         suite.route(c["route"])
-        if not (isinstance(c["physics_hz"], int) and isinstance(c["policy_hz"], int) and c["physics_hz"] > 0 and c["policy_hz"] > 0 and c["physics_hz"] % c["policy_hz"] == 0):
+        if not (isinstance(c["physics_hz"], int) and isinstance(c["policy_hz"], int)
+                and c["physics_hz"] > 0 and c["policy_hz"] > 0 and c["physics_hz"] % c["policy_hz"] == 0):
             raise ValueError(f"physics_hz ({c['physics_hz']}) must be a positive multiple of policy_hz ({c['policy_hz']})")
         sensor_cfg = SensorConfig.from_dict(c["sensors"]) if isinstance(c["sensors"], dict) else c["sensors"]
         criteria_cfg = CriteriaConfig.for_mode(c["scoring"])
@@ -227,10 +228,12 @@ class TownEnv(gym.Env):
         veh, walk = w.traffic.vehicles, w.walkers
         rows = []
         groups = [("vehicle", veh.xy, veh.heading, veh.length, veh.width, veh.v),
-                  ("pedestrian", walk.xy, walk.heading, np.full(len(walk.xy), walk.LENGTH), np.full(len(walk.xy), walk.WIDTH), np.where(walk.moving, walk.speed, 0.0))]
+                  ("pedestrian", walk.xy, walk.heading, np.full(len(walk.xy), walk.LENGTH), np.full(len(walk.xy), walk.WIDTH),
+                   np.where(walk.moving, walk.speed, 0.0))]
         props = w.scripted_props
         if props:
-            groups.append(("obstacle", np.array([p.xy for p in props]), np.array([p.yaw for p in props]), np.array([p.length for p in props]), np.array([p.width for p in props]), np.zeros(len(props))))
+            groups.append(("obstacle", np.array([p.xy for p in props]), np.array([p.yaw for p in props]),
+                           np.array([p.length for p in props]), np.array([p.width for p in props]), np.zeros(len(props))))
         for name, xy, yaw, length, width, speed in groups:
             if not len(xy):
                 continue

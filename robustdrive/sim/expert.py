@@ -135,7 +135,8 @@ class Expert:
             vel = np.stack([np.cos(veh.heading), np.sin(veh.heading)], -1) * veh.v[:, None]
             groups.append((veh.xy, vel, veh.width / 2 + 0.2, veh.length / 2, veh.v, "vehicle", [0.0, 1.0]))
         if len(walkers.xy):
-            groups.append((walkers.xy, walkers.velocity, np.full(len(walkers.xy), 0.25), np.full(len(walkers.xy), 0.25), np.zeros(len(walkers.xy)), "pedestrian", [0.0, 0.75, 1.5]))
+            n = len(walkers.xy)
+            groups.append((walkers.xy, walkers.velocity, np.full(n, 0.25), np.full(n, 0.25), np.zeros(n), "pedestrian", [0.0, 0.75, 1.5]))
         for xy, vel, half_w, half_l, speed, reason, horizons in groups:
             near = np.hypot(*(xy - w.ego.position).T) < cfg.horizon_m + 5.0
             if not near.any():
@@ -246,7 +247,8 @@ class Expert:
         travelled, speeds, out = 0.0, v, []
         for k in range(1, steps + 1):
             g = gaps - travelled + leads * (k * dt)
-            a = float(np.min(idm_acceleration(np.full(len(g) + 1, speeds), v0, np.append(np.maximum(g, 0.01), np.inf), np.append(speeds - leads, 0.0), self._idm)))
+            accel = idm_acceleration(np.full(len(g) + 1, speeds), v0, np.append(np.maximum(g, 0.01), np.inf), np.append(speeds - leads, 0.0), self._idm)
+            a = float(np.min(accel))
             speeds = max(speeds + a * dt, 0.0)
             travelled += speeds * dt
             if k % int(round(cfg.waypoint_dt_s / dt)) == 0:

@@ -306,7 +306,7 @@ def generate_suites(names=None) -> None:
         routes = []
         for town_name in spec["towns"]:
             town = make_town(town_name)
-            for k in range(spec["n"]):
+            for _ in range(spec["n"]):
                 rid = f"{name}_{len(routes):02d}"
                 routes.append(_random_route(town, rid, spec["req"], rng).to_dict())
         data = {"name": name, "description": spec["description"], "traffic": spec["traffic"], "routes": routes}

@@ -43,7 +43,8 @@ def _kerb_offsets(path: RoutePath, i: int) -> tuple[float, float]:
     lane = town.lanes[path.lane_of[i]]
     frm, to, k = lane.hw_index
     n_same = sum(1 for ln in town.lanes if ln.hw_index[:2] == (frm, to))
-    n_opp = sum(1 for ln in town.lanes if ln.kind == "road" and ln.hw_index[0].split(":")[0] == to.split(":")[0] and ln.hw_index[1].split(":")[0] == frm.split(":")[0])
+    n_opp = sum(1 for ln in town.lanes
+                if ln.kind == "road" and ln.hw_index[0].split(":")[0] == to.split(":")[0] and ln.hw_index[1].split(":")[0] == frm.split(":")[0])
     w = lane.width
     return (n_same - k - 0.5) * w, (k + 0.5) * w + max(n_opp, 1) * w
 

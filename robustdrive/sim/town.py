@@ -385,7 +385,8 @@ class Town:
                             x = _line_intersection(p, t, q, u)
                             c1, c2 = 0.552 * np.linalg.norm(x - p), 0.552 * np.linalg.norm(q - x)
                             pts = _bezier(p, p + t * c1, q - u * c2, q)
-                            hw = PolyLaneFixedWidth([tuple(v) for v in pts], width=w, line_types=(LineType.NONE, LineType.NONE), speed_limit=cfg.speed_limit_mps)
+                            hw = PolyLaneFixedWidth([tuple(v) for v in pts], width=w, line_types=(LineType.NONE, LineType.NONE),
+                                                    speed_limit=cfg.speed_limit_mps)
                             kind = "connector"
                         lane = self._add_lane(
                             f"{junction.id}:{a_in}:in", f"{junction.id}:{a_out}:out", hw, kind, w,

@@ -13,10 +13,10 @@ import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
 from robustdrive.sim.actors import LightState, Signals, light_render_boxes, prop_render_boxes, spawn_walkers, street_props, walker_render_boxes
-from robustdrive.sim.sensors import Boxes
 from robustdrive.sim.geometry import box_corners, wrap_angle
 from robustdrive.sim.routes import Route, RoutePath
 from robustdrive.sim.scenarios import make_scenario
+from robustdrive.sim.sensors import Boxes
 from robustdrive.sim.town import StaticProp, Town
 from robustdrive.sim.traffic import EGO, Approach, JunctionManager, LaneOccupant, Traffic, TrafficConfig
 
@@ -137,7 +137,8 @@ class World:
 
     def dynamic_render_boxes(self) -> Boxes:
         """What moves or changes: vehicles, pedestrians, lamp colours, scenario props."""
-        return Boxes.concat(self.traffic.render_boxes(), walker_render_boxes(self.walkers), light_render_boxes(self.signals, self.time), prop_render_boxes(self.scripted_props, []))
+        return Boxes.concat(self.traffic.render_boxes(), walker_render_boxes(self.walkers), light_render_boxes(self.signals, self.time),
+                            prop_render_boxes(self.scripted_props, []))
 
     def occupied_crosswalks(self) -> set[int]:
         cw = self.walkers.on_crosswalk(self.town)

@@ -35,12 +35,24 @@ from tqdm import tqdm
 from robustdrive.bench.episode import worker_policy
 from robustdrive.bench.executors import Executor, make_executor
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, config_hash
+from robustdrive.models._zoo import file_sha256
 from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
 from robustdrive.sim.sensors import SensorConfig
-from robustdrive.models._zoo import file_sha256
-from robustdrive.training.shards import (FORMAT, FRAME_KEYS, MANIFEST, MAX_BOXES, NO_STOP_LINE, SHARD_DIR, DataDirError,
-                                         empty_arrays, read_manifest, read_meta, read_shard, shard_name,
-                                         write_npz)
+from robustdrive.training.shards import (
+    FORMAT,
+    FRAME_KEYS,
+    MANIFEST,
+    MAX_BOXES,
+    NO_STOP_LINE,
+    SHARD_DIR,
+    DataDirError,
+    empty_arrays,
+    read_manifest,
+    read_meta,
+    read_shard,
+    shard_name,
+    write_npz,
+)
 
 try:
     import fcntl

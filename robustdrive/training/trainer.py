@@ -50,10 +50,8 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from robustdrive.models._zoo import save_checkpoint
-from robustdrive.training.dataset import (INPUT_KEYS, PULLAWAY_MAX_SPEED, PULLAWAY_MIN_AHEAD_M, DrivingDataset,
-                                          ShardGroupedSampler, is_pullaway)
-from robustdrive.models._zoo import file_sha256
+from robustdrive.models._zoo import file_sha256, save_checkpoint
+from robustdrive.training.dataset import INPUT_KEYS, PULLAWAY_MAX_SPEED, PULLAWAY_MIN_AHEAD_M, DrivingDataset, ShardGroupedSampler, is_pullaway
 from robustdrive.training.shards import MANIFEST
 
 CHECKPOINT_FORMAT = 1

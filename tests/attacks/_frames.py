@@ -3,7 +3,7 @@ expert plan after a few seconds of expert driving (cached per process)."""
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import torch
@@ -11,7 +11,7 @@ import torch
 import robustdrive as rd
 
 
-@lru_cache(maxsize=None)
+@cache
 def real_frame(model: str = "latefusion", steps: int = 40):
     """(policy, feats, privileged) of the smoke route's first route after ``steps`` expert steps."""
     policy = rd.load_model(model)

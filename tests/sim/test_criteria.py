@@ -234,8 +234,8 @@ def static_crash():
     heading_stopped = world.ego.heading
     events += drive(world, crit, speed_mps=4.0, offset=lambda s: 3.5 if 25 <= s <= 52 else 0.0, max_time_s=world.time + 25.0,
                     until=lambda w, ev: route_s(w) > 70.0)
-    return {"world": world, "crit": crit, "events": events, "overlap_ticks": overlap_ticks, "hit_time": hit_time, "speed_before": speed_before, "speed_after": speed_after,
-                "pushed_s": pushed_s, "heading_stopped": heading_stopped}
+    return {"world": world, "crit": crit, "events": events, "overlap_ticks": overlap_ticks, "hit_time": hit_time,
+            "speed_before": speed_before, "speed_after": speed_after, "pushed_s": pushed_s, "heading_stopped": heading_stopped}
 
 
 def test_driving_into_an_obstacle_is_one_static_collision(static_crash):
@@ -289,7 +289,11 @@ def test_hitting_a_stopped_vehicle_is_one_vehicle_collision():
     lane = world.path.lane_ids[0]
     n = world.traffic.add_vehicle(lane, 50.0, 0.0, v0=0.1, path=[lane])
     world.traffic.vehicles.brake_until[n] = np.inf  # parked
-    corners = lambda: box_corners(world.traffic.vehicles.xy[n], world.traffic.vehicles.heading[n], world.traffic.vehicles.length[n], world.traffic.vehicles.width[n])[0]
+
+    def corners() -> np.ndarray:
+        veh = world.traffic.vehicles
+        return box_corners(veh.xy[n], veh.heading[n], veh.length[n], veh.width[n])[0]
+
     events, overlap_ticks = [], 0
     while world.time < 16.0:
         world.tick(np.array([pursuit_steer(world), 0.5, 0.0]))

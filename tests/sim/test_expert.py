@@ -153,7 +153,7 @@ def noise_runs():
         expert = Expert(world, ExpertConfig(steer_noise=noise), np.random.default_rng(0))
         trace = []
         run(world, crit, expert, 200.0, trace)
-        lat = np.array([l for *_, (l, near_junction) in trace if not near_junction])
+        lat = np.array([lateral for *_, (lateral, near_junction) in trace if not near_junction])
         out[noise] = {"world": world, "crit": crit, "final": crit.finalize(), "max_lat": float(np.abs(lat).max())}
     return out
 

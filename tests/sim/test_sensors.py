@@ -265,7 +265,10 @@ def test_pitch_down_moves_the_horizon_up():
     ground = road_ground()
     flat = SensorSuite(CFG, ground, Boxes.empty()).render((0, 0), 0.0)
     down = SensorSuite(SensorConfig(camera_pitch_deg=10.0), ground, Boxes.empty()).render((0, 0), 0.0)
-    sky = lambda o: int((o["depth_front"][:, W // 2].astype(np.float32) == SKY_DEPTH_M).sum())
+
+    def sky(obs: dict) -> int:
+        return int((obs["depth_front"][:, W // 2].astype(np.float32) == SKY_DEPTH_M).sum())
+
     assert sky(down) < sky(flat)
     assert (down["seg_front"][-3:, W // 2] == CLS_DRIVABLE).all()
 

@@ -115,7 +115,7 @@ def test_lane_index_nearest(eval_town):
 def test_controls_of_road_lanes(town):
     for j in town.junctions:
         for arm in j.arms:
-            controls = {town.lanes[l].control for l in j.in_lanes[arm]}
+            controls = {town.lanes[lid].control for lid in j.in_lanes[arm]}
             expected = {"bend": {"none"}, "signal": {"signal"}, "uncontrolled": {"yield"}}.get(j.kind)
             if expected:
                 assert controls == expected
