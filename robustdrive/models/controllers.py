@@ -254,6 +254,7 @@ class SafetyConfig:
     max_speed: float = 6.0  # m/s; InterFuser 5, raised to the expert's 6 m/s urban cruise speed
     ego_half_extent_m: tuple[float, float] = (2.3, 1.0)  # this simulator's ego (InterFuser: 2.45, 1.0), m
     collision_buffer_m: tuple[float, float] = (2.5, 1.2)  # added to the ego half-extent, m
+    box_scale: float = 0.3  # the buffered half-extent is scaled by this: InterFuser's |aim - loc| (see SafetyController)
     detect_threshold: float = 0.04  # overlap fraction of the ego box that counts as a collision
     times_s: tuple[float, ...] = (0.0, 0.5, 0.75, 1.0, 1.5, 2.0)  # object forecast times, s
     margin_m: float = 2.0  # subtracted from every free distance, m
@@ -278,14 +279,25 @@ class SafetyConfig:
 
 class SafetyController(Controller):
     """InterFuser's safety controller. Needs ``out`` keys ``waypoints`` (T, 2), ``density``
-    (rows, cols, 7), ``p_red`` and ``p_stop`` (probabilities)."""
+    (rows, cols, 7), ``p_red`` and ``p_stop`` (probabilities).
+
+    The ego box walked along the path is ``(ego_half_extent_m + collision_buffer_m) * box_scale``.
+    InterFuser (``interfuser_controller.py``, ``render.py``) orients its box by ``ori = aim - loc``,
+    the unnormalised step to the mean of the next two path points, and multiplies the half-extents
+    by it: at its 0.2 m path spacing (1/6 m at 1 m route points) ``|ori|`` is 0.25-0.3 m, so its
+    4.95 x 2.2 m buffered half-extent is in effect 1.24-1.49 x 0.55-0.66 m. ``box_scale`` 0.3 (the
+    value at this port's 0.2 m spacing) reproduces that box; a unit heading (scale 1) gives a
+    9.9 x 4.4 m box, wider than the 3.5 m lane, that neighbouring lanes, sidewalks and junction
+    corners keep blocking.
+    """
 
     def __init__(self, cfg: SafetyConfig | None = None, grid: DensityGrid | None = None, dt: float = 0.1):
         cfg = cfg or SafetyConfig()
         self.cfg, self.grid, self.dt = cfg, grid or DensityGrid(), dt
         self.turn = PID(cfg.turn_kp, cfg.turn_ki, cfg.turn_kd, cfg.turn_n)
         self.speed = PID(cfg.speed_kp, cfg.speed_ki, cfg.speed_kd, cfg.speed_n)
-        hx, hy = cfg.ego_half_extent_m[0] + cfg.collision_buffer_m[0], cfg.ego_half_extent_m[1] + cfg.collision_buffer_m[1]
+        hx = (cfg.ego_half_extent_m[0] + cfg.collision_buffer_m[0]) * cfg.box_scale
+        hy = (cfg.ego_half_extent_m[1] + cfg.collision_buffer_m[1]) * cfg.box_scale
         gx = np.arange(-hx + cfg.box_sample_m / 2, hx, cfg.box_sample_m)
         gy = np.arange(-hy + cfg.box_sample_m / 2, hy, cfg.box_sample_m)
         self._box = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)  # ego-box samples, box frame

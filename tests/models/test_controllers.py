@@ -113,12 +113,26 @@ def test_safety_controller_drives_on_a_free_road_and_brakes_for_an_object_on_the
 def test_safety_controller_passes_a_far_object_but_stops_for_an_oncoming_one():
     ctrl = SafetyController()
     c = drive(ctrl, grid_with([(14.0, 0.0, 0.0, 0.0)]), 2.0)
-    # rear 11.7 m ahead, the buffered ego box reaches 4.8 m ahead of its centre: ~6 m free less 2 m
-    assert 3.0 < ctrl.debug["d0"] < 6.0 and c[2] == 0.0
+    # rear 11.7 m ahead, the ego box reaches 1.49 m ahead of its centre: ~10.2 m free less 2 m
+    assert 7.5 < ctrl.debug["d0"] < 9.0 and c[2] == 0.0
     ctrl = SafetyController()
     c = drive(ctrl, grid_with([(16.0, 0.0, math.pi, 5.0)]), 2.0)  # facing the ego at 5 m/s
-    assert ctrl.debug["d0"] > ctrl.debug["d05"] > ctrl.debug["d1"] == 0.0
+    assert ctrl.debug["d0"] > ctrl.debug["d05"] > ctrl.debug["d1"] and ctrl.debug["d1"] < 0.5  # it reaches ~3.7 m in 2 s
     assert ctrl.debug["desired_speed"] == 0.0 and c[2] == 1.0
+
+
+def test_safety_controller_ego_box_is_interfusers_effective_box():
+    """InterFuser scales its buffered box by the unnormalised heading step (0.3 at 0.2 m spacing):
+    a car whose rear is 4.4 m ahead of the front bumper leaves about 6.7 - 1.49 - 2 m free, and a
+    car in the next lane, 2.5 m beside the path of a left turn, does not block it."""
+    ctrl = SafetyController()
+    c = drive(ctrl, grid_with([(9.0, 0.0, 0.0, 0.0)]), 1.0)  # rear 6.7 m ahead of the ego centre
+    assert ctrl.debug["d0"] == pytest.approx(6.7 - 1.485 - 2.0, abs=0.3)
+    assert c[2] == 0.0 and ctrl.debug["reason"] == "free"
+    ctrl = SafetyController()
+    beside = grid_with([(6.0, 4.0, 0.0, 0.0)])  # the plan passes x = 6 m at y = 1.5 m
+    c = ctrl.step({"waypoints": WP, "density": beside, "p_red": np.float32(0.0), "p_stop": np.float32(0.0)}, 3.0)
+    assert ctrl.debug["d0"] > 6.0 and c[1] > 0 and c[2] == 0.0
 
 
 def test_safety_controller_brakes_for_red_light_and_holds_at_a_stop_sign():
