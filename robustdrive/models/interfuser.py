@@ -59,6 +59,7 @@ class InterFuserConfig:
     w_velocity: float = 0.05
     w_light: float = 0.1
     w_stop: float = 0.01
+    light_label_range_m: float = 15.0  # a red light is the ego's only within this distance before its stop line, m (see traffic_light_target)
     controller: SafetyConfig = field(default_factory=SafetyConfig)
 
 
@@ -113,6 +114,17 @@ def density_targets(boxes: Tensor, mask: Tensor, grid: DensityGrid) -> Tensor:
         pick[..., 6] / SPEED_SCALE_MPS,
     ], dim=-1).clamp(0, 1)
     return torch.where(occupied[..., None], enc, torch.zeros_like(enc))
+
+
+def traffic_light_target(light_state: Tensor, stop_line_x: Tensor, range_m: float) -> Tensor:
+    """InterFuser's traffic-light label (B,) long: 1 when the ego's light is red or yellow and its
+    stop line is 0 to ``range_m`` ahead. CARLA reports a light to the ego only inside the light's
+    trigger volume at the stop line (``is_at_traffic_light``); labelling a red light at any distance
+    teaches the head to fire 35-70 m early, and the safety controller then brakes that far out."""
+    light = light_state.long()
+    red = (light == L.LIGHT_RED) | (light == L.LIGHT_YELLOW)
+    x = stop_line_x.float()
+    return (red & (x >= 0.0) & (x < range_m)).long()
 
 
 class Attention(nn.Module):
@@ -225,8 +237,7 @@ class InterFuser(DrivingPolicy):
         pos = (target[..., :1] > 0.01)
         traffic = 0.5 * (0.5 * L.masked_l1(pred[..., :1], target[..., :1], pos) + 0.5 * L.masked_l1(pred[..., :1], target[..., :1], ~pos)) \
             + 0.5 * L.masked_l1(pred[..., 1:6], target[..., 1:6], pos)
-        light = batch["light_state"].long()
-        is_red = ((light == L.LIGHT_RED) | (light == L.LIGHT_YELLOW)).long()
+        is_red = traffic_light_target(batch["light_state"], batch["stop_line_x"], cfg.light_label_range_m)
         terms = {
             "traffic": cfg.w_traffic * traffic,
             "wp": cfg.w_waypoints * L.waypoint_l1(out["waypoints"], batch["waypoints"].float()),

@@ -111,3 +111,13 @@ def test_weighted_bce_and_focal_loss():
     p = torch.sigmoid(torch.tensor(0.0))
     expected = -(1 - p) ** 2 * math.log(p) - (1 - 0.5) ** 4 * p ** 2 * math.log(1 - p)
     assert L.gaussian_focal_loss(torch.zeros(1, 2), heat).item() == pytest.approx(expected.item())
+
+
+def test_interfuser_light_label_is_red_only_near_the_stop_line():
+    from robustdrive.models.interfuser import traffic_light_target
+    from robustdrive.training.shards import NO_STOP_LINE
+
+    light = torch.tensor([L.LIGHT_RED, L.LIGHT_RED, L.LIGHT_YELLOW, L.LIGHT_RED, L.LIGHT_GREEN, L.LIGHT_RED])
+    stop_x = torch.tensor([8.0, 40.0, 14.9, -3.0, 5.0, NO_STOP_LINE])
+    assert traffic_light_target(light, stop_x, 15.0).tolist() == [1, 0, 1, 0, 0, 0]
+    assert traffic_light_target(light, stop_x, 50.0).tolist() == [1, 1, 1, 0, 0, 0]
