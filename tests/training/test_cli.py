@@ -83,3 +83,18 @@ def test_train_unknown_or_untrainable_model_is_exit_2(capsys, smoke_data, tmp_pa
     assert code == 2 and "unknown model 'nope'; valid models:" in err
     code, _, err = cli(capsys, "train", "--model", "expert", "--data", str(smoke_data), "--out", str(tmp_path), "--quiet")
     assert code == 2 and "model 'expert' is not trainable" in err
+
+
+def test_train_aggregates_several_data_directories(capsys, smoke_data, tmp_path, monkeypatch):
+    monkeypatch.setitem(_registry._MODELS, "tiny_test", TinyPolicy)
+    extra = tmp_path / "again"
+    shutil.copytree(smoke_data, extra)
+    code, out, err = cli(capsys, "train", "--model", "tiny_test", "--data", str(smoke_data), str(extra), "--epochs", "1",
+                         "--batch", "8", "--out", str(tmp_path / "m"), "--quiet")
+    assert code == 0, err
+    assert "trained tiny_test for 1 epochs on 40 frames" in out
+    card = json.loads((tmp_path / "m" / "tiny_test.json").read_text())
+    assert f"--data {smoke_data} {extra} --epochs 1" in card["command"] and card["data"]["extra"][0]["dir"] == str(extra)
+    code, out, err = cli(capsys, "train", "--model", "tiny_test", "--data", str(smoke_data), str(tmp_path / "nope"),
+                         "--out", str(tmp_path / "m2"), "--quiet")
+    assert code == 2 and "does not exist" in err and "Traceback" not in err
