@@ -3,8 +3,10 @@
 The expert drives with steering-noise bursts (recovery data: the car drifts off and comes back),
 while its labels stay clean. With a ``driver`` (a zoo model) the learner drives instead and the
 expert only labels: its plan from the learner's own states is the waypoint target (DAgger, Ross et
-al. 2011, with beta = 0), so the data covers the states the learner's mistakes lead to. Every sensor is rendered; every ``every``-th policy frame is kept. One
-``.npz`` shard per (route, repetition) holds the observations of DESIGN §3 and the labels of
+al. 2011, with beta = 0), so the data covers the states the learner's mistakes lead to.
+
+Every sensor is rendered; every ``every``-th policy frame is kept. One ``.npz`` shard per (route,
+repetition) holds the observations of DESIGN §3 and the labels of
 :data:`~robustdrive.training.shards.FRAME_KEYS`; ``manifest.json`` lists the shards.
 
 Routes are cycled in suite order, then repetitions with new seeds, until ``frames`` frames are
@@ -105,7 +107,7 @@ class CollectConfig:
 
         load_suite(self.suite)
         if self.driver is not None:
-            driver_sha256(self.driver)
+            driver_weights(self.driver)
         for name in ("frames", "every"):
             if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
@@ -132,13 +134,13 @@ class CollectConfig:
         if self.driver is None:
             del d["driver"]
         else:
-            d["driver_sha256"] = driver_sha256(self.driver)
+            d["driver_sha256"] = file_sha256(driver_weights(self.driver))
         return d
 
 
-def driver_sha256(driver: str) -> str:
-    """The weights checksum of a zoo model or ``.safetensors`` path; ValueError naming the zoo
-    when there is no such model, or when it is the (privileged) expert."""
+def driver_weights(driver: str) -> Path:
+    """The weights file of a zoo model or ``.safetensors`` path; ValueError naming the zoo when
+    there is no such model, or when it is the (privileged) expert."""
     from robustdrive.models._zoo import checkpoint_paths, zoo_dir
 
     if driver == "expert":
@@ -147,7 +149,7 @@ def driver_sha256(driver: str) -> str:
     if not path.is_file():
         shipped = sorted(p.stem for p in zoo_dir().glob("*.safetensors"))
         raise ValueError(f"unknown driver {driver!r}; zoo models: {', '.join(shipped)} (or a .safetensors path)")
-    return file_sha256(path)
+    return path
 
 
 @dataclass

@@ -241,14 +241,13 @@ def _check_sensors(model: nn.Module, sensors: dict[str, Any], data: Path) -> Non
 
 
 def _data_card(ds: DrivingDataset) -> dict[str, Any]:
-    """The card's account of the training data: the directory, its manifest checksum and data hash,
-    the frames of every directory together, and the aggregated directories when there are more."""
-    card = {"dir": str(ds.root), "manifest_sha256": file_sha256(ds.root / MANIFEST), "data_hash": ds.data_hash,
-            "frames": sum(int(m["frames"]) for m in ds.manifests)}
-    if len(ds.roots) > 1:
-        card["extra"] = [{"dir": str(r), "manifest_sha256": file_sha256(r / MANIFEST), "data_hash": m["data_hash"],
-                          "frames": int(m["frames"]), "driver": m["identity"].get("driver")}
-                         for r, m in zip(ds.roots[1:], ds.manifests[1:])]
+    """The card's account of the training data: the first directory (its manifest checksum), the
+    data set's hash, the frames of every directory together, and the aggregated directories."""
+    dirs = [{"dir": str(r), "manifest_sha256": file_sha256(r / MANIFEST), "data_hash": m["data_hash"], "frames": int(m["frames"]),
+             "driver": m["identity"].get("driver")} for r, m in zip(ds.roots, ds.manifests)]
+    card = {**{k: dirs[0][k] for k in ("dir", "manifest_sha256")}, "data_hash": ds.data_hash, "frames": sum(d["frames"] for d in dirs)}
+    if len(dirs) > 1:
+        card["extra"] = dirs[1:]
     return card
 
 
