@@ -44,14 +44,15 @@ class Evaluation:
 
 
 def run_config(model: str, suite: str, route_ids: list[str], reps: int, seed: int, scoring: str,
-               attack: Any = None, weights_sha256: str | None = None) -> dict[str, Any]:
+               attack: Any = None, model_identity: Mapping[str, str] | None = None) -> dict[str, Any]:
     """The run header whose hash names and guards a run directory; a clean run's has no attack
-    spec. The weights checksum of a learned model is part of it, so a retrained model gets a new
-    run directory instead of resuming (and reporting) the old weights' episodes."""
+    spec. A learned model's identity (weights checksum and card build hash) is part of it, so a
+    retrained or reconfigured model gets a new run directory instead of resuming (and reporting)
+    the old model's episodes."""
     config = {"model": model, "attack": attack.tag if attack is not None else CLEAN, "suite": suite, "routes": route_ids,
               "reps": reps, "seed": seed, "scoring": scoring, "format": RUN_FORMAT}
-    if weights_sha256 is not None:
-        config["weights_sha256"] = weights_sha256
+    if model_identity is not None:
+        config.update(model_identity)
     if attack is not None:
         config["attack_spec"] = attack.to_spec()
     return config
@@ -99,8 +100,8 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
         raise ValueError(f"unknown scoring {scoring!r}; valid: {', '.join(MODES)}")
     if shard is not None and not (len(shard) == 2 and 0 <= shard[0] < shard[1]):
         raise ValueError(f"shard must be K/N with 0 <= K < N, got {shard!r}")
-    weights = getattr(policy, "weights_sha256", None)
-    config = run_config(model, s.name, route_ids, reps, seed, scoring, attack, weights)
+    identity = getattr(policy, "identity", None)
+    config = run_config(model, s.name, route_ids, reps, seed, scoring, attack, identity)
     run_hash = config_hash(config)
     run_dir = Path(out) if out else default_run_dir(config)
     index = {r.id: i for i, r in enumerate(s.routes)}
@@ -117,7 +118,7 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
     table = write_run_outputs(run_dir, results, n_routes=len(route_ids), mode=scoring)
     clean, clean_dir = None, None
     if attack is not None:
-        clean_dir = default_run_dir(run_config(model, s.name, route_ids, reps, seed, scoring, weights_sha256=weights))
+        clean_dir = default_run_dir(run_config(model, s.name, route_ids, reps, seed, scoring, model_identity=identity))
         clean = clean_table(clean_dir, n_routes=len(route_ids), mode=scoring)
     return Evaluation(table, results, run_dir, clean, clean_dir if clean is not None else None)
 

@@ -122,7 +122,7 @@ def run_grid(name: str, out: str | Path, *, reps: int = 3, seed: int = 0, max_ro
     ``models`` and ``attacks`` narrow the grid (:func:`grid_cells`)."""
     from robustdrive.attacks import create_attack
     from robustdrive.models import load_model
-    from robustdrive.models._zoo import MissingCheckpointError, read_card
+    from robustdrive.models._zoo import MissingCheckpointError, model_identity, read_card
     from robustdrive.sim.routes import load_suite
 
     out = Path(out)
@@ -153,7 +153,7 @@ def run_grid(name: str, out: str | Path, *, reps: int = 3, seed: int = 0, max_ro
         routes = [r.id for r in load_suite(cell.suite).routes][:max_routes] if max_routes else None
         card = read_card(cell.model)
         config = run_config(cell.model, cell.suite, routes or [r.id for r in load_suite(cell.suite).routes], reps, seed,
-                            "lb1", attack, card["sha256"] if card else None)
+                            "lb1", attack, model_identity(card) if card else None)
         run_dir = out / default_run_dir(config).name
         log(f"[{i}/{len(cells)}] {cell.table}: {cell.model} {attack.tag if attack else 'clean'} on {cell.suite} -> {run_dir}")
         result.runs.append(evaluate(cell.model, cell.suite, attack=attack, routes=routes, reps=reps, seed=seed,

@@ -77,7 +77,8 @@ def load_model(name: str, zoo_dir: str | Path | None = None) -> Any:
     :class:`~robustdrive.models._zoo.MissingCheckpointError` with the command that trains it.
     Models without weights (``expert``) are returned as built. ``name`` may also be the path of a
     ``.safetensors`` checkpoint with its card (``.json``) beside it. A loaded model carries
-    ``weights_sha256`` (the checksum its card records and the file was verified against).
+    ``identity`` (:func:`~robustdrive.models._zoo.model_identity`: its weights checksum, which the
+    file was verified against, and its card's build hash).
     """
     from robustdrive.models import _zoo
 
@@ -106,5 +107,5 @@ def load_model(name: str, zoo_dir: str | Path | None = None) -> Any:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"model card {card_path} does not describe a buildable {name!r}: {exc}") from None
     _zoo.load_weights(model, weights, card)
-    model.weights_sha256 = card["sha256"]
+    model.identity = _zoo.model_identity(card)
     return model.eval()

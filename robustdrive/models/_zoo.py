@@ -83,6 +83,15 @@ def read_card(name: str, directory: str | Path | None = None) -> dict[str, Any] 
     return card
 
 
+def model_identity(card: dict[str, Any]) -> dict[str, str]:
+    """What a learned model drives by, for run headers: the SHA-256 of its weights and the hash of
+    the build its card records (preset, sensors, config). Both count: the same weights under a
+    changed controller threshold drive differently, and must not resume the old runs."""
+    from robustdrive.bench.spec import config_hash
+
+    return {"weights_sha256": card["sha256"], "config_hash": config_hash({k: card[k] for k in ("preset", "sensors", "config")})}
+
+
 def load_weights(model: Any, weights: Path, card: dict[str, Any] | None = None) -> None:
     """Load ``weights`` into ``model``; a corrupt file or one whose keys or shapes differ from the
     model's raises a ValueError naming the file."""

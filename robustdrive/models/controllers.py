@@ -264,6 +264,8 @@ class SafetyConfig:
     box_sample_m: float = 0.25  # spacing of the ego-box overlap samples, m
     canvas_px_per_m: float = 5.0  # resolution of the object raster, px/m
     near_suppress_m: float = 2.0  # density-map rows within this of the grid's near edge lose 0.1 of p (InterFuser's 2 rows of 1 m)
+    peak_p: float = 0.9  # a density cell above this is an object ...
+    local_p: float = 0.4  # ... and so is one above this that is a 3x3 local maximum (InterFuser's thresholds)
     red_threshold: float = 0.3  # brake when P(red) exceeds this
     stop_threshold: float = 0.4  # stop-sign trigger when P(stop sign) exceeds this (InterFuser: P(no sign) < 0.6)
     stop_hold_speed: float = 0.06  # a stop-sign stop ends below this speed, m/s
@@ -351,7 +353,7 @@ class SafetyController(Controller):
         v = float(speed)
         wp = np.asarray(out["waypoints"], dtype=np.float64)
         near_rows = max(1, round(c.near_suppress_m / self.grid.cell_m))
-        objects = decode_density(np.asarray(out["density"]), self.grid, near_rows=near_rows)
+        objects = decode_density(np.asarray(out["density"]), self.grid, c.peak_p, c.local_p, near_rows=near_rows)
         d = dict(zip(c.times_s, self.free_distances(wp, objects)))
         d0 = d[0.0]
         d05 = min(d0, d[0.5], d[0.75])

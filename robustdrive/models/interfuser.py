@@ -22,19 +22,29 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from robustdrive.models import losses as L
 from robustdrive.models._registry import register_model
-from robustdrive.models.controllers import HALF_LENGTH_SCALE_M, HALF_WIDTH_SCALE_M, SPEED_SCALE_MPS, DensityGrid, SafetyConfig, SafetyController
+from robustdrive.models.controllers import (
+    HALF_LENGTH_SCALE_M,
+    HALF_WIDTH_SCALE_M,
+    SPEED_SCALE_MPS,
+    DensityGrid,
+    SafetyConfig,
+    SafetyController,
+    decode_density,
+)
 from robustdrive.models.encoders import make_encoder
 from robustdrive.models.heads import MLP
 from robustdrive.models.policy import DrivingPolicy, preset_config
 from robustdrive.sim.sensors import SensorConfig
 
 N_VIEWS = 3  # front, focus, LiDAR
+DENSITY_LOSSES = ("bce", "balanced_l1")
 
 
 @dataclass(frozen=True)
@@ -60,11 +70,17 @@ class InterFuserConfig:
     w_light: float = 0.1
     w_stop: float = 0.01
     light_label_range_m: float = 15.0  # a red light is the ego's only within this distance before its stop line, m (see traffic_light_target)
+    density_loss: str = "bce"  # occupancy term of the density map: one of DENSITY_LOSSES (see InterFuser.loss)
     controller: SafetyConfig = field(default_factory=SafetyConfig)
+
+    def __post_init__(self) -> None:
+        if self.density_loss not in DENSITY_LOSSES:
+            raise ValueError(f"unknown density_loss {self.density_loss!r}; valid: {', '.join(DENSITY_LOSSES)}")
 
 
 PAPER = {"image_encoder": "resnet50", "lidar_encoder": "resnet18", "d_model": 256, "n_head": 8, "ffn_dim": 2048, "enc_layers": 6,
-         "dec_layers": 6, "dropout": 0.1, "grid": DensityGrid(rows=20, cols=20, cell_m=1.0, x_max_m=18.0), "speed_embed": 32}
+         "dec_layers": 6, "dropout": 0.1, "grid": DensityGrid(rows=20, cols=20, cell_m=1.0, x_max_m=18.0), "speed_embed": 32,
+         "density_loss": "balanced_l1"}
 PAPER_SENSORS = SensorConfig(camera_height_px=224, camera_width_px=224, camera_fov_deg=76.0, bev_height_px=224, bev_width_px=224,
                              bev_forward_m=28.0, bev_lateral_m=14.0)
 # InterFuser: a 224 x 224 crop of its resized 100-degree front camera (about 76 degrees); LiDAR 28 m at 8 px/m
@@ -231,12 +247,22 @@ class InterFuser(DrivingPolicy):
                 "p_red": light.softmax(dim=1)[:, 1], "p_stop": stop.softmax(dim=1)[:, 1]}
 
     def loss(self, out: Mapping[str, Tensor], batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """InterFuser's weighted terms. The occupancy channel of the density map is scored by
+        ``density_loss``: "balanced_l1" is the original's mean L1 over the occupied cells plus the
+        mean over the empty ones; since an L1 loss is linear in the prediction, its minimiser is
+        1 wherever P(object) exceeds the occupied-cell rate (~1 % here), so the head marks every
+        cell that could hold an object with p ~ 1 and the safety controller brakes for phantoms.
+        "bce" (binary cross-entropy against the soft target) gives calibrated probabilities that the
+        controller's 0.9 / 0.4 thresholds can separate."""
         cfg = self.config
         target = density_targets(batch["boxes"].float(), batch["boxes_mask"].bool(), cfg.grid)
         pred = out["density"]
         pos = (target[..., :1] > 0.01)
-        traffic = 0.5 * (0.5 * L.masked_l1(pred[..., :1], target[..., :1], pos) + 0.5 * L.masked_l1(pred[..., :1], target[..., :1], ~pos)) \
-            + 0.5 * L.masked_l1(pred[..., 1:6], target[..., 1:6], pos)
+        if cfg.density_loss == "bce":
+            occupancy = F.binary_cross_entropy(pred[..., :1].clamp(1e-6, 1 - 1e-6), target[..., :1])
+        else:
+            occupancy = 0.5 * L.masked_l1(pred[..., :1], target[..., :1], pos) + 0.5 * L.masked_l1(pred[..., :1], target[..., :1], ~pos)
+        traffic = 0.5 * occupancy + 0.5 * L.masked_l1(pred[..., 1:6], target[..., 1:6], pos)
         is_red = traffic_light_target(batch["light_state"], batch["stop_line_x"], cfg.light_label_range_m)
         terms = {
             "traffic": cfg.w_traffic * traffic,
@@ -250,6 +276,25 @@ class InterFuser(DrivingPolicy):
 
     def controller(self) -> SafetyController:
         return SafetyController(self.config.controller, self.config.grid, self.control_dt)
+
+    def validation_counts(self, out: Mapping[str, Tensor], batch: Mapping[str, Tensor]) -> dict[str, tuple[float, float]]:
+        """Detection quality of the density map as the safety controller decodes it, per cell:
+        ``density_precision`` and ``density_recall`` of the object cells, ``density_objects`` per frame
+        (sums and counts for the trainer's running means)."""
+        cfg = self.config
+        target = density_targets(batch["boxes"].float(), batch["boxes_mask"].bool(), cfg.grid)[..., 0] > 0
+        c = cfg.controller
+        near_rows = max(1, round(c.near_suppress_m / cfg.grid.cell_m))
+        found = torch.zeros_like(target)
+        for i, density in enumerate(out["density"].detach().cpu().numpy()):
+            objects = decode_density(density, cfg.grid, c.peak_p, c.local_p, near_rows=near_rows)
+            row = np.floor((cfg.grid.x_max_m - objects[:, 0]) / cfg.grid.cell_m).astype(int)
+            col = np.floor((cfg.grid.cols * cfg.grid.cell_m / 2 - objects[:, 1]) / cfg.grid.cell_m).astype(int)
+            inside = (row >= 0) & (row < cfg.grid.rows) & (col >= 0) & (col < cfg.grid.cols)
+            found[i, row[inside], col[inside]] = True
+        hit = float((found & target).sum())
+        return {"density_precision": (hit, float(found.sum())), "density_recall": (hit, float(target.sum())),
+                "density_objects": (float(found.sum()), float(target.shape[0]))}
 
 
 @register_model

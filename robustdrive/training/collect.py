@@ -401,6 +401,8 @@ def _collect(cfg: CollectConfig, root: Path, route_ids: list[str], identity: dic
                 if result.ok:
                     known[key] = read_meta(root / SHARD_DIR / shard_name(*key))
                     collected += known[key]["frames"]
+                    bar.n = min(cfg.frames, bar.n + known[key]["frames"])  # a wave can be the whole run: count shards as they land
+                    bar.refresh()
                 else:
                     failed.append(result)
                     skip.add(key)

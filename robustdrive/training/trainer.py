@@ -208,14 +208,18 @@ class _Metrics:
 
 
 def evaluate_policy(model: nn.Module, loader: DataLoader) -> dict[str, float]:
-    """Validation metrics of ``model`` over ``loader`` (eval mode, no gradients)."""
+    """Validation metrics of ``model`` over ``loader`` (eval mode, no gradients), with the family's
+    own ``validation_counts(out, batch) -> {key: (sum, count)}`` when it has one."""
     was_training = model.training
     model.eval()
     m = _Metrics()
+    family_counts = getattr(model, "validation_counts", None)
     with torch.no_grad():
         for batch in loader:
             out = model({k: batch[k] for k in INPUT_KEYS})
             m.update(out, batch, model.loss(out, batch))
+            for key, (value, count) in (family_counts(out, batch) if family_counts else {}).items():
+                m.add(key, value, count)
     model.train(was_training)
     return m.result()
 

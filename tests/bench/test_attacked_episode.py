@@ -90,14 +90,17 @@ def test_the_meter_pays_a_clean_forward_only_every_tenth_frame_for_a_non_gradien
     assert st["linf_max"] == pytest.approx(0.02, abs=1e-6) and st["waypoint_deviation_m_mean"] > 0
 
 
-def test_the_run_header_names_the_weights_so_a_retrained_model_gets_a_new_run(runs):
+def test_the_run_header_names_the_model_so_a_retrained_or_retuned_model_gets_a_new_run(runs):
     import json
 
     from robustdrive.bench.evaluate import default_run_dir, run_config
-    from robustdrive.models._zoo import read_card
+    from robustdrive.models._zoo import model_identity, read_card
 
     header = json.loads((runs["clean"].run_dir / "episodes.jsonl").read_text().splitlines()[0])
-    assert header["config"]["weights_sha256"] == read_card(MODEL)["sha256"]
-    old = run_config(MODEL, "smoke", [ROUTE], 1, 0, "lb1", weights_sha256=read_card(MODEL)["sha256"])
-    new = run_config(MODEL, "smoke", [ROUTE], 1, 0, "lb1", weights_sha256="0" * 64)
-    assert default_run_dir(old) != default_run_dir(new)
+    card = read_card(MODEL)
+    assert header["config"]["weights_sha256"] == card["sha256"]
+    assert header["config"]["config_hash"] == model_identity(card)["config_hash"]
+    old = run_config(MODEL, "smoke", [ROUTE], 1, 0, "lb1", model_identity=model_identity(card))
+    retrained = run_config(MODEL, "smoke", [ROUTE], 1, 0, "lb1", model_identity=model_identity({**card, "sha256": "0" * 64}))
+    retuned = model_identity({**card, "config": {**card["config"], "dropout": 0.5}})
+    assert len({default_run_dir(c) for c in (old, retrained, run_config(MODEL, "smoke", [ROUTE], 1, 0, "lb1", model_identity=retuned))}) == 3

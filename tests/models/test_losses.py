@@ -121,3 +121,39 @@ def test_interfuser_light_label_is_red_only_near_the_stop_line():
     stop_x = torch.tensor([8.0, 40.0, 14.9, -3.0, 5.0, NO_STOP_LINE])
     assert traffic_light_target(light, stop_x, 15.0).tolist() == [1, 0, 1, 0, 0, 0]
     assert traffic_light_target(light, stop_x, 50.0).tolist() == [1, 1, 1, 0, 0, 0]
+
+
+@pytest.mark.parametrize("density_loss", ["bce", "balanced_l1"])
+def test_interfuser_occupancy_loss_minimiser(density_loss):
+    """A cell that holds an object in 2 of 20 frames (no other cell ever does): fitting one
+    occupancy logit per cell, the original balanced L1 drives that cell's p to 1 (an object seen
+    in every frame: phantom braking), the binary cross-entropy to 0.1 (calibrated)."""
+    from robustdrive.models import create_model
+
+    model = create_model("interfuser", density_loss=density_loss)
+    grid = model.config.grid
+    b = 20
+    boxes = torch.zeros(b, 1, 7)
+    boxes[:, 0, 1:3] = torch.as_tensor(grid.centres()[3, 4], dtype=torch.float32)
+    boxes[:, 0, 4:6] = torch.tensor([4.6, 2.0])
+    batch = {"boxes": boxes, "boxes_mask": (torch.arange(b) < 2)[:, None], "waypoints": torch.zeros(b, 4, 2),
+             "light_state": torch.zeros(b, dtype=torch.long), "stop_line_x": torch.zeros(b), "stop_sign": torch.zeros(b, dtype=torch.long)}
+    logits = torch.zeros(grid.rows, grid.cols, requires_grad=True)
+    opt = torch.optim.Adam([logits], lr=0.05)
+    for _ in range(400):
+        occupancy = torch.sigmoid(logits)[None, ..., None].expand(b, -1, -1, 1)
+        density = torch.cat([occupancy, torch.zeros(b, grid.rows, grid.cols, 6)], dim=-1)
+        out = {"waypoints": torch.zeros(b, 4, 2), "density": density, "light": torch.zeros(b, 2), "stop_sign": torch.zeros(b, 2)}
+        opt.zero_grad()
+        model.loss(out, batch)["traffic"].backward()
+        opt.step()
+    p = torch.sigmoid(logits).detach()
+    assert float(p.flatten()[torch.arange(p.numel()) != 3 * grid.cols + 4].max()) < 0.05
+    assert float(p[3, 4]) == (pytest.approx(1.0, abs=0.05) if density_loss == "balanced_l1" else pytest.approx(0.1, abs=0.02))
+
+
+def test_interfuser_rejects_an_unknown_density_loss():
+    from robustdrive.models import create_model
+
+    with pytest.raises(ValueError, match="valid: bce, balanced_l1"):
+        create_model("interfuser", density_loss="focal")
