@@ -57,11 +57,15 @@ def save_checkpoint(model: Any, directory: str | Path | None = None, card: dict[
     tmp = weights.with_suffix(".safetensors.tmp")
     save_file(tensors, str(tmp), metadata={"name": model.name, "format": str(CARD_FORMAT)})
     os.replace(tmp, weights)
-    info = {"format": CARD_FORMAT, **model.describe(), "weights": weights.name, "sha256": file_sha256(weights), **(card or {})}
-    tmp = card_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, card_path)
+    write_card(card_path, {"format": CARD_FORMAT, **model.describe(), "weights": weights.name, "sha256": file_sha256(weights), **(card or {})})
     return weights, card_path
+
+
+def write_card(card_path: Path, card: dict[str, Any]) -> None:
+    """Write a model card (atomically: a reader never sees half a card)."""
+    tmp = card_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(card, indent=2, sort_keys=True, default=float) + "\n")
+    os.replace(tmp, card_path)
 
 
 def read_card(name: str, directory: str | Path | None = None) -> dict[str, Any] | None:

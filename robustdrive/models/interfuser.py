@@ -281,20 +281,25 @@ class InterFuser(DrivingPolicy):
         """Detection quality of the density map as the safety controller decodes it, per cell:
         ``density_precision`` and ``density_recall`` of the object cells, ``density_objects`` per frame
         (sums and counts for the trainer's running means)."""
-        cfg = self.config
-        target = density_targets(batch["boxes"].float(), batch["boxes_mask"].bool(), cfg.grid)[..., 0] > 0
-        c = cfg.controller
+        found, target = self.object_cells(out["density"], batch)
+        hit = float((found & target).sum())
+        return {"density_precision": (hit, float(found.sum())), "density_recall": (hit, float(target.sum())),
+                "density_objects": (float(found.sum()), float(target.shape[0]))}
+
+    def object_cells(self, density: Tensor, batch: Mapping[str, Tensor], local_p: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(found, target): (B, rows, cols) bool maps of the cells holding an object as the safety
+        controller decodes ``density`` (with its ``local_p``, or this one) and as the labels place them."""
+        cfg, c = self.config, self.config.controller
+        target = (density_targets(batch["boxes"].float(), batch["boxes_mask"].bool(), cfg.grid)[..., 0] > 0).numpy()
         near_rows = max(1, round(c.near_suppress_m / cfg.grid.cell_m))
-        found = torch.zeros_like(target)
-        for i, density in enumerate(out["density"].detach().cpu().numpy()):
-            objects = decode_density(density, cfg.grid, c.peak_p, c.local_p, near_rows=near_rows)
+        found = np.zeros_like(target)
+        for i, d in enumerate(density.detach().cpu().numpy()):
+            objects = decode_density(d, cfg.grid, c.peak_p, c.local_p if local_p is None else local_p, near_rows=near_rows)
             row = np.floor((cfg.grid.x_max_m - objects[:, 0]) / cfg.grid.cell_m).astype(int)
             col = np.floor((cfg.grid.cols * cfg.grid.cell_m / 2 - objects[:, 1]) / cfg.grid.cell_m).astype(int)
             inside = (row >= 0) & (row < cfg.grid.rows) & (col >= 0) & (col < cfg.grid.cols)
             found[i, row[inside], col[inside]] = True
-        hit = float((found & target).sum())
-        return {"density_precision": (hit, float(found.sum())), "density_recall": (hit, float(target.sum())),
-                "density_objects": (float(found.sum()), float(target.shape[0]))}
+        return found, target
 
 
 @register_model

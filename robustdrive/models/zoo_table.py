@@ -7,7 +7,7 @@ import json
 from typing import Any
 
 from robustdrive.models._registry import list_models
-from robustdrive.models._zoo import checkpoint_paths, read_card
+from robustdrive.models._zoo import checkpoint_paths, read_card, write_card
 
 
 def zoo_rows() -> list[dict[str, Any]]:
@@ -55,9 +55,7 @@ def record_closed_loop(name: str, summary_row: dict[str, Any], command: str) -> 
     keys = ("DS", "DS_std", "RC", "RC_std", "IS", "IS_std", "suite", "reps", "episodes", "failed", "km_driven")
     card["closed_loop"] = {k: summary_row[k] for k in keys} | {
         "infractions": {k: summary_row[k] for k in summary_row if k.endswith("_per_km") or k in _COUNT_KEYS}, "command": command}
-    tmp = card_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(card, indent=1, default=float))
-    tmp.replace(card_path)
+    write_card(card_path, card)
 
 
 _COUNT_KEYS = ("collisions_pedestrian", "collisions_vehicle", "collisions_layout", "red_light", "stop_infraction",
