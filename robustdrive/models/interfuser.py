@@ -44,7 +44,7 @@ from robustdrive.models.policy import DrivingPolicy, preset_config
 from robustdrive.sim.sensors import SensorConfig
 
 N_VIEWS = 3  # front, focus, LiDAR
-DENSITY_LOSSES = ("bce", "balanced_l1")
+DENSITY_LOSSES = ("balanced_bce", "bce", "balanced_l1")
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ class InterFuserConfig:
     w_light: float = 0.1
     w_stop: float = 0.01
     light_label_range_m: float = 15.0  # a red light is the ego's only within this distance before its stop line, m (see traffic_light_target)
-    density_loss: str = "bce"  # occupancy term of the density map: one of DENSITY_LOSSES (see InterFuser.loss)
+    density_loss: str = "balanced_bce"  # occupancy term of the density map: one of DENSITY_LOSSES (see InterFuser.loss)
     controller: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
@@ -248,20 +248,28 @@ class InterFuser(DrivingPolicy):
 
     def loss(self, out: Mapping[str, Tensor], batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """InterFuser's weighted terms. The occupancy channel of the density map is scored by
-        ``density_loss``: "balanced_l1" is the original's mean L1 over the occupied cells plus the
-        mean over the empty ones; since an L1 loss is linear in the prediction, its minimiser is
-        1 wherever P(object) exceeds the occupied-cell rate (~1 % here), so the head marks every
-        cell that could hold an object with p ~ 1 and the safety controller brakes for phantoms.
-        "bce" (binary cross-entropy against the soft target) gives calibrated probabilities that the
-        controller's 0.9 / 0.4 thresholds can separate."""
+        ``density_loss``:
+
+        - "balanced_l1", the original: the mean L1 over the occupied cells plus the mean over the
+          empty ones. L1 is linear in the prediction, so its minimiser is a step: p = 1 wherever
+          P(object) exceeds the occupied-cell rate (~1 % here). The head marks every cell that could
+          hold an object (~6 a frame at 8 % precision) and the safety controller brakes for phantoms.
+        - "bce": binary cross-entropy against the soft target, averaged over all cells: calibrated,
+          but the rare occupied cells carry ~1 % of its gradient and the head learns them slowly.
+        - "balanced_bce" (default): the original's balance with cross-entropy in place of L1. Its
+          minimiser is the smooth p = wq / (wq + 1 - q) of the posterior q (w the empty-to-occupied
+          ratio), so it keeps the original's weight on the occupied cells and stays a monotone score
+          that a threshold can cut (``robustdrive calibrate`` picks ``SafetyConfig.local_p``)."""
         cfg = self.config
         target = density_targets(batch["boxes"].float(), batch["boxes_mask"].bool(), cfg.grid)
         pred = out["density"]
         pos = (target[..., :1] > 0.01)
-        if cfg.density_loss == "bce":
-            occupancy = F.binary_cross_entropy(pred[..., :1].clamp(1e-6, 1 - 1e-6), target[..., :1])
+        p, t = pred[..., :1], target[..., :1]
+        if cfg.density_loss == "balanced_l1":
+            occupancy = 0.5 * L.masked_l1(p, t, pos) + 0.5 * L.masked_l1(p, t, ~pos)
         else:
-            occupancy = 0.5 * L.masked_l1(pred[..., :1], target[..., :1], pos) + 0.5 * L.masked_l1(pred[..., :1], target[..., :1], ~pos)
+            bce = F.binary_cross_entropy(p.clamp(1e-6, 1 - 1e-6), t, reduction="none")
+            occupancy = bce.mean() if cfg.density_loss == "bce" else 0.5 * L.masked_mean(bce, pos) + 0.5 * L.masked_mean(bce, ~pos)
         traffic = 0.5 * occupancy + 0.5 * L.masked_l1(pred[..., 1:6], target[..., 1:6], pos)
         is_red = traffic_light_target(batch["light_state"], batch["stop_line_x"], cfg.light_label_range_m)
         terms = {

@@ -159,7 +159,12 @@ def resize_dense(x: Tensor, size: tuple[int, int]) -> Tensor:
     return F.interpolate(x[:, None], size=size, mode="nearest")[:, 0]
 
 
+def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """Mean of ``values`` over the entries where ``mask`` (broadcast to ``values``) is true; 0 if none."""
+    m = mask.to(values.dtype).expand_as(values)
+    return (values * m).sum() / m.sum().clamp_min(1)
+
+
 def masked_l1(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     """Mean absolute error over the entries where ``mask`` (broadcast to ``pred``) is true; 0 if none."""
-    m = mask.to(pred.dtype).expand_as(pred)
-    return ((pred - target).abs() * m).sum() / m.sum().clamp_min(1)
+    return masked_mean((pred - target).abs(), mask)

@@ -123,11 +123,15 @@ def test_interfuser_light_label_is_red_only_near_the_stop_line():
     assert traffic_light_target(light, stop_x, 50.0).tolist() == [1, 1, 1, 0, 0, 0]
 
 
-@pytest.mark.parametrize("density_loss", ["bce", "balanced_l1"])
-def test_interfuser_occupancy_loss_minimiser(density_loss):
+W = (20 * 64 - 2) / 2  # empty-to-occupied cell ratio of the example below
+
+
+@pytest.mark.parametrize("density_loss, expected", [("balanced_l1", 1.0), ("bce", 0.1), ("balanced_bce", W * 0.1 / (W * 0.1 + 0.9))])
+def test_interfuser_occupancy_loss_minimiser(density_loss, expected):
     """A cell that holds an object in 2 of 20 frames (no other cell ever does): fitting one
-    occupancy logit per cell, the original balanced L1 drives that cell's p to 1 (an object seen
-    in every frame: phantom braking), the binary cross-entropy to 0.1 (calibrated)."""
+    occupancy logit per cell, the original balanced L1 drives that cell's p to 1 (a step: an object
+    seen in every frame), the binary cross-entropy to the posterior q = 0.1, and the balanced
+    cross-entropy to the smooth wq / (wq + 1 - q), w = 1278 empty / 2 occupied cells."""
     from robustdrive.models import create_model
 
     model = create_model("interfuser", density_loss=density_loss)
@@ -149,11 +153,11 @@ def test_interfuser_occupancy_loss_minimiser(density_loss):
         opt.step()
     p = torch.sigmoid(logits).detach()
     assert float(p.flatten()[torch.arange(p.numel()) != 3 * grid.cols + 4].max()) < 0.05
-    assert float(p[3, 4]) == (pytest.approx(1.0, abs=0.05) if density_loss == "balanced_l1" else pytest.approx(0.1, abs=0.02))
+    assert float(p[3, 4]) == pytest.approx(expected, abs=0.02)
 
 
 def test_interfuser_rejects_an_unknown_density_loss():
     from robustdrive.models import create_model
 
-    with pytest.raises(ValueError, match="valid: bce, balanced_l1"):
+    with pytest.raises(ValueError, match="valid: balanced_bce, bce, balanced_l1"):
         create_model("interfuser", density_loss="focal")
