@@ -316,10 +316,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     print(f"{args.model}: decoded object cells on {args.frames} or fewer held-out frames "
           f"({points[0].true_per_frame:.2f} labelled objects per frame)")
-    print("local_p  precision  recall  F1     objects/frame")
+    print("peak_p  local_p  precision  recall  F1     objects/frame")
     for p in points:
-        print(f"{p.local_p:<7.2f}  {p.precision:<9.3f}  {p.recall:<6.3f}  {p.f1:<5.3f}  {p.objects_per_frame:.2f}" + ("  <- best F1" if p is best else ""))
-    print(f"wrote local_p {best.local_p} into the card of {args.model}" if args.write else "(--write stores the best local_p in the card)")
+        print(f"{p.peak_p:<6.2f}  {p.local_p:<7.2f}  {p.precision:<9.3f}  {p.recall:<6.3f}  {p.f1:<5.3f}  {p.objects_per_frame:.2f}"
+              + ("  <- best F1" if p is best else ""))
+    print(f"wrote peak_p {best.peak_p}, local_p {best.local_p} into the card of {args.model}" if args.write
+          else "(--write stores the best pair in the card)")
     return EXIT_OK
 
 
@@ -516,10 +518,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(fn=cmd_collect)
 
-    s = sub.add_parser("calibrate", help="choose InterFuser's density-map decode threshold on its held-out validation routes")
+    s = sub.add_parser("calibrate", help="choose InterFuser's density-map decode thresholds on its held-out validation routes")
     s.add_argument("--model", default="interfuser", help="zoo model with a density map (default interfuser)")
     s.add_argument("--frames", type=int, default=2000, help="validation frames used, evenly spaced (default 2000)")
-    s.add_argument("--write", action="store_true", help="store the F1-best threshold in the model's card")
+    s.add_argument("--write", action="store_true", help="store the F1-best thresholds in the model's card")
     s.set_defaults(fn=cmd_calibrate)
 
     s = sub.add_parser("train", help="train a policy on a collected data set; writes <out>/<model>.safetensors and .json")

@@ -294,15 +294,17 @@ class InterFuser(DrivingPolicy):
         return {"density_precision": (hit, float(found.sum())), "density_recall": (hit, float(target.sum())),
                 "density_objects": (float(found.sum()), float(target.shape[0]))}
 
-    def object_cells(self, density: Tensor, batch: Mapping[str, Tensor], local_p: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def object_cells(self, density: Tensor, batch: Mapping[str, Tensor], peak_p: float | None = None,
+                     local_p: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(found, target): (B, rows, cols) bool maps of the cells holding an object as the safety
-        controller decodes ``density`` (with its ``local_p``, or this one) and as the labels place them."""
+        controller decodes ``density`` (with its thresholds, or these) and as the labels place them."""
         cfg, c = self.config, self.config.controller
         target = (density_targets(batch["boxes"].float(), batch["boxes_mask"].bool(), cfg.grid)[..., 0] > 0).numpy()
         near_rows = max(1, round(c.near_suppress_m / cfg.grid.cell_m))
         found = np.zeros_like(target)
         for i, d in enumerate(density.detach().cpu().numpy()):
-            objects = decode_density(d, cfg.grid, c.peak_p, c.local_p if local_p is None else local_p, near_rows=near_rows)
+            objects = decode_density(d, cfg.grid, c.peak_p if peak_p is None else peak_p, c.local_p if local_p is None else local_p,
+                                     near_rows=near_rows)
             row = np.floor((cfg.grid.x_max_m - objects[:, 0]) / cfg.grid.cell_m).astype(int)
             col = np.floor((cfg.grid.cols * cfg.grid.cell_m / 2 - objects[:, 1]) / cfg.grid.cell_m).astype(int)
             inside = (row >= 0) & (row < cfg.grid.rows) & (col >= 0) & (col < cfg.grid.cols)

@@ -4,10 +4,10 @@ The safety controller turns the density map into objects: a cell is one when its
 ``p > peak_p``, or ``p > local_p`` at a 3x3 local maximum (InterFuser's 0.9 / 0.4). Those values
 were set for the original's training; a map trained with another loss or on other data has its
 own calibration, and the controller brakes for every false object on its path and drives into
-every missed one. :func:`calibrate_density_threshold` sweeps ``local_p`` on the validation routes
-of the model's own card (the routes its training never saw), reports precision, recall and F1 of
-the decoded object cells at each value, and picks the F1 maximum; ``write=True`` puts it in the
-card (the weights are untouched; the card's build hash, and with it every run directory, changes).
+every missed one. :func:`calibrate_density_threshold` sweeps the pair on the validation routes of
+the model's own card (the routes its training never saw), reports precision, recall and F1 of the
+decoded object cells at each pair, and picks the F1 maximum; ``write=True`` puts it in the card
+(the weights are untouched; the card's build hash, and with it every run directory, changes).
 """
 
 from __future__ import annotations
@@ -19,13 +19,16 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
-THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6)  # local_p values swept
+PEAKS = (0.9, 0.95, 0.98, 0.99)  # peak_p values swept
+LOCALS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)  # local_p values swept (those <= peak_p)
+THRESHOLDS = tuple((peak, local) for peak in PEAKS for local in LOCALS if local <= peak)
 
 
 @dataclass(frozen=True)
 class OperatingPoint:
-    """Detection quality of the decoded object cells at one ``local_p``."""
+    """Detection quality of the decoded object cells at one ``(peak_p, local_p)``."""
 
+    peak_p: float
     local_p: float
     precision: float
     recall: float
@@ -34,8 +37,9 @@ class OperatingPoint:
     true_per_frame: float
 
 
-def density_operating_points(model: Any, loader: DataLoader, thresholds: tuple[float, ...] = THRESHOLDS) -> list[OperatingPoint]:
-    """One :class:`OperatingPoint` per threshold over the frames of ``loader``."""
+def density_operating_points(model: Any, loader: DataLoader,
+                             thresholds: tuple[tuple[float, float], ...] = THRESHOLDS) -> list[OperatingPoint]:
+    """One :class:`OperatingPoint` per ``(peak_p, local_p)`` over the frames of ``loader``."""
     from robustdrive.training.dataset import INPUT_KEYS
 
     hit, found, true = np.zeros(len(thresholds)), np.zeros(len(thresholds)), 0.0
@@ -45,25 +49,26 @@ def density_operating_points(model: Any, loader: DataLoader, thresholds: tuple[f
         for batch in loader:
             density = model({k: batch[k] for k in INPUT_KEYS}, aux=False)["density"]
             frames += density.shape[0]
-            for i, t in enumerate(thresholds):
-                f, target = model.object_cells(density, batch, local_p=t)
+            for i, (peak, local) in enumerate(thresholds):
+                f, target = model.object_cells(density, batch, peak_p=peak, local_p=local)
                 hit[i] += (f & target).sum()
                 found[i] += f.sum()
             true += target.sum()
     points = []
-    for i, t in enumerate(thresholds):
+    for i, (peak, local) in enumerate(thresholds):
         precision = hit[i] / found[i] if found[i] else 0.0
         recall = hit[i] / true if true else 0.0
         f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
-        points.append(OperatingPoint(t, float(precision), float(recall), float(f1), float(found[i] / max(frames, 1)), true / max(frames, 1)))
+        points.append(OperatingPoint(peak, local, float(precision), float(recall), float(f1), float(found[i] / max(frames, 1)),
+                                     true / max(frames, 1)))
     return points
 
 
 def calibrate_density_threshold(name: str, frames: int = 2000, write: bool = False,
-                                thresholds: tuple[float, ...] = THRESHOLDS) -> tuple[list[OperatingPoint], OperatingPoint]:
-    """Sweep ``local_p`` of zoo model ``name`` on up to ``frames`` evenly spaced frames of its card's
-    validation routes; returns every point and the F1-best one, which ``write`` stores in the card
-    (``config.controller.local_p``, a ``calibration`` record, and the now stale ``closed_loop``
+                                thresholds: tuple[tuple[float, float], ...] = THRESHOLDS) -> tuple[list[OperatingPoint], OperatingPoint]:
+    """Sweep ``(peak_p, local_p)`` of zoo model ``name`` on up to ``frames`` evenly spaced frames of
+    its card's validation routes; returns every point and the F1-best one, which ``write`` stores in
+    the card (``config.controller``, a ``calibration`` record, and the now stale ``closed_loop``
     dropped). ValueError for a model without a density map or without validation routes."""
     from robustdrive.models import load_model
     from robustdrive.models._zoo import checkpoint_paths, read_card, write_card
@@ -85,8 +90,8 @@ def calibrate_density_threshold(name: str, frames: int = 2000, write: bool = Fal
     points = density_operating_points(model, loader, thresholds)
     best = max(points, key=lambda p: p.f1)
     if write:
-        card["config"]["controller"]["local_p"] = best.local_p
-        card["calibration"] = {"local_p": best.local_p, "frames": len(index), "val_routes": val.val_routes,
+        card["config"]["controller"].update(peak_p=best.peak_p, local_p=best.local_p)
+        card["calibration"] = {"peak_p": best.peak_p, "local_p": best.local_p, "frames": len(index), "val_routes": val.val_routes,
                                "points": [asdict(p) for p in points]}
         card["closed_loop"] = None
         write_card(checkpoint_paths(name)[1], card)

@@ -21,12 +21,14 @@ def tiny_zoo(smoke_data, tmp_path_factory):
 def test_the_sweep_decodes_fewer_objects_as_the_threshold_rises_and_picks_the_best_f1(tiny_zoo, monkeypatch):
     monkeypatch.setenv(ZOO_ENV, str(tiny_zoo))
     points, best = calibrate_density_threshold("interfuser", frames=10)
-    assert [p.local_p for p in points] == list(THRESHOLDS)
-    counts = [p.objects_per_frame for p in points]
-    assert counts == sorted(counts, reverse=True) and counts[0] > 0
+    assert [(p.peak_p, p.local_p) for p in points] == list(THRESHOLDS)
+    for peak in {p.peak_p for p in points}:
+        counts = [p.objects_per_frame for p in points if p.peak_p == peak]
+        assert counts == sorted(counts, reverse=True)
+    assert points[0].objects_per_frame > 0
     assert best.f1 == max(p.f1 for p in points)
     assert all(0 <= p.precision <= 1 and 0 <= p.recall <= 1 for p in points)
-    assert read_card("interfuser")["config"]["controller"].get("local_p", 0.4) == 0.4  # not written without write=True
+    assert read_card("interfuser")["config"]["controller"]["local_p"] == 0.4  # not written without write=True
 
 
 def test_writing_the_threshold_changes_the_controller_and_the_run_identity(tiny_zoo, tmp_path, monkeypatch):
@@ -36,11 +38,13 @@ def test_writing_the_threshold_changes_the_controller_and_the_run_identity(tiny_
     shutil.copytree(tiny_zoo, zoo)
     monkeypatch.setenv(ZOO_ENV, str(zoo))
     before = model_identity(read_card("interfuser"))
-    _points, best = calibrate_density_threshold("interfuser", frames=10, thresholds=(0.05, 0.95), write=True)
+    _points, best = calibrate_density_threshold("interfuser", frames=10, thresholds=((0.95, 0.05), (0.99, 0.95)), write=True)
     card = read_card("interfuser")
     assert card["config"]["controller"]["local_p"] == best.local_p == card["calibration"]["local_p"]
+    assert card["config"]["controller"]["peak_p"] == best.peak_p == card["calibration"]["peak_p"]
     assert card["closed_loop"] is None and len(card["calibration"]["points"]) == 2
-    assert load_model("interfuser").controller().cfg.local_p == best.local_p
+    cfg = load_model("interfuser").controller().cfg
+    assert (cfg.peak_p, cfg.local_p) == (best.peak_p, best.local_p)
     after = model_identity(card)
     assert after["weights_sha256"] == before["weights_sha256"] and after["config_hash"] != before["config_hash"]
 
