@@ -194,9 +194,9 @@ class DensityGrid:
 HALF_LENGTH_SCALE_M, HALF_WIDTH_SCALE_M, SPEED_SCALE_MPS = 3.5, 2.0, 8.0  # density-map channel scales
 
 
-def decode_density(density: np.ndarray, grid: DensityGrid, peak_p: float = 0.9, local_p: float = 0.4,
-                   near_rows: int = 1, near_penalty: float = 0.1) -> np.ndarray:
-    """Objects of a (rows, cols, 7) density map as rows ``(x, y, yaw, half_length, half_width, speed)``.
+def density_peaks(density: np.ndarray, peak_p: float = 0.9, local_p: float = 0.4, near_rows: int = 1,
+                  near_penalty: float = 0.1) -> np.ndarray:
+    """(rows, cols) bool: the cells of a (rows, cols, 7) density map that hold an object.
 
     A cell is an object if ``p > peak_p``, or ``p > local_p`` and it is a 3x3 local maximum; the
     ``near_rows`` nearest rows lose ``near_penalty`` of p first (InterFuser's last two 1 m rows).
@@ -207,7 +207,14 @@ def decode_density(density: np.ndarray, grid: DensityGrid, peak_p: float = 0.9, 
     padded = np.pad(p, 1, constant_values=-np.inf)
     neigh = np.max(np.stack([padded[1 + i:1 + i + p.shape[0], 1 + j:1 + j + p.shape[1]]
                              for i in (-1, 0, 1) for j in (-1, 0, 1) if (i, j) != (0, 0)]), axis=0)
-    keep = (p > peak_p) | ((p > local_p) & (p >= neigh))
+    return (p > peak_p) | ((p > local_p) & (p >= neigh))
+
+
+def decode_density(density: np.ndarray, grid: DensityGrid, peak_p: float = 0.9, local_p: float = 0.4,
+                   near_rows: int = 1, near_penalty: float = 0.1) -> np.ndarray:
+    """Objects of a (rows, cols, 7) density map as rows ``(x, y, yaw, half_length, half_width, speed)``,
+    one per cell of :func:`density_peaks`."""
+    keep = density_peaks(density, peak_p, local_p, near_rows, near_penalty)
     if not keep.any():
         return np.zeros((0, 6))
     d = density[keep].astype(np.float64)
@@ -277,6 +284,10 @@ class SafetyConfig:
     unstick_after_s: float = 60.0  # standing (< 0.2 m/s) this long (1200 frames) forces throttle ...
     unstick_for_s: float = 0.6  # ... for this long (12 frames), s
     unstick_throttle: float = 0.8
+
+    def near_rows(self, grid: DensityGrid) -> int:
+        """Density-map rows that lose 0.1 of p (those within ``near_suppress_m`` of the near edge)."""
+        return max(1, round(self.near_suppress_m / grid.cell_m))
 
 
 class SafetyController(Controller):
@@ -352,8 +363,7 @@ class SafetyController(Controller):
         c = self.cfg
         v = float(speed)
         wp = np.asarray(out["waypoints"], dtype=np.float64)
-        near_rows = max(1, round(c.near_suppress_m / self.grid.cell_m))
-        objects = decode_density(np.asarray(out["density"]), self.grid, c.peak_p, c.local_p, near_rows=near_rows)
+        objects = decode_density(np.asarray(out["density"]), self.grid, c.peak_p, c.local_p, near_rows=c.near_rows(self.grid))
         d = dict(zip(c.times_s, self.free_distances(wp, objects)))
         d0 = d[0.0]
         d05 = min(d0, d[0.5], d[0.75])

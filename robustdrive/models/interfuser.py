@@ -36,7 +36,7 @@ from robustdrive.models.controllers import (
     DensityGrid,
     SafetyConfig,
     SafetyController,
-    decode_density,
+    density_peaks,
 )
 from robustdrive.models.encoders import make_encoder
 from robustdrive.models.heads import MLP
@@ -44,7 +44,7 @@ from robustdrive.models.policy import DrivingPolicy, preset_config
 from robustdrive.sim.sensors import SensorConfig
 
 N_VIEWS = 3  # front, focus, LiDAR
-DENSITY_LOSSES = ("balanced_bce", "bce", "balanced_l1")
+DENSITY_LOSSES = ("balanced_bce", "balanced_l1")
 
 
 @dataclass(frozen=True)
@@ -254,12 +254,12 @@ class InterFuser(DrivingPolicy):
           empty ones. L1 is linear in the prediction, so its minimiser is a step: p = 1 wherever
           P(object) exceeds the occupied-cell rate (~1 % here). The head marks every cell that could
           hold an object (~6 a frame at 8 % precision) and the safety controller brakes for phantoms.
-        - "bce": binary cross-entropy against the soft target, averaged over all cells: calibrated,
-          but the rare occupied cells carry ~1 % of its gradient and the head learns them slowly.
         - "balanced_bce" (default): the original's balance with cross-entropy in place of L1. Its
           minimiser is the smooth p = wq / (wq + 1 - q) of the posterior q (w the empty-to-occupied
-          ratio), so it keeps the original's weight on the occupied cells and stays a monotone score
-          that a threshold can cut (``robustdrive calibrate`` picks ``SafetyConfig.local_p``)."""
+          ratio): a monotone score that a threshold can cut (``robustdrive calibrate`` picks
+          ``SafetyConfig.peak_p`` and ``local_p``). The balance matters: a plain cross-entropy
+          averaged over all cells leaves the rare occupied cells ~1 % of the gradient (recall
+          0.02-0.12 after 2-3 epochs here)."""
         cfg = self.config
         target = density_targets(batch["boxes"].float(), batch["boxes_mask"].bool(), cfg.grid)
         pred = out["density"]
@@ -269,7 +269,7 @@ class InterFuser(DrivingPolicy):
             occupancy = 0.5 * L.masked_l1(p, t, pos) + 0.5 * L.masked_l1(p, t, ~pos)
         else:
             bce = F.binary_cross_entropy(p.clamp(1e-6, 1 - 1e-6), t, reduction="none")
-            occupancy = bce.mean() if cfg.density_loss == "bce" else 0.5 * L.masked_mean(bce, pos) + 0.5 * L.masked_mean(bce, ~pos)
+            occupancy = 0.5 * L.masked_mean(bce, pos) + 0.5 * L.masked_mean(bce, ~pos)
         traffic = 0.5 * occupancy + 0.5 * L.masked_l1(pred[..., 1:6], target[..., 1:6], pos)
         is_red = traffic_light_target(batch["light_state"], batch["stop_line_x"], cfg.light_label_range_m)
         terms = {
@@ -289,27 +289,22 @@ class InterFuser(DrivingPolicy):
         """Detection quality of the density map as the safety controller decodes it, per cell:
         ``density_precision`` and ``density_recall`` of the object cells, ``density_objects`` per frame
         (sums and counts for the trainer's running means)."""
-        found, target = self.object_cells(out["density"], batch)
+        found, target = self.object_cells(out["density"]), self.labelled_cells(batch)
         hit = float((found & target).sum())
         return {"density_precision": (hit, float(found.sum())), "density_recall": (hit, float(target.sum())),
                 "density_objects": (float(found.sum()), float(target.shape[0]))}
 
-    def object_cells(self, density: Tensor, batch: Mapping[str, Tensor], peak_p: float | None = None,
-                     local_p: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(found, target): (B, rows, cols) bool maps of the cells holding an object as the safety
-        controller decodes ``density`` (with its thresholds, or these) and as the labels place them."""
-        cfg, c = self.config, self.config.controller
-        target = (density_targets(batch["boxes"].float(), batch["boxes_mask"].bool(), cfg.grid)[..., 0] > 0).numpy()
-        near_rows = max(1, round(c.near_suppress_m / cfg.grid.cell_m))
-        found = np.zeros_like(target)
-        for i, d in enumerate(density.detach().cpu().numpy()):
-            objects = decode_density(d, cfg.grid, c.peak_p if peak_p is None else peak_p, c.local_p if local_p is None else local_p,
-                                     near_rows=near_rows)
-            row = np.floor((cfg.grid.x_max_m - objects[:, 0]) / cfg.grid.cell_m).astype(int)
-            col = np.floor((cfg.grid.cols * cfg.grid.cell_m / 2 - objects[:, 1]) / cfg.grid.cell_m).astype(int)
-            inside = (row >= 0) & (row < cfg.grid.rows) & (col >= 0) & (col < cfg.grid.cols)
-            found[i, row[inside], col[inside]] = True
-        return found, target
+    def object_cells(self, density: Tensor, peak_p: float | None = None, local_p: float | None = None) -> np.ndarray:
+        """(B, rows, cols) bool: the cells the safety controller decodes as objects from ``density``
+        (with its thresholds, or these)."""
+        c = self.config.controller
+        peak_p, local_p = c.peak_p if peak_p is None else peak_p, c.local_p if local_p is None else local_p
+        near_rows = c.near_rows(self.config.grid)
+        return np.stack([density_peaks(d, peak_p, local_p, near_rows) for d in density.detach().cpu().numpy()])
+
+    def labelled_cells(self, batch: Mapping[str, Tensor]) -> np.ndarray:
+        """(B, rows, cols) bool: the cells that hold an actor's centre in the ``boxes`` label."""
+        return (density_targets(batch["boxes"].float(), batch["boxes_mask"].bool(), self.config.grid)[..., 0] > 0).numpy()
 
 
 @register_model

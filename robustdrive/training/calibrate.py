@@ -49,8 +49,9 @@ def density_operating_points(model: Any, loader: DataLoader,
         for batch in loader:
             density = model({k: batch[k] for k in INPUT_KEYS}, aux=False)["density"]
             frames += density.shape[0]
+            target = model.labelled_cells(batch)
             for i, (peak, local) in enumerate(thresholds):
-                f, target = model.object_cells(density, batch, peak_p=peak, local_p=local)
+                f = model.object_cells(density, peak_p=peak, local_p=local)
                 hit[i] += (f & target).sum()
                 found[i] += f.sum()
             true += target.sum()

@@ -126,12 +126,12 @@ def test_interfuser_light_label_is_red_only_near_the_stop_line():
 W = (20 * 64 - 2) / 2  # empty-to-occupied cell ratio of the example below
 
 
-@pytest.mark.parametrize("density_loss, expected", [("balanced_l1", 1.0), ("bce", 0.1), ("balanced_bce", W * 0.1 / (W * 0.1 + 0.9))])
+@pytest.mark.parametrize("density_loss, expected", [("balanced_l1", 1.0), ("balanced_bce", W * 0.1 / (W * 0.1 + 0.9))])
 def test_interfuser_occupancy_loss_minimiser(density_loss, expected):
     """A cell that holds an object in 2 of 20 frames (no other cell ever does): fitting one
     occupancy logit per cell, the original balanced L1 drives that cell's p to 1 (a step: an object
-    seen in every frame), the binary cross-entropy to the posterior q = 0.1, and the balanced
-    cross-entropy to the smooth wq / (wq + 1 - q), w = 1278 empty / 2 occupied cells."""
+    seen in every frame), the balanced cross-entropy to the smooth wq / (wq + 1 - q) of the
+    posterior q = 0.1, w = 1278 empty / 2 occupied cells."""
     from robustdrive.models import create_model
 
     model = create_model("interfuser", density_loss=density_loss)
@@ -159,5 +159,5 @@ def test_interfuser_occupancy_loss_minimiser(density_loss, expected):
 def test_interfuser_rejects_an_unknown_density_loss():
     from robustdrive.models import create_model
 
-    with pytest.raises(ValueError, match="valid: balanced_bce, bce, balanced_l1"):
+    with pytest.raises(ValueError, match="valid: balanced_bce, balanced_l1"):
         create_model("interfuser", density_loss="focal")
