@@ -17,7 +17,7 @@ from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, config_hash
 from robustdrive.bench.store import ResultStore, read_run
 from robustdrive.scoring import MODES, write_leaderboard_json
 
-RUN_FORMAT = 1
+RUN_FORMAT = 2  # 2: the repetition count left the run identity (a run grows by repetitions)
 CLEAN = "clean"  # the attack label of unattacked episodes
 
 
@@ -43,14 +43,16 @@ class Evaluation:
         return f"{text}\nDS {ds1 - ds0:+.1f} against clean ({self.clean_dir})"
 
 
-def run_config(model: str, suite: str, route_ids: list[str], reps: int, seed: int, scoring: str,
+def run_config(model: str, suite: str, route_ids: list[str], seed: int, scoring: str,
                attack: Any = None, model_identity: Mapping[str, str] | None = None) -> dict[str, Any]:
     """The run header whose hash names and guards a run directory; a clean run's has no attack
     spec. A learned model's identity (weights checksum and card build hash) is part of it, so a
     retrained or reconfigured model gets a new run directory instead of resuming (and reporting)
-    the old model's episodes."""
+    the old model's episodes. The repetition count is not: an episode's seed depends on its route
+    and repetition index only, so asking for more repetitions extends a run instead of starting
+    a new one."""
     config = {"model": model, "attack": attack.tag if attack is not None else CLEAN, "suite": suite, "routes": route_ids,
-              "reps": reps, "seed": seed, "scoring": scoring, "format": RUN_FORMAT}
+              "seed": seed, "scoring": scoring, "format": RUN_FORMAT}
     if model_identity is not None:
         config.update(model_identity)
     if attack is not None:
@@ -101,7 +103,7 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
     if shard is not None and not (len(shard) == 2 and 0 <= shard[0] < shard[1]):
         raise ValueError(f"shard must be K/N with 0 <= K < N, got {shard!r}")
     identity = getattr(policy, "identity", None)
-    config = run_config(model, s.name, route_ids, reps, seed, scoring, attack, identity)
+    config = run_config(model, s.name, route_ids, seed, scoring, attack, identity)
     run_hash = config_hash(config)
     run_dir = Path(out) if out else default_run_dir(config)
     index = {r.id: i for i, r in enumerate(s.routes)}
@@ -118,8 +120,8 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
     table = write_run_outputs(run_dir, results, n_routes=len(route_ids), mode=scoring)
     clean, clean_dir = None, None
     if attack is not None:
-        clean_dir = default_run_dir(run_config(model, s.name, route_ids, reps, seed, scoring, model_identity=identity))
-        clean = clean_table(clean_dir, n_routes=len(route_ids), mode=scoring)
+        clean_dir = default_run_dir(run_config(model, s.name, route_ids, seed, scoring, model_identity=identity))
+        clean = clean_table(clean_dir, n_routes=len(route_ids), mode=scoring, reps=reps)
     return Evaluation(table, results, run_dir, clean, clean_dir if clean is not None else None)
 
 
@@ -131,9 +133,10 @@ def write_run_outputs(run_dir: Path, results: list[EpisodeResult], n_routes: int
     return table
 
 
-def clean_table(run_dir: Path, n_routes: int, mode: str) -> pd.DataFrame | None:
-    """The summary of the clean run in ``run_dir`` when it exists and has results."""
+def clean_table(run_dir: Path, n_routes: int, mode: str, reps: int) -> pd.DataFrame | None:
+    """The summary of the first ``reps`` repetitions of the clean run in ``run_dir`` (the ones the
+    attacked run has) when it exists and has results."""
     if not (run_dir / "episodes.jsonl").exists():
         return None
-    results = read_run(run_dir).results
+    results = [r for r in read_run(run_dir).results if r.spec.repetition < reps]
     return summarize(results, n_routes=n_routes, mode=mode) if results else None

@@ -152,8 +152,8 @@ def run_grid(name: str, out: str | Path, *, reps: int = 3, seed: int = 0, max_ro
             attack = create_attack(cell.attack["name"], params)
         routes = [r.id for r in load_suite(cell.suite).routes][:max_routes] if max_routes else None
         card = read_card(cell.model)
-        config = run_config(cell.model, cell.suite, routes or [r.id for r in load_suite(cell.suite).routes], reps, seed,
-                            "lb1", attack, model_identity(card) if card else None)
+        config = run_config(cell.model, cell.suite, routes or [r.id for r in load_suite(cell.suite).routes], seed, "lb1",
+                            attack, model_identity(card) if card else None)
         run_dir = out / default_run_dir(config).name
         log(f"[{i}/{len(cells)}] {cell.table}: {cell.model} {attack.tag if attack else 'clean'} on {cell.suite} -> {run_dir}")
         result.runs.append(evaluate(cell.model, cell.suite, attack=attack, routes=routes, reps=reps, seed=seed,

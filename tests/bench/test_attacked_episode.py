@@ -53,7 +53,7 @@ def test_attacked_run_prints_the_clean_row_beside_it(runs):
     from robustdrive.bench.evaluate import Evaluation, clean_table
 
     clean_dir = runs["clean"].run_dir
-    clean = clean_table(clean_dir, n_routes=1, mode="lb1")
+    clean = clean_table(clean_dir, n_routes=1, mode="lb1", reps=1)
     assert clean.equals(runs["clean"].table)
     atk = runs["fgsm"]
     lines = str(Evaluation(atk.table, atk.results, atk.run_dir, clean, clean_dir)).splitlines()
@@ -100,7 +100,7 @@ def test_the_run_header_names_the_model_so_a_retrained_or_retuned_model_gets_a_n
     card = read_card(MODEL)
     assert header["config"]["weights_sha256"] == card["sha256"]
     assert header["config"]["config_hash"] == model_identity(card)["config_hash"]
-    old = run_config(MODEL, "smoke", [ROUTE], 1, 0, "lb1", model_identity=model_identity(card))
-    retrained = run_config(MODEL, "smoke", [ROUTE], 1, 0, "lb1", model_identity=model_identity({**card, "sha256": "0" * 64}))
+    old = run_config(MODEL, "smoke", [ROUTE], 0, "lb1", model_identity=model_identity(card))
+    retrained = run_config(MODEL, "smoke", [ROUTE], 0, "lb1", model_identity=model_identity({**card, "sha256": "0" * 64}))
     retuned = model_identity({**card, "config": {**card["config"], "dropout": 0.5}})
-    assert len({default_run_dir(c) for c in (old, retrained, run_config(MODEL, "smoke", [ROUTE], 1, 0, "lb1", model_identity=retuned))}) == 3
+    assert len({default_run_dir(c) for c in (old, retrained, run_config(MODEL, "smoke", [ROUTE], 0, "lb1", model_identity=retuned))}) == 3

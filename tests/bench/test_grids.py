@@ -47,6 +47,11 @@ def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path):
     assert episodes.read_text() == before, "a rerun must not drive the finished episodes again"
     assert again.run_dirs == first.run_dirs
     assert again.runs[0].results[0].to_dict() == first.runs[0].results[0].to_dict()
+    more = run_grid("ablation", tmp_path, **{**kw, "reps": 2})
+    assert more.run_dirs == first.run_dirs, "more repetitions extend the run instead of starting a new one"
+    assert episodes.read_text().startswith(before)
+    assert [r.spec.repetition for r in more.runs[0].results] == [0, 1]
+    assert more.runs[0].results[0].to_dict() == first.runs[0].results[0].to_dict()
 
 
 def test_a_grid_narrows_to_attacks_and_models():
