@@ -271,16 +271,19 @@ class InterFuser(DrivingPolicy):
             bce = F.binary_cross_entropy(p.clamp(1e-6, 1 - 1e-6), t, reduction="none")
             occupancy = 0.5 * L.masked_mean(bce, pos) + 0.5 * L.masked_mean(bce, ~pos)
         traffic = 0.5 * occupancy + 0.5 * L.masked_l1(pred[..., 1:6], target[..., 1:6], pos)
-        is_red = traffic_light_target(batch["light_state"], batch["stop_line_x"], cfg.light_label_range_m)
         terms = {
             "traffic": cfg.w_traffic * traffic,
             "wp": cfg.w_waypoints * L.waypoint_l1(out["waypoints"], batch["waypoints"].float()),
             "velocity": cfg.w_velocity * L.masked_l1(pred[..., 6:], target[..., 6:], pos),
-            "light": cfg.w_light * F.cross_entropy(out["light"], is_red),
+            "light": cfg.w_light * F.cross_entropy(out["light"], self.light_target(batch)),
             "stop_sign": cfg.w_stop * F.cross_entropy(out["stop_sign"], batch["stop_sign"].long()),
         }
         terms["total"] = torch.stack(list(terms.values())).sum()
         return terms
+
+    def light_target(self, batch: Mapping[str, Tensor]) -> Tensor:
+        """(B,) long: the traffic-light label the light head learns (and is validated against)."""
+        return traffic_light_target(batch["light_state"], batch["stop_line_x"], self.config.light_label_range_m)
 
     def controller(self) -> SafetyController:
         return SafetyController(self.config.controller, self.config.grid, self.control_dt)

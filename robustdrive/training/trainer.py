@@ -151,7 +151,8 @@ class TrainResult:
 class _Metrics:
     """Running sums of the validation metrics."""
 
-    def __init__(self) -> None:
+    def __init__(self, light_target: Callable[[Mapping[str, Tensor]], Tensor] | None = None) -> None:
+        self.light_target = light_target  # the label the policy's 2-way light head is trained on
         self.n = 0
         self.sums: dict[str, float] = {}
         self.counts: dict[str, float] = {}
@@ -179,7 +180,12 @@ class _Metrics:
             self.add("standstill_go", float(go[stay].sum()), float(stay.sum()))
         light = out.get("light")
         if isinstance(light, Tensor) and light.dim() == 2 and light.shape[1] in (2, 4):
-            target = batch["light_state"] if light.shape[1] == 4 else ((batch["light_state"] == 1) | (batch["light_state"] == 2)).long()
+            if light.shape[1] == 4:
+                target = batch["light_state"]
+            elif self.light_target is not None:
+                target = self.light_target(batch)
+            else:
+                target = ((batch["light_state"] == 1) | (batch["light_state"] == 2)).long()
             self.add("light_accuracy", float((light.argmax(1) == target).sum()), b)
         stop = out.get("stop_sign")
         if isinstance(stop, Tensor) and stop.shape[0] == b and stop.dim() in (1, 2):
@@ -209,10 +215,12 @@ class _Metrics:
 
 def evaluate_policy(model: nn.Module, loader: DataLoader) -> dict[str, float]:
     """Validation metrics of ``model`` over ``loader`` (eval mode, no gradients), with the family's
-    own ``validation_counts(out, batch) -> {key: (sum, count)}`` when it has one."""
+    own ``validation_counts(out, batch) -> {key: (sum, count)}`` when it has one, and its light
+    accuracy scored against its own ``light_target(batch)`` when its light head learns another
+    label than "red or yellow"."""
     was_training = model.training
     model.eval()
-    m = _Metrics()
+    m = _Metrics(getattr(model, "light_target", None))
     family_counts = getattr(model, "validation_counts", None)
     with torch.no_grad():
         for batch in loader:

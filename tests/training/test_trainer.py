@@ -111,3 +111,20 @@ def test_a_zoo_model_trains_and_load_model_reads_its_checkpoint(smoke_data, tmp_
     ck = torch.load(res.checkpoint, weights_only=True)
     assert all(torch.equal(v, ck["model"][k]) for k, v in model.state_dict().items())
     assert model(model.preprocess(batch))["waypoints"].shape == (4, 4, 2)
+
+
+def test_light_accuracy_scores_a_light_head_against_the_label_it_learns():
+    """InterFuser's head learns "red within 15 m of the stop line": a red light 40 m ahead is not
+    its positive, so predicting "no" there is right by its own label and wrong by red-at-any-range."""
+    from robustdrive.models import create_model
+    from robustdrive.models import losses as L
+    from robustdrive.training.trainer import _Metrics
+
+    policy = create_model("interfuser")
+    batch = {"light_state": torch.tensor([L.LIGHT_RED, L.LIGHT_RED]), "stop_line_x": torch.tensor([40.0, 5.0]),
+             "speed": torch.zeros(2), "waypoints": torch.zeros(2, 4, 2), "stop_sign": torch.zeros(2)}
+    out = {"waypoints": torch.zeros(2, 4, 2), "light": torch.tensor([[5.0, 0.0], [0.0, 5.0]])}
+    own, generic = _Metrics(policy.light_target), _Metrics()
+    for m in (own, generic):
+        m.update(out, batch, {})
+    assert own.result()["light_accuracy"] == 1.0 and generic.result()["light_accuracy"] == 0.5
