@@ -1,6 +1,8 @@
 """Policy speed: per model, the parameter count, one-frame forward latency (eval, batch 1, the
-driving case) and the training-step time (forward + loss + backward + AdamW, batch 32) on random
-batches built to the data contract. Prints one JSON line per model.
+driving case), one FGSM step on that frame (forward + input gradient of the expert-L1 objective:
+what a gradient attack pays per frame) and the training step (forward + loss + backward + AdamW,
+batch 32; also as samples/s) on random batches built to the data contract. Prints one JSON line
+per model.
 
     python benchmarks/bench_models.py [--models pcsg,latefusion] [--preset cpu] [--threads 2] [--batch 32]
 
@@ -20,6 +22,7 @@ import time
 
 import torch
 
+from robustdrive.attacks import create_attack
 from robustdrive.models import create_model
 from robustdrive.models._registry import FAMILY_MODELS
 
@@ -55,15 +58,23 @@ def bench(name: str, preset: str, batch: int, steps: int) -> dict:
         train_cpu.append(time.process_time() - c)
     model.eval()
     one = {k: v[:1] for k, v in data.items()}
-    fwd = []
+    fwd, fgsm = [], []
     with torch.no_grad():
         for _ in range(2 * steps + 1):
             t = time.perf_counter()
-            model(one)
+            model(one, aux=False)
             fwd.append(time.perf_counter() - t)
+    attack = create_attack("fgsm", eps=0.01)
+    privileged = {"expert_waypoints": one["waypoints"][0].numpy()}
+    for _ in range(2 * steps + 1):
+        t = time.perf_counter()
+        attack.perturb(model, one, privileged)
+        fgsm.append(time.perf_counter() - t)
+    step_s = statistics.median(train[1:])
     return {"model": name, "preset": preset, "parameters": model.num_parameters(), "batch": batch,
-            "train_step_s": round(statistics.median(train[1:]), 4), "train_step_cpu_s": round(statistics.median(train_cpu[1:]), 4),
-            "forward_ms": round(1000 * statistics.median(fwd[1:]), 2)}
+            "train_step_s": round(step_s, 4), "train_step_cpu_s": round(statistics.median(train_cpu[1:]), 4),
+            "train_samples_per_s": round(batch / step_s, 1), "forward_ms": round(1000 * statistics.median(fwd[1:]), 2),
+            "fgsm_step_ms": round(1000 * statistics.median(fgsm[1:]), 2)}
 
 
 def main() -> None:
