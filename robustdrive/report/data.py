@@ -143,8 +143,10 @@ def load_runs(run_dirs: list[str | os.PathLike[str]]) -> Pool:
 
 def summary_table(pool: Pool) -> pd.DataFrame:
     """One row per (model, attack, suite): :func:`summarize`'s columns plus ``attack_name``,
-    ``family``, ``eps``, ``routes`` (planned) and ``dDS``/``dRC``/``dIS`` (minus the clean row of
-    the same model and suite, NaN where there is none). Sorted by suite, clean first, model."""
+    ``family``, ``eps``, ``routes`` (planned) and ``dDS``/``dRC``/``dIS``: minus the same model's
+    clean score on the same suite over the same (route, repetition) episodes, a paired difference
+    (a 1-repetition attack beside a 3-repetition clean run is compared with its repetition 0);
+    NaN where there is no clean episode to pair. Sorted by suite, clean first, model."""
     frames = []
     for key, group in sorted(pool.groups().items()):
         df = summarize(group, n_routes=pool.n_routes[key], mode=pool.modes[key])
@@ -161,13 +163,17 @@ def summary_table(pool: Pool) -> pd.DataFrame:
     table = table.sort_values(["suite", "_clean", "family", "eps", "model"], kind="stable").drop(columns="_clean").reset_index(drop=True)
     for m in METRICS:
         table[f"d{m}"] = math.nan
+    groups = pool.groups()
     for i, row in table.iterrows():
         if row.attack_name == "clean":
             continue
-        clean = table[(table.model == row.model) & (table.suite == row.suite) & (table.attack_name == "clean")]
-        if len(clean):
+        attacked = {(r.spec.route_id, r.spec.repetition) for r in groups[(row.model, row.attack, row.suite)]}
+        clean_key = next((k for k in groups if k[0] == row.model and k[2] == row.suite and attack_info(groups[k][0])[0] == "clean"), None)
+        paired = [r for r in groups.get(clean_key, []) if (r.spec.route_id, r.spec.repetition) in attacked]
+        if paired:
+            clean = summarize(paired, n_routes=pool.n_routes[clean_key], mode=pool.modes[clean_key]).iloc[0]
             for m in METRICS:
-                table.loc[i, f"d{m}"] = row[m] - clean.iloc[0][m]
+                table.loc[i, f"d{m}"] = row[m] - clean[m]
     return table
 
 

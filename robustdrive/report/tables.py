@@ -71,8 +71,9 @@ def scores_table(table: pd.DataFrame, suite: str) -> Table:
                          *(pm(r[m], r[f"{m}_std"], DIGITS[m]) for m in METRICS),
                          *(signed(r[f"d{m}"], DIGITS[m]) for m in METRICS)])
             bold |= {(i, 4 + k) for k, m in enumerate(METRICS) if idx in best[m]}
-    caption = (f"Suite `{suite}`: mean ± std over repetitions (DS, RC in %, IS in [0, 1]); Δ = minus the clean row of the "
-               "same model. Bold: best learned model per attack. A missing or failed route counts 0, as on the leaderboard.")
+    caption = (f"Suite `{suite}`: mean ± std over repetitions (DS, RC in %, IS in [0, 1]); Δ = minus the same model's "
+               "clean score over the same routes and repetitions (paired). Bold: best learned model per attack. "
+               "A missing or failed route counts 0, as on the leaderboard.")
     return Table(header, rows, bold, caption)
 
 

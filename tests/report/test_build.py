@@ -105,6 +105,23 @@ def test_deltas_are_attacked_minus_clean(report, pooled):
     assert rows[("expert", "clean")][7] == ""
 
 
+def test_a_delta_pairs_the_attack_with_the_clean_episodes_of_its_repetitions(grid_runs, tmp_path):
+    """An attack run of repetition 0 only, beside a 2-repetition clean run: its delta is against
+    the clean repetition 0, not the clean mean over both."""
+    from robustdrive.bench.store import ResultStore
+    from robustdrive.report.data import load_runs, summary_table
+
+    clean_dir = next(d for d in grid_runs if d.name == "pcsg-clean")
+    fgsm = read_run(next(d for d in grid_runs if d.name == "pcsg-fgsm@0.01"))
+    with ResultStore(tmp_path / "pcsg-fgsm-rep0", header={**fgsm.config, "reps": 1}) as store:
+        store.append(next(r for r in fgsm.results if r.spec.repetition == 0))
+    table = summary_table(load_runs([clean_dir, tmp_path / "pcsg-fgsm-rep0"])).set_index("attack")
+    clean = summarize([r for r in read_run(clean_dir).results], n_routes=1)
+    clean0 = summarize([r for r in read_run(clean_dir).results if r.spec.repetition == 0], n_routes=1)
+    assert clean.DS[0] != clean0.DS[0], "the fixture's two clean repetitions must differ for this test to mean anything"
+    assert table.loc["fgsm@0.01", "dDS"] == pytest.approx(table.loc["fgsm@0.01", "DS"] - clean0.DS[0])
+
+
 def test_best_learned_model_is_bold_per_attack_and_expert_never(report):
     md = report.markdown.read_text()
     lines = [line for line in md.splitlines() if line.startswith("| ")]
