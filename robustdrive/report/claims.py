@@ -37,7 +37,12 @@ def _is(r) -> str:
 
 
 def _one_rep_caveat(rows: pd.DataFrame) -> str:
-    return " (one repetition: no spread, so the ordering is not tested against noise)" if (rows.reps <= 1).any() else ""
+    one = rows[rows.reps <= 1]
+    if one.empty:
+        return ""
+    if len(one) == len(rows):
+        return " (one repetition: no spread, so the ordering is not tested against noise)"
+    return f" (one repetition of {', '.join(one.model)}: no spread, so their places are not tested against noise)"
 
 
 def claim_best_clean_ds(table: pd.DataFrame) -> Claim:
