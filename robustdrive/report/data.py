@@ -17,6 +17,7 @@ from typing import Any
 import pandas as pd
 
 from robustdrive.bench.aggregate import summarize
+from robustdrive.bench.evaluate import CLEAN
 from robustdrive.bench.spec import EpisodeResult
 from robustdrive.bench.store import read_run
 from robustdrive.scoring import LB1_INFRACTION_KEYS
@@ -148,7 +149,8 @@ def summary_table(pool: Pool) -> pd.DataFrame:
     (a 1-repetition attack beside a 3-repetition clean run is compared with its repetition 0);
     NaN where there is no clean episode to pair. Sorted by suite, clean first, model."""
     frames = []
-    for key, group in sorted(pool.groups().items()):
+    groups = pool.groups()
+    for key, group in sorted(groups.items()):
         df = summarize(group, n_routes=pool.n_routes[key], mode=pool.modes[key])
         name, params = attack_info(group[0])
         eps = params.get("eps")
@@ -163,12 +165,11 @@ def summary_table(pool: Pool) -> pd.DataFrame:
     table = table.sort_values(["suite", "_clean", "family", "eps", "model"], kind="stable").drop(columns="_clean").reset_index(drop=True)
     for m in METRICS:
         table[f"d{m}"] = math.nan
-    groups = pool.groups()
     for i, row in table.iterrows():
         if row.attack_name == "clean":
             continue
         attacked = {(r.spec.route_id, r.spec.repetition) for r in groups[(row.model, row.attack, row.suite)]}
-        clean_key = next((k for k in groups if k[0] == row.model and k[2] == row.suite and attack_info(groups[k][0])[0] == "clean"), None)
+        clean_key = (row.model, CLEAN, row.suite)
         paired = [r for r in groups.get(clean_key, []) if (r.spec.route_id, r.spec.repetition) in attacked]
         if paired:
             clean = summarize(paired, n_routes=pool.n_routes[clean_key], mode=pool.modes[clean_key]).iloc[0]

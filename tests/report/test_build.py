@@ -116,7 +116,7 @@ def test_a_delta_pairs_the_attack_with_the_clean_episodes_of_its_repetitions(gri
     with ResultStore(tmp_path / "pcsg-fgsm-rep0", header={**fgsm.config, "reps": 1}) as store:
         store.append(next(r for r in fgsm.results if r.spec.repetition == 0))
     table = summary_table(load_runs([clean_dir, tmp_path / "pcsg-fgsm-rep0"])).set_index("attack")
-    clean = summarize([r for r in read_run(clean_dir).results], n_routes=1)
+    clean = summarize(read_run(clean_dir).results, n_routes=1)
     clean0 = summarize([r for r in read_run(clean_dir).results if r.spec.repetition == 0], n_routes=1)
     assert clean.DS[0] != clean0.DS[0], "the fixture's two clean repetitions must differ for this test to mean anything"
     assert table.loc["fgsm@0.01", "dDS"] == pytest.approx(table.loc["fgsm@0.01", "DS"] - clean0.DS[0])
