@@ -17,6 +17,7 @@ from robustdrive.report import paper
 REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_MEASURED = "reproduced", "not reproduced", "partly reproduced", "not measured"
 REFERENCE = "pcsg"
 NOT_COMPETITORS = ("expert",)  # the privileged calibration row competes with nobody
+ALPHA = 0.05  # significance level of the infraction-rate comparison (claim 2)
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,27 @@ def claim_best_clean_ds(table: pd.DataFrame) -> Claim:
     return Claim(1, text, paper_txt, verdict, "; ".join(parts))
 
 
+def rate_lower_p(k_a: int, km_a: float, k_b: int, km_b: float) -> float:
+    """One-sided p-value that infraction rate a (``k_a`` events over ``km_a`` km) is below rate b.
+
+    The exact conditional test for two Poisson rates: given the ``n = k_a + k_b`` events, under
+    equal rates ``k_a`` is Binomial(n, km_a / (km_a + km_b)); p is P(X <= k_a). It is why 16 vs 17
+    red lights over similar distances is not a reduction while 0 vs 7 stop signs is.
+    """
+    n = k_a + k_b
+    share = km_a / (km_a + km_b)
+    return min(1.0, sum(math.comb(n, i) * share**i * (1 - share) ** (n - i) for i in range(k_a + 1)))
+
+
+def _compare_rates(name: str, k_a: int, k_b: int, km_a: float, km_b: float) -> tuple[int, str]:
+    """(-1 fewer, 0 no significant difference, +1 more) for rate a vs b, and the evidence text."""
+    lower, higher = rate_lower_p(k_a, km_a, k_b, km_b), rate_lower_p(k_b, km_b, k_a, km_a)
+    direction = -1 if lower < ALPHA else 1 if higher < ALPHA else 0
+    outcome = {-1: f"fewer, p = {lower:.3f}", 1: f"more, p = {higher:.3f}",
+               0: f"no significant difference, p = {min(lower, higher):.2f}"}[direction]
+    return direction, f"{name} {k_a / km_a:.3f} vs {k_b / km_b:.3f} /km ({k_a} vs {k_b}; {outcome})"
+
+
 def claim_penalties(table: pd.DataFrame) -> Claim:
     text = "The traffic-rule penalties reduce red-light and stop-sign infractions (pcsg vs pcsg_no_penalty, per km)."
     a = paper.ABLATION
@@ -80,20 +102,17 @@ def claim_penalties(table: pd.DataFrame) -> Claim:
             continue
         p = rows[rows.model == REFERENCE].iloc[0]
         n = rows[rows.model == "pcsg_no_penalty"].iloc[0]
-        red = (p.red_light_per_km, n.red_light_per_km)
-        stop = (p.stop_infraction_per_km, n.stop_infraction_per_km)
-        fewer = [x[0] < x[1] for x in (red, stop)]
-        more = [x[0] > x[1] for x in (red, stop)]
-        if any(more):
-            v = PARTLY if any(fewer) else NOT_REPRODUCED
-        elif any(fewer):
-            v = REPRODUCED
-        else:
-            v = NOT_REPRODUCED  # equal (e.g. both zero): no reduction to see
+        if min(p.km_driven, n.km_driven) <= 0:
+            continue  # a rate needs distance
+        compared = [_compare_rates(name, int(p[col]), int(n[col]), p.km_driven, n.km_driven)
+                    for name, col in (("red light", "red_light"), ("stop sign", "stop_infraction"))]
+        directions = [d for d, _ in compared]
+        fewer = directions.count(-1)
+        v = REPRODUCED if fewer == 2 else PARTLY if fewer == 1 and 1 not in directions else NOT_REPRODUCED
         verdicts.append(v)
-        parts.append(f"suite {suite}: red light {red[0]:.3f} vs {red[1]:.3f} /km, stop sign {stop[0]:.3f} vs {stop[1]:.3f} /km "
-                     f"(pcsg vs pcsg_no_penalty; counts {int(p.red_light)}+{int(p.stop_infraction)} vs "
-                     f"{int(n.red_light)}+{int(n.stop_infraction)} over {p.km_driven:.1f} vs {n.km_driven:.1f} km){_one_rep_caveat(rows)}")
+        parts.append(f"suite {suite}: " + "; ".join(t for _, t in compared)
+                     + f" (pcsg vs pcsg_no_penalty over {p.km_driven:.1f} vs {n.km_driven:.1f} km; "
+                       f"one-sided exact Poisson-rate test, alpha {ALPHA})")
     if not verdicts:
         return Claim(2, text, paper_txt, NOT_MEASURED, "needs clean rows of pcsg and pcsg_no_penalty on the same suite")
     verdict = verdicts[0] if len(set(verdicts)) == 1 else PARTLY

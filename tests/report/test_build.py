@@ -13,7 +13,7 @@ import pytest
 from robustdrive.bench.aggregate import summarize
 from robustdrive.bench.store import read_run
 from robustdrive.report import write_report
-from robustdrive.report.claims import PARTLY, REPRODUCED
+from robustdrive.report.claims import NOT_REPRODUCED, PARTLY, REPRODUCED
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -183,7 +183,7 @@ def test_paper_section_states_each_claim_with_numbers(report):
     claims = {r[0]: r for r in _md_rows(md, "# | claim")}
     assert set(claims) == {"1", "2", "3"}
     assert claims["1"][4] == REPRODUCED and "pcsg 80.00" in claims["1"][3]
-    assert claims["2"][4] == REPRODUCED and "red light 0.000 vs" in claims["2"][3]
+    assert claims["2"][4] == NOT_REPRODUCED and "red light 0.000 vs" in claims["2"][3]  # 0 vs 2 red, 0 vs 1 stop: within noise
     assert claims["3"][4] == PARTLY and "dot not measured" in claims["3"][3]
     assert "59.10" in claims["1"][2]  # the paper's Town05 Long P-CSG DS
     assert "CARLA (paper)" in md and "this simulator" in md

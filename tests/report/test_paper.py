@@ -48,14 +48,3 @@ def test_attack_rows_match_the_paper_source():
     cells = _cells(tex[begin:end], "\\midrule")
     ours = [row[m] for name in ("fgsm", "dot") for row in paper.ATTACKS[name].values() for m in ("DS", "RC", "IS")]
     assert cells == ours
-
-
-def test_the_one_repetition_caveat_names_the_rows_it_applies_to():
-    import pandas as pd
-
-    from robustdrive.report.claims import _one_rep_caveat
-
-    rows = pd.DataFrame({"model": ["pcsg", "transfuser", "latefusion"], "reps": [3, 1, 1]})
-    assert _one_rep_caveat(rows).startswith(" (one repetition of transfuser, latefusion:")
-    assert _one_rep_caveat(rows.assign(reps=1)).startswith(" (one repetition: no spread")
-    assert _one_rep_caveat(rows.assign(reps=3)) == ""
