@@ -117,7 +117,11 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
     pool = make_executor(executor, workers=workers, address=address)
     with ResultStore(run_dir, header=config) as store:
         results = run_specs(specs, run_episode, store, pool, progress=progress)
-    table = write_run_outputs(run_dir, results, n_routes=len(route_ids), mode=scoring)
+        stored = sorted(store.results(), key=lambda r: (r.spec.repetition, index[r.spec.route_id]))
+    # the directory's files describe every episode in it (a --reps 1 call on a 3-rep run keeps all
+    # three in summary.csv); the returned table describes what this call asked for
+    write_run_outputs(run_dir, stored, n_routes=len(route_ids), mode=scoring)
+    table = summarize(results, n_routes=len(route_ids), mode=scoring)
     clean, clean_dir = None, None
     if attack is not None:
         clean_dir = default_run_dir(run_config(model, s.name, route_ids, seed, scoring, model_identity=identity))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pandas as pd
 import pytest
 
 from robustdrive.bench.grids import ABLATION, LAMBDA_ROWS, TABLE4_MODELS, ZOO, grid_cells, list_grids, run_grid
@@ -52,6 +53,10 @@ def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path):
     assert episodes.read_text().startswith(before)
     assert [r.spec.repetition for r in more.runs[0].results] == [0, 1]
     assert more.runs[0].results[0].to_dict() == first.runs[0].results[0].to_dict()
+    fewer = run_grid("ablation", tmp_path, **kw)
+    assert len(fewer.runs[0].results) == 1, "the returned results are the repetitions asked for"
+    summary = pd.read_csv(first.run_dirs[0] / "summary.csv")
+    assert summary.reps.tolist() == [2] and summary.episodes.tolist() == [2], "the run's files keep every repetition stored"
 
 
 def test_a_grid_narrows_to_attacks_and_models():
