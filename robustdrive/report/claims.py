@@ -62,7 +62,8 @@ def claim_best_clean_ds(table: pd.DataFrame) -> Claim:
         ok = ours.DS >= best.DS
         verdicts.append(ok)
         ranking = ", ".join(f"{r.model} {_ds(r).removeprefix('DS ')}" for r in ranked.itertuples())
-        parts.append(f"suite {suite}: " + ("P-CSG is best" if ok else f"{best.model} is best") + f" (DS, mean ± std over repetitions: {ranking}){_one_rep_caveat(rows)}")
+        leader = "P-CSG is best" if ok else f"{best.model} is best"
+        parts.append(f"suite {suite}: {leader} (DS, mean ± std over repetitions: {ranking}){_one_rep_caveat(rows)}")
     if not verdicts:
         return Claim(1, text, paper_txt, NOT_MEASURED, "needs clean rows of pcsg and at least one other learned model on one suite")
     verdict = REPRODUCED if all(verdicts) else NOT_REPRODUCED if not any(verdicts) else PARTLY

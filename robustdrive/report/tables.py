@@ -38,6 +38,10 @@ def signed(v: float, digits: int) -> str:
     return "" if v is None or math.isnan(v) else f"{v:+.{digits}f}"
 
 
+def interval(lo: float, hi: float, digits: int) -> str:
+    return "" if lo is None or math.isnan(lo) else f"[{lo:+.{digits}f}, {hi:+.{digits}f}]"
+
+
 def blocks_of(t: pd.DataFrame) -> Iterable[tuple[str, pd.DataFrame]]:
     """(attack label, rows) in table order: clean first, then by attack family and eps."""
     for label in dict.fromkeys(t.attack):
@@ -59,7 +63,7 @@ def best_rows(rows: pd.DataFrame, metric: str) -> set[int]:
 # ------------------------------------------------------------------ document tables
 def scores_table(table: pd.DataFrame, suite: str) -> Table:
     t = table[table.suite == suite]
-    header = ["model", "attack", "reps", "episodes", "DS", "RC", "IS", "ΔDS", "ΔRC", "ΔIS"]
+    header = ["model", "attack", "reps", "episodes", "DS", "RC", "IS", "ΔDS", "ΔRC", "ΔIS", "ΔDS 95% CI"]
     rows, bold = [], set()
     for _label, block in blocks_of(t):
         best = {m: best_rows(block, m) for m in METRICS}
@@ -69,10 +73,11 @@ def scores_table(table: pd.DataFrame, suite: str) -> Table:
             episodes = f"{int(r.episodes)}" + (f" of {planned}" if int(r.episodes) != planned else "") + (f" ({int(r.failed)} failed)" if r.failed else "")
             rows.append([r.model, r.attack, str(int(r.reps)), episodes,
                          *(pm(r[m], r[f"{m}_std"], DIGITS[m]) for m in METRICS),
-                         *(signed(r[f"d{m}"], DIGITS[m]) for m in METRICS)])
+                         *(signed(r[f"d{m}"], DIGITS[m]) for m in METRICS), interval(r.dDS_lo, r.dDS_hi, 1)])
             bold |= {(i, 4 + k) for k, m in enumerate(METRICS) if idx in best[m]}
     caption = (f"Suite `{suite}`: mean ± std over repetitions (DS, RC in %, IS in [0, 1]); Δ = minus the same model's "
-               "clean score over the same routes and repetitions (paired). Bold: best learned model per attack. "
+               "clean score over the same routes and repetitions (paired); its 95% CI is a bootstrap over those "
+               "(route, repetition) pairs, shown when every pair finished. Bold: best learned model per attack. "
                "A missing or failed route counts 0, as on the leaderboard.")
     return Table(header, rows, bold, caption)
 

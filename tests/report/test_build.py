@@ -122,6 +122,23 @@ def test_a_delta_pairs_the_attack_with_the_clean_episodes_of_its_repetitions(gri
     assert table.loc["fgsm@0.01", "dDS"] == pytest.approx(table.loc["fgsm@0.01", "DS"] - clean0.DS[0])
 
 
+def test_the_delta_interval_brackets_the_paired_delta_and_needs_every_pair(grid_runs, tmp_path):
+    from robustdrive.bench.store import ResultStore
+    from robustdrive.report.data import load_runs, paired_ds_interval, summary_table
+
+    table = summary_table(load_runs(grid_runs)).set_index(["model", "attack"])
+    row = table.loc[("transfuser", "fgsm@0.03")]
+    assert row.dDS_lo <= row.dDS <= row.dDS_hi and row.dDS_lo < row.dDS_hi
+    clean = read_run(next(d for d in grid_runs if d.name == "pcsg-clean")).results
+    assert paired_ds_interval(clean, clean, planned=2) == (0.0, 0.0), "an attack that changes nothing has a zero interval"
+    assert all(math.isnan(v) for v in paired_ds_interval(clean[:1], clean, planned=2)), "a missing pair: no interval"
+    fgsm = read_run(next(d for d in grid_runs if d.name == "pcsg-fgsm@0.01"))
+    with ResultStore(tmp_path / "one-episode", header={**fgsm.config, "reps": 1}) as store:
+        store.append(fgsm.results[0])
+    one = summary_table(load_runs([next(d for d in grid_runs if d.name == "pcsg-clean"), tmp_path / "one-episode"]))
+    assert one.dDS_lo.isna().all(), "one pair has no spread to resample"
+
+
 def test_best_learned_model_is_bold_per_attack_and_expert_never(report):
     md = report.markdown.read_text()
     lines = [line for line in md.splitlines() if line.startswith("| ")]
