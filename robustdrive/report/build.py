@@ -14,7 +14,7 @@ import pandas as pd
 
 from robustdrive.report import claims as claims_mod
 from robustdrive.report import figures, tables
-from robustdrive.report.data import Pool, attack_info, load_runs, summary_table
+from robustdrive.report.data import Pool, attack_info, episode_cost, load_runs, summary_table
 from robustdrive.report.document import (
     Block,
     Bullets,
@@ -108,10 +108,16 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
     doc.append(Para(f"Generated {datetime.now(timezone.utc).isoformat(timespec='seconds')} by robustdrive {_version()}, "
                     f"from {len(pool.results)} episodes in {len(pool.runs)} run directories."))
     doc.append(Code(command or "(command not recorded)"))
-    doc.append(Table(["run directory", "config hash", "model", "attack", "suite", "episodes", "scoring"],
+    cost = [episode_cost(r.results) for r in pool.runs]
+    total_s, total_frames = sum(c[0] for c in cost), sum(c[1] for c in cost)
+    doc.append(Table(["run directory", "config hash", "model", "attack", "suite", "episodes", "scoring", "frames", "episode time (min)", "ms/frame"],
                      [[os.fspath(r.path), r.config_hash, str(r.config.get("model", "")), str(r.config.get("attack", "")),
-                       str(r.config.get("suite", "")), str(len(r.results)), str(r.config.get("scoring", "lb1"))] for r in pool.runs],
-                     set(), "The run directories pooled into this report."))
+                       str(r.config.get("suite", "")), str(len(r.results)), str(r.config.get("scoring", "lb1")),
+                       str(frames), f"{seconds / 60:.1f}", f"{1000 * seconds / frames:.1f}" if frames else "n/a"]
+                      for r, (seconds, frames) in zip(pool.runs, cost)],
+                     set(), f"The run directories pooled into this report. Episode time is the sum of the episodes' own wall "
+                            f"times ({total_s / 60:.1f} min over {total_frames} frames in all); episodes run side by side "
+                            f"share it, so a grid's wall time is about this sum divided by the processes it ran."))
     if run_notes:
         doc.append(Heading(2, "Notes on these runs"))
         doc.append(Bullets(run_notes))

@@ -143,6 +143,12 @@ def load_runs(run_dirs: list[str | os.PathLike[str]]) -> Pool:
     return Pool(runs, results, {k: len(v) for k, v in planned.items()}, {k: sorted(v)[0] for k, v in modes.items()}, notes)
 
 
+def episode_cost(results: list[EpisodeResult]) -> tuple[float, int]:
+    """(wall seconds, frames) the finished episodes took, from their recorded timings."""
+    done = [r.timings for r in results if r.ok and r.timings]
+    return sum(float(t.get("duration_system_s", 0.0)) for t in done), sum(int(t.get("frames", 0)) for t in done)
+
+
 def summary_table(pool: Pool) -> pd.DataFrame:
     """One row per (model, attack, suite): :func:`summarize`'s columns plus ``attack_name``,
     ``family``, ``eps``, ``routes`` (planned) and ``dDS``/``dRC``/``dIS``: minus the same model's

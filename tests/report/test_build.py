@@ -233,6 +233,16 @@ def test_pooling_the_same_run_twice_is_noted_not_double_counted(expert_run, tmp_
     assert len(rows) == 1
 
 
+def test_the_run_table_states_the_compute_each_run_took(expert_run, tmp_path):
+    files = write_report([expert_run], tmp_path, frames=False, route_maps=False, paper_claims=False)
+    (row,) = _md_rows(files.markdown.read_text(), "run directory")
+    timings = [r.timings for r in read_run(expert_run).results]
+    frames, seconds = sum(t["frames"] for t in timings), sum(t["duration_system_s"] for t in timings)
+    assert frames > 0 and int(row[7]) == frames
+    assert float(row[8]) == pytest.approx(seconds / 60, abs=0.051)
+    assert float(row[9]) == pytest.approx(1000 * seconds / frames, abs=0.051)
+
+
 def test_an_episode_in_two_run_dirs_is_counted_once_and_noted(expert_run, tmp_path):
     import shutil
 
