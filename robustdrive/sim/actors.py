@@ -8,8 +8,9 @@ the town and cross at crosswalks when the approaching traffic leaves them a gap.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
+from functools import cached_property
 
 import numpy as np
 
@@ -130,6 +131,23 @@ class Signals:
         self.stops.append(sign)
         for lid in lanes:
             self.stop_of_lane[lid] = sign.id
+
+    @cached_property
+    def head_boxes(self) -> tuple[Boxes, list[int]]:
+        """The signal heads' geometry (housing, plate, housing, plate, ...; plates uncoloured) and
+        the light of each plate: it never changes, so the per-frame render only recolours it."""
+        xy, yaw, z0, plate_light = [], [], [], []
+        for light in self.lights:
+            facing = np.array([np.cos(light.yaw), np.sin(light.yaw)])
+            for x, y, z in light.heads:
+                xy += [(x, y), tuple(np.array([x, y]) + facing * 0.2)]
+                yaw += [light.yaw, light.yaw]
+                z0 += [z - 0.05, z]
+                plate_light.append(light.id)
+        housing = np.arange(len(xy)) % 2 == 0
+        boxes = Boxes.build(np.array(xy).reshape(-1, 2), yaw, np.where(housing, 0.35, 0.05), np.where(housing, 1.1, 0.95),
+                            np.where(housing, 1.3, 1.2), z0=z0, color=HOUSING_COLOR, cls=OTHER, emissive=~housing)
+        return boxes, plate_light
 
     def light_state(self, light_id: int, t: float) -> LightState:
         if light_id < 0:
@@ -286,27 +304,18 @@ def walker_render_boxes(w: Walkers) -> Boxes:
     return Boxes.build(w.xy, w.heading, w.LENGTH, w.WIDTH, w.HEIGHT, color=(200, 80, 60), cls=OBJECT)
 
 
+HOUSING_COLOR = (35, 35, 35)
 LIGHT_COLORS = {LightState.RED: (255, 30, 30), LightState.YELLOW: (255, 200, 0), LightState.GREEN: (40, 255, 70)}
 
 
 def light_render_boxes(signals: Signals, t: float) -> Boxes:
     """Signal heads: a dark housing with a lit plate on the face towards the traffic it governs,
     in the light's current colour (emissive, so never shaded; from behind only the housing shows)."""
-    xy, yaw, z0, color = [], [], [], []
-    for light in signals.lights:
-        state = signals.light_state(light.id, t)
-        facing = np.array([np.cos(light.yaw), np.sin(light.yaw)])
-        for x, y, z in light.heads:
-            xy += [(x, y), tuple(np.array([x, y]) + facing * 0.2)]
-            yaw += [light.yaw, light.yaw]
-            z0 += [z - 0.05, z]
-            color += [(35, 35, 35), LIGHT_COLORS[state]]
-    n = len(xy)
-    housing = np.arange(n) % 2 == 0
-    return Boxes.build(
-        np.array(xy).reshape(-1, 2), yaw, np.where(housing, 0.35, 0.05), np.where(housing, 1.1, 0.95), np.where(housing, 1.3, 1.2),
-        z0=z0, color=np.array(color).reshape(-1, 3), cls=OTHER, emissive=~housing,
-    )
+    heads, plate_light = signals.head_boxes
+    color = heads.color.copy()
+    states = [signals.light_state(light.id, t) for light in signals.lights]
+    color[1::2] = np.array([LIGHT_COLORS[states[k]] for k in plate_light], np.uint8).reshape(-1, 3)
+    return replace(heads, color=color)
 
 
 def prop_render_boxes(props: list[StaticProp], stops: list[StopSign]) -> Boxes:
