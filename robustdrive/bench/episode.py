@@ -95,9 +95,11 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
     t0 = time.perf_counter()
     policy = worker_policy(spec.model)
     attack = make_episode_attack(spec)
-    if attack is not None and getattr(policy, "privileged", False):
+    privileged = bool(getattr(policy, "privileged", False))
+    if attack is not None and privileged:
         raise ValueError(f"model {spec.model!r} is privileged (it reads the simulator's state, not the camera) and cannot be attacked")
-    config = {"suite": spec.suite, "route": spec.route_id, "render_sensors": bool(getattr(policy, "needs_sensors", True))}
+    config = {"suite": spec.suite, "route": spec.route_id, "render_sensors": bool(getattr(policy, "needs_sensors", True)),
+              "expert_labels": attack is not None or privileged}  # only an attack's objective and meter, or the expert itself, read the plan
     if getattr(policy, "sensors", None) is not None:
         config["sensors"] = policy.sensors.to_dict()
     config.update(spec.params.get("env", {}))

@@ -73,6 +73,7 @@ class TownEnv(gym.Env):
             "traffic": None,  # TrafficConfig overrides, e.g. {"n_vehicles": 0}; None = the suite's
             "scoring": "lb1",  # leaderboard version of the criteria thresholds
             "expert": {},  # ExpertConfig overrides (for the privileged expert_waypoints)
+            "expert_labels": True,  # False: the expert does not plan each frame and expert_waypoints/headings are None
         }
 
     def configure(self, config: dict) -> None:
@@ -201,7 +202,9 @@ class TownEnv(gym.Env):
             "command": np.array(self._command(), np.int8),
             "prev_control": self.prev_control.astype(np.float32),
         }
-        plan = self.expert_plan = self.expert.plan()
+        # nothing in the expert's plan feeds back into the world, so skipping it (a clean run of a
+        # learned model reads no label) changes no trajectory and saves ~12 % of a frame
+        plan = self.expert_plan = self.expert.plan() if self.config["expert_labels"] else None
         state, stop_dist, _ = w.light_for_ego()
         stop_line_x = stop_dist + 0.0 if state != LightState.NONE else float("inf")
         privileged = {
@@ -211,8 +214,8 @@ class TownEnv(gym.Env):
             "light_state": int(state),
             "stop_line_x": float(stop_line_x),
             "stop_sign": bool(self.criteria.stop_sign_pending()),
-            "expert_waypoints": plan.waypoints,
-            "expert_headings": plan.headings,
+            "expert_waypoints": plan.waypoints if plan else None,
+            "expert_headings": plan.headings if plan else None,
             "boxes": self._boxes(),
             "route_progress": float(w.progress_m),
             "route_completion": float(self.criteria.route_completion_percent()),

@@ -27,6 +27,8 @@ def strip_timing(record: dict) -> dict:
 
 
 def test_fgsm_with_eps_zero_reproduces_the_clean_episode_exactly(runs):
+    # the clean episode runs without the expert's per-frame plan (expert_labels off), the attacked
+    # one with it: equality also shows that planning never feeds back into the world
     clean, zero = runs["clean"].results[0], runs["eps0"].results[0]
     assert clean.ok and zero.ok
     assert zero.spec.attack == "fgsm@0"

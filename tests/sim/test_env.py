@@ -150,6 +150,27 @@ def test_same_seed_same_episode():
     assert np.array_equal(va, vb) and np.array_equal(wa, wb)
 
 
+def test_without_expert_labels_the_episode_is_the_same_but_unlabelled():
+    """A clean run of a learned model turns the expert's per-frame plan off: it must not change
+    anything the world does, only leave the two labels out."""
+    controls = np.random.default_rng(3).uniform([-0.3, 0.2, 0.0], [0.3, 0.8, 0.1], (60, 3)).astype(np.float32)
+    traces = {}
+    for labels in (True, False):
+        env = TownEnv(config={"expert_labels": labels})
+        obs, info = env.reset(seed=5)
+        trace = [(obs, info)]
+        for c in controls:
+            obs, r, term, trunc, info = env.step(c)
+            trace.append((obs, info, r, term, trunc))
+        traces[labels] = trace
+    assert all(info["privileged"]["expert_waypoints"] is None and info["privileged"]["expert_headings"] is None
+               for _, info, *_ in traces[False])
+    for k, (x, y) in enumerate(zip(traces[True], traces[False])):
+        for part in (x, y):
+            part[1]["privileged"].pop("expert_waypoints"), part[1]["privileged"].pop("expert_headings")
+        assert same(x, y), f"step {k} differs"
+
+
 def test_different_seed_different_traffic():
     xy = []
     for seed in (0, 1):
