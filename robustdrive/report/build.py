@@ -211,7 +211,7 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
                         "directions, not values."))
         doc.append(Heading(3, "The paper's claims"))
         claim_rows = []
-        for c in claims_mod.check_claims(table):
+        for c in claims_mod.check_claims(table, pool.groups()):
             claim_rows.append([str(c.number), c.claim, c.paper, c.evidence, c.verdict])
         doc.append(Table(["#", "claim", "CARLA (paper)", "this simulator", "verdict"], claim_rows,
                          {(i, 4) for i in range(len(claim_rows))}))

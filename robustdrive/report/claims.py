@@ -1,8 +1,8 @@
 """The P-CSG paper's claims, checked against the runs of a report.
 
-Each check reads only the summary table (numbers from ``bench.aggregate.summarize``) and says
-whether the claim reproduces in this simulator, with the numbers, or that it was not measured
-(and which rows would be needed).
+Each check reads the summary table (numbers from ``bench.aggregate.summarize``; claim 1 also the
+episodes, for a paired interval) and says whether the claim reproduces in this simulator, with the
+numbers, or that it was not measured (and which rows would be needed).
 """
 
 from __future__ import annotations
@@ -12,7 +12,10 @@ from dataclasses import dataclass
 
 import pandas as pd
 
+from robustdrive.bench.evaluate import CLEAN
+from robustdrive.bench.spec import EpisodeResult
 from robustdrive.report import paper
+from robustdrive.report.data import GroupKey, paired_ds_difference
 
 REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_MEASURED = "reproduced", "not reproduced", "partly reproduced", "not measured"
 REFERENCE = "pcsg"
@@ -46,7 +49,20 @@ def _one_rep_caveat(rows: pd.DataFrame) -> str:
     return f" (one repetition of {', '.join(one.model)}: no spread, so their places are not tested against noise)"
 
 
-def claim_best_clean_ds(table: pd.DataFrame) -> Claim:
+def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a: str, b: str) -> str:
+    """" ; a - b: ΔDS x [lo, hi] over n paired episodes (beyond / within noise)", or "" when the two
+    clean runs do not share every (route, repetition) pair."""
+    if groups is None or (a, CLEAN, suite) not in groups or (b, CLEAN, suite) not in groups:
+        return ""
+    ga, gb = groups[(a, CLEAN, suite)], groups[(b, CLEAN, suite)]
+    mean, lo, hi = paired_ds_difference(ga, gb)
+    if math.isnan(mean):
+        return ""
+    noise = "within noise" if lo <= 0 <= hi else "beyond noise"
+    return f"; {a} - {b}: DS {mean:+.2f}, 95% CI [{lo:+.2f}, {hi:+.2f}] over {len(ga)} paired episodes ({noise})"
+
+
+def claim_best_clean_ds(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> Claim:
     text = "P-CSG has the best Driving Score without attack."
     t05, l6 = paper.TOWN05_LONG, paper.LONGEST6
     paper_txt = (f"Town05 Long: P-CSG DS {t05['pcsg']['DS'][0]:.2f} vs best other {max(v['DS'][0] for k, v in t05.items() if k != 'pcsg'):.2f}; "
@@ -63,7 +79,9 @@ def claim_best_clean_ds(table: pd.DataFrame) -> Claim:
         verdicts.append(ok)
         ranking = ", ".join(f"{r.model} {_ds(r).removeprefix('DS ')}" for r in ranked.itertuples())
         leader = "P-CSG is best" if ok else f"{best.model} is best"
-        parts.append(f"suite {suite}: {leader} (DS, mean ± std over repetitions: {ranking}){_one_rep_caveat(rows)}")
+        rival = ranked.iloc[1].model if ok else best.model
+        parts.append(f"suite {suite}: {leader} (DS, mean ± std over repetitions: {ranking}){_one_rep_caveat(rows)}"
+                     + _paired_gap(groups, suite, REFERENCE, rival))
     if not verdicts:
         return Claim(1, text, paper_txt, NOT_MEASURED, "needs clean rows of pcsg and at least one other learned model on one suite")
     verdict = REPRODUCED if all(verdicts) else NOT_REPRODUCED if not any(verdicts) else PARTLY
@@ -150,5 +168,6 @@ def claim_attacks(table: pd.DataFrame) -> Claim:
     return Claim(3, text, paper_txt, verdict, evidence)
 
 
-def check_claims(table: pd.DataFrame) -> list[Claim]:
-    return [claim_best_clean_ds(table), claim_penalties(table), claim_attacks(table)]
+def check_claims(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> list[Claim]:
+    """The three claims; ``groups`` (the pooled episodes by group) adds paired intervals to claim 1."""
+    return [claim_best_clean_ds(table, groups), claim_penalties(table), claim_attacks(table)]

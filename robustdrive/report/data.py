@@ -155,7 +155,7 @@ def summary_table(pool: Pool) -> pd.DataFrame:
     clean score on the same suite over the same (route, repetition) episodes, a paired difference
     (a 1-repetition attack beside a 3-repetition clean run is compared with its repetition 0);
     NaN where there is no clean episode to pair; ``dDS_lo``/``dDS_hi``: the 95 % bootstrap interval
-    of ``dDS`` (:func:`paired_ds_interval`). Sorted by suite, clean first, model."""
+    of ``dDS`` (:func:`paired_ds_difference`). Sorted by suite, clean first, model."""
     frames = []
     groups = pool.groups()
     for key, group in sorted(groups.items()):
@@ -183,27 +183,27 @@ def summary_table(pool: Pool) -> pd.DataFrame:
             clean = summarize(paired, n_routes=pool.n_routes[clean_key], mode=pool.modes[clean_key]).iloc[0]
             for m in METRICS:
                 table.loc[i, f"d{m}"] = row[m] - clean[m]
-            table.loc[i, ["dDS_lo", "dDS_hi"]] = paired_ds_interval(groups[(row.model, row.attack, row.suite)], paired,
-                                                                    planned=int(row.routes) * int(row.reps))
+            table.loc[i, ["dDS_lo", "dDS_hi"]] = paired_ds_difference(groups[(row.model, row.attack, row.suite)], paired,
+                                                                      planned=int(row.routes) * int(row.reps))[1:]
     return table
 
 
-def paired_ds_interval(attacked: list[EpisodeResult], clean: list[EpisodeResult], planned: int,
-                       level: float = 0.95, resamples: int = 4000) -> tuple[float, float]:
-    """Percentile-bootstrap interval of the paired ΔDS: the (route, repetition) pairs are resampled
-    and the mean attacked-minus-clean route DS recomputed (the leaderboard's global DS is the mean
-    route DS, so with every pair present its mean is ΔDS). (NaN, NaN) unless all ``planned`` pairs
-    finished on both sides. Seeded: a report rebuilt from the same runs shows the same interval."""
-
-    ds = {side: {(r.spec.route_id, r.spec.repetition): r.scores["driving_score"] for r in group if r.ok and r.scores}
-          for side, group in (("attacked", attacked), ("clean", clean))}
-    pairs = sorted(ds["attacked"].keys() & ds["clean"].keys())
-    if len(pairs) != planned or planned < 2:
-        return math.nan, math.nan
-    diffs = np.array([ds["attacked"][k] - ds["clean"][k] for k in pairs])
+def paired_ds_difference(a: list[EpisodeResult], b: list[EpisodeResult], planned: int | None = None,
+                         level: float = 0.95, resamples: int = 4000) -> tuple[float, float, float]:
+    """Mean route DS of ``a`` minus ``b`` over the (route, repetition) pairs both finished, and its
+    percentile-bootstrap interval (the pairs resampled). The leaderboard's global DS is the mean
+    route DS, so with every pair present the mean is the difference of the two DS. All NaN when
+    fewer than ``planned`` pairs (default: every episode of either side) or fewer than two. Seeded:
+    a report rebuilt from the same runs shows the same interval."""
+    ds = [{(r.spec.route_id, r.spec.repetition): r.scores["driving_score"] for r in group if r.ok and r.scores} for group in (a, b)]
+    pairs = sorted(ds[0].keys() & ds[1].keys())
+    need = max(len(a), len(b)) if planned is None else planned
+    if len(pairs) < max(need, 2):
+        return math.nan, math.nan, math.nan
+    diffs = np.array([ds[0][k] - ds[1][k] for k in pairs])
     means = np.random.default_rng(0).choice(diffs, size=(resamples, len(diffs))).mean(axis=1)
     lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return float(lo), float(hi)
+    return float(diffs.mean()), float(lo), float(hi)
 
 
 INFRACTION_KEYS = LB1_INFRACTION_KEYS

@@ -124,14 +124,17 @@ def test_a_delta_pairs_the_attack_with_the_clean_episodes_of_its_repetitions(gri
 
 def test_the_delta_interval_brackets_the_paired_delta_and_needs_every_pair(grid_runs, tmp_path):
     from robustdrive.bench.store import ResultStore
-    from robustdrive.report.data import load_runs, paired_ds_interval, summary_table
+    from robustdrive.report.data import load_runs, paired_ds_difference, summary_table
 
     table = summary_table(load_runs(grid_runs)).set_index(["model", "attack"])
     row = table.loc[("transfuser", "fgsm@0.03")]
     assert row.dDS_lo <= row.dDS <= row.dDS_hi and row.dDS_lo < row.dDS_hi
+    episodes = {d.name: read_run(d).results for d in grid_runs}
+    mean, lo, hi = paired_ds_difference(episodes["transfuser-fgsm@0.03"], episodes["transfuser-clean"])
+    assert (mean, lo, hi) == pytest.approx((row.dDS, row.dDS_lo, row.dDS_hi)), "every pair present: the mean difference is ΔDS"
     clean = read_run(next(d for d in grid_runs if d.name == "pcsg-clean")).results
-    assert paired_ds_interval(clean, clean, planned=2) == (0.0, 0.0), "an attack that changes nothing has a zero interval"
-    assert all(math.isnan(v) for v in paired_ds_interval(clean[:1], clean, planned=2)), "a missing pair: no interval"
+    assert paired_ds_difference(clean, clean) == (0.0, 0.0, 0.0), "an attack that changes nothing has a zero interval"
+    assert all(math.isnan(v) for v in paired_ds_difference(clean[:1], clean)), "a missing pair: no interval"
     fgsm = read_run(next(d for d in grid_runs if d.name == "pcsg-fgsm@0.01"))
     with ResultStore(tmp_path / "one-episode", header={**fgsm.config, "reps": 1}) as store:
         store.append(fgsm.results[0])
@@ -200,6 +203,7 @@ def test_paper_section_states_each_claim_with_numbers(report):
     claims = {r[0]: r for r in _md_rows(md, "# | claim")}
     assert set(claims) == {"1", "2", "3"}
     assert claims["1"][4] == REPRODUCED and "pcsg 80.00" in claims["1"][3]
+    assert re.search(r"pcsg - \w+: DS \+\d+\.\d\d, 95% CI \[[-+]\d+\.\d\d, \+\d+\.\d\d\] over 2 paired episodes", claims["1"][3])
     assert claims["2"][4] == NOT_REPRODUCED and "red light 0.000 vs" in claims["2"][3]  # 0 vs 2 red, 0 vs 1 stop: within noise
     assert claims["3"][4] == PARTLY and "dot not measured" in claims["3"][3]
     assert "59.10" in claims["1"][2]  # the paper's Town05 Long P-CSG DS
