@@ -1,7 +1,7 @@
 """The P-CSG paper's claims, checked against the runs of a report.
 
-Each check reads the summary table (numbers from ``bench.aggregate.summarize``; claim 1 also the
-episodes, for a paired interval) and says whether the claim reproduces in this simulator, with the
+Each check reads the summary table (numbers from ``bench.aggregate.summarize``; claims 1 and 3 also
+the episodes, for paired intervals) and says whether the claim reproduces in this simulator, with the
 numbers, or that it was not measured (and which rows would be needed).
 """
 
@@ -49,12 +49,12 @@ def _one_rep_caveat(rows: pd.DataFrame) -> str:
     return f" (one repetition of {', '.join(one.model)}: no spread, so their places are not tested against noise)"
 
 
-def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a: str, b: str) -> str:
-    """" ; a - b: ΔDS x [lo, hi] over n paired episodes (beyond / within noise)", or "" when the two
-    clean runs do not share every (route, repetition) pair."""
-    if groups is None or (a, CLEAN, suite) not in groups or (b, CLEAN, suite) not in groups:
+def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a: str, b: str, attack: str = CLEAN) -> str:
+    """" ; a - b: DS x, 95% CI [lo, hi] over n paired episodes (beyond / within noise)", or "" when
+    the two runs (same attack and suite) do not share every (route, repetition) pair."""
+    if groups is None or (a, attack, suite) not in groups or (b, attack, suite) not in groups:
         return ""
-    ga, gb = groups[(a, CLEAN, suite)], groups[(b, CLEAN, suite)]
+    ga, gb = groups[(a, attack, suite)], groups[(b, attack, suite)]
     mean, lo, hi = paired_ds_difference(ga, gb)
     if math.isnan(mean):
         return ""
@@ -138,7 +138,7 @@ def claim_penalties(table: pd.DataFrame) -> Claim:
     return Claim(2, text, paper_txt, verdict, "; ".join(parts))
 
 
-def claim_attacks(table: pd.DataFrame) -> Claim:
+def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> Claim:
     text = "Under FGSM and Dot attacks P-CSG keeps the highest IS and DS."
     atk = paper.ATTACKS
     paper_txt = "; ".join(
@@ -157,7 +157,9 @@ def claim_attacks(table: pd.DataFrame) -> Claim:
         verdicts += [ok_ds, ok_is]
         others = ", ".join(f"{r.model} DS {r.DS:.2f} IS {r.IS:.3f}" for r in rows.itertuples() if r.model != REFERENCE)
         status = "highest DS and IS" if ok_ds and ok_is else "highest DS only" if ok_ds else "highest IS only" if ok_is else "neither highest"
-        parts.append(f"{label} on {suite}: P-CSG {_ds(ours)}, {_is(ours)} — {status} (others: {others}){_one_rep_caveat(rows)}")
+        rival = rows[rows.model != REFERENCE].sort_values("DS", ascending=False).iloc[0].model
+        parts.append(f"{label} on {suite}: P-CSG {_ds(ours)}, {_is(ours)} — {status} (others: {others}){_one_rep_caveat(rows)}"
+                     + _paired_gap(groups, suite, REFERENCE, rival, attack=label))
     if not verdicts:
         return Claim(3, text, paper_txt, NOT_MEASURED, "needs FGSM or Dot rows of pcsg and at least one other learned model on the same suite")
     missing = sorted({"fgsm", "dot"} - names)
@@ -169,5 +171,5 @@ def claim_attacks(table: pd.DataFrame) -> Claim:
 
 
 def check_claims(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> list[Claim]:
-    """The three claims; ``groups`` (the pooled episodes by group) adds paired intervals to claim 1."""
-    return [claim_best_clean_ds(table, groups), claim_penalties(table), claim_attacks(table)]
+    """The three claims; ``groups`` (the pooled episodes by group) adds paired intervals to claims 1 and 3."""
+    return [claim_best_clean_ds(table, groups), claim_penalties(table), claim_attacks(table, groups)]
