@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 from robustdrive.models._registry import list_models
@@ -37,8 +38,13 @@ def format_zoo(rows: list[dict[str, Any]], markdown: bool = False) -> str:
             return [r["model"], "not trained", "", "", "", "", "", "", "", "", ""]
         cl = r.get("closed_loop") or {}
         f = lambda v, fmt: (fmt % v) if isinstance(v, (int, float)) else "-"  # noqa: E731
+
+        def pm(metric: str, fmt: str) -> str:  # mean ± std over repetitions (no std for one)
+            std = cl.get(f"{metric}_std")
+            return f(cl.get(metric), fmt) + (f" ± {fmt % std}" if isinstance(std, (int, float)) and math.isfinite(std) else "")
+
         return [r["model"], f(r["params_m"], "%.2f"), f(r["epochs"], "%d"), f(r["train_min"], "%.1f"), f(r["frames"], "%d"),
-                f(r["ade_m"], "%.2f"), f(r["fde_m"], "%.2f"), f(cl.get("DS"), "%.1f"), f(cl.get("RC"), "%.1f"), f(cl.get("IS"), "%.3f"),
+                f(r["ade_m"], "%.2f"), f(r["fde_m"], "%.2f"), pm("DS", "%.1f"), pm("RC", "%.1f"), pm("IS", "%.3f"),
                 f"{cl['suite']} x {cl['reps']}" if cl else "-"]
 
     table = [cells(r) for r in rows]

@@ -24,5 +24,8 @@ def test_zoo_rows_read_cards_and_record_closed_loop(tmp_path, monkeypatch):
     assert card["closed_loop"]["DS"] == 61.5 and card["closed_loop"]["infractions"] == {"red_light": 4, "red_light_per_km": 0.17}
     md = format_zoo(zoo_rows(), markdown=True).splitlines()
     line = next(x for x in md if x.startswith("| latefusion "))
-    assert "| 61.5 | 80.0 | 0.700 | long x 3 |" in line and "| 0.31 | 0.55 |" in line
+    assert "| 61.5 ± 2.0 | 80.0 ± 1.0 | 0.700 ± 0.050 | long x 3 |" in line and "| 0.31 | 0.55 |" in line
+    record_closed_loop("latefusion", {**summary, "reps": 1, "DS_std": float("nan"), "RC_std": float("nan"), "IS_std": float("nan")}, "one rep")
+    line = next(x for x in format_zoo(zoo_rows(), markdown=True).splitlines() if x.startswith("| latefusion "))
+    assert "| 61.5 | 80.0 | 0.700 | long x 1 |" in line, "one repetition has no spread to show"
     assert any(x.startswith("| pcsg | not trained") for x in md)
