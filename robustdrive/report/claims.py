@@ -1,7 +1,7 @@
 """The P-CSG paper's claims, checked against the runs of a report.
 
-Each check reads the summary table (numbers from ``bench.aggregate.summarize``; claims 1 and 3 also
-the episodes, for paired intervals) and says whether the claim reproduces in this simulator, with the
+Each check reads the summary table (numbers from ``bench.aggregate.summarize``; claims 1, 3 and 4
+also the episodes, for paired intervals) and says whether the claim reproduces in this simulator, with the
 numbers, or that it was not measured (and which rows would be needed).
 """
 
@@ -21,6 +21,7 @@ REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_MEASURED = "reproduced", "not reproduced
 REFERENCE = "pcsg"
 NOT_COMPETITORS = ("expert",)  # the privileged calibration row competes with nobody
 ALPHA = 0.05  # significance level of the infraction-rate comparison (claim 2)
+ABLATIONS = ("pcsg_no_csg", "pcsg_no_penalty")  # the component ablations of Table 3 (claim 4)
 
 
 @dataclass(frozen=True)
@@ -62,12 +63,18 @@ def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, 
     return f"; {a} - {b}: DS {mean:+.2f}, 95% CI [{lo:+.2f}, {hi:+.2f}] over {len(ga)} paired episodes ({noise})"
 
 
+def is_ablation(model: str) -> bool:
+    """P-CSG's own ablation configs (``pcsg_no_csg``, ``pcsg_no_penalty``, the lambda rows): the
+    registry names them ``pcsg_*``. They are Table 3's rows (claim 4), not Table 1's rivals."""
+    return model.startswith(REFERENCE + "_")
+
+
 def claim_best_clean_ds(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> Claim:
-    text = "P-CSG has the best Driving Score without attack."
+    text = "P-CSG has the best Driving Score without attack (against the other methods of Table 1)."
     t05, l6 = paper.TOWN05_LONG, paper.LONGEST6
     paper_txt = (f"Town05 Long: P-CSG DS {t05['pcsg']['DS'][0]:.2f} vs best other {max(v['DS'][0] for k, v in t05.items() if k != 'pcsg'):.2f}; "
                  f"Longest6: {l6['pcsg']['DS'][0]:.2f} vs {max(v['DS'][0] for k, v in l6.items() if k != 'pcsg'):.2f}")
-    clean = table[(table.attack_name == "clean") & ~table.model.isin(NOT_COMPETITORS)]
+    clean = table[(table.attack_name == "clean") & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)]
     parts, verdicts = [], []
     for suite, rows in clean.groupby("suite", sort=True):
         if REFERENCE not in set(rows.model) or len(rows) < 2:
@@ -86,6 +93,35 @@ def claim_best_clean_ds(table: pd.DataFrame, groups: dict[GroupKey, list[Episode
         return Claim(1, text, paper_txt, NOT_MEASURED, "needs clean rows of pcsg and at least one other learned model on one suite")
     verdict = REPRODUCED if all(verdicts) else NOT_REPRODUCED if not any(verdicts) else PARTLY
     return Claim(1, text, paper_txt, verdict, "; ".join(parts))
+
+
+def claim_ablations(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> Claim:
+    text = "Removing the cross semantics generation or the penalties lowers the Driving Score (Table 3)."
+    a = paper.ABLATION
+    paper_txt = (f"Town05 Long: P-CSG DS {a['pcsg']['DS'][0]:.2f}, No CSG {a['pcsg_no_csg']['DS'][0]:.2f}, "
+                 f"No Penalty {a['pcsg_no_penalty']['DS'][0]:.2f}")
+    clean = table[table.attack_name == "clean"]
+    parts, verdicts, seen = [], [], set()
+    for suite, rows in clean.groupby("suite", sort=True):
+        if REFERENCE not in set(rows.model):
+            continue
+        ours = rows[rows.model == REFERENCE].iloc[0]
+        for ablation in ABLATIONS:
+            if ablation not in set(rows.model):
+                continue
+            seen.add(ablation)
+            other = rows[rows.model == ablation].iloc[0]
+            verdicts.append(ours.DS > other.DS)
+            parts.append(f"suite {suite}: P-CSG {_ds(ours)} vs {ablation} {_ds(other)}"
+                         + _paired_gap(groups, suite, REFERENCE, ablation)
+                         + _one_rep_caveat(rows[rows.model.isin([REFERENCE, ablation])]))
+    if not verdicts:
+        return Claim(4, text, paper_txt, NOT_MEASURED, f"needs clean rows of pcsg and {' or '.join(ABLATIONS)} on the same suite")
+    verdict = REPRODUCED if all(verdicts) else NOT_REPRODUCED if not any(verdicts) else PARTLY
+    missing = [m for m in ABLATIONS if m not in seen]
+    if missing and verdict == REPRODUCED:
+        verdict = PARTLY
+    return Claim(4, text, paper_txt, verdict, "; ".join(parts) + (f"; {' and '.join(missing)} not measured" if missing else ""))
 
 
 def rate_lower_p(k_a: int, km_a: float, k_b: int, km_b: float) -> float:
@@ -145,7 +181,7 @@ def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
         f"{name}: P-CSG DS {rows['pcsg']['DS'][0]:.2f} / IS {rows['pcsg']['IS'][0]:.2f}, best other DS "
         f"{max(v['DS'][0] for k, v in rows.items() if k != 'pcsg'):.2f} / IS {max(v['IS'][0] for k, v in rows.items() if k != 'pcsg'):.2f}"
         for name, rows in atk.items()) + " (FGSM eps = 0.01)"
-    attacked = table[table.attack_name.isin(["fgsm", "dot"]) & ~table.model.isin(NOT_COMPETITORS)]
+    attacked = table[table.attack_name.isin(["fgsm", "dot"]) & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)]
     parts, verdicts, names = [], [], set()
     for (suite, label), rows in attacked.groupby(["suite", "attack"], sort=True):
         if REFERENCE not in set(rows.model) or len(rows) < 2:
@@ -171,5 +207,5 @@ def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
 
 
 def check_claims(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> list[Claim]:
-    """The three claims; ``groups`` (the pooled episodes by group) adds paired intervals to claims 1 and 3."""
-    return [claim_best_clean_ds(table, groups), claim_penalties(table), claim_attacks(table, groups)]
+    """The four claims; ``groups`` (the pooled episodes by group) adds paired intervals to claims 1, 3 and 4."""
+    return [claim_best_clean_ds(table, groups), claim_penalties(table), claim_attacks(table, groups), claim_ablations(table, groups)]

@@ -201,13 +201,15 @@ def test_markdown_links_every_figure_relatively(report):
 def test_paper_section_states_each_claim_with_numbers(report):
     md = report.markdown.read_text()
     claims = {r[0]: r for r in _md_rows(md, "# | claim")}
-    assert set(claims) == {"1", "2", "3"}
+    assert set(claims) == {"1", "2", "3", "4"}
     assert claims["1"][4] == REPRODUCED and "pcsg 80.00" in claims["1"][3]
-    assert re.search(r"pcsg - \w+: DS \+\d+\.\d\d, 95% CI \[[-+]\d+\.\d\d, \+\d+\.\d\d\] over 2 paired episodes", claims["1"][3])
+    assert "pcsg_no_penalty" not in claims["1"][3], "an ablation is Table 3's row (claim 4), not a Table 1 rival"
+    assert re.search(r"pcsg - transfuser: DS \+\d+\.\d\d, 95% CI \[[-+]\d+\.\d\d, \+\d+\.\d\d\] over 2 paired episodes", claims["1"][3])
     assert claims["2"][4] == NOT_REPRODUCED and "red light 0.000 vs" in claims["2"][3]  # 0 vs 2 red, 0 vs 1 stop: within noise
     assert claims["3"][4] == PARTLY and "dot not measured" in claims["3"][3]
     assert re.search(r"fgsm@0.01 on smoke: .*; pcsg - transfuser: DS [-+]\d+\.\d\d, 95% CI .* over 2 paired episodes", claims["3"][3])
     assert "59.10" in claims["1"][2]  # the paper's Town05 Long P-CSG DS
+    assert claims["4"][4] == PARTLY and "pcsg - pcsg_no_penalty: DS +" in claims["4"][3] and "pcsg_no_csg not measured" in claims["4"][3]
     assert "CARLA (paper)" in md and "this simulator" in md
     assert "FGSM attack (eps = 0.01): `fgsm@0.01` on suite `smoke`" in md
 

@@ -5,7 +5,18 @@ from __future__ import annotations
 import pandas as pd
 import pytest
 
-from robustdrive.report.claims import NOT_MEASURED, NOT_REPRODUCED, PARTLY, REPRODUCED, _one_rep_caveat, claim_penalties, rate_lower_p
+from robustdrive.report.claims import (
+    NOT_MEASURED,
+    NOT_REPRODUCED,
+    PARTLY,
+    REPRODUCED,
+    _one_rep_caveat,
+    claim_ablations,
+    claim_best_clean_ds,
+    claim_penalties,
+    is_ablation,
+    rate_lower_p,
+)
 
 
 @pytest.mark.parametrize(("k_a", "km_a", "k_b", "km_b", "expected"), [
@@ -45,3 +56,19 @@ def test_the_one_repetition_caveat_names_the_rows_it_applies_to():
     assert _one_rep_caveat(rows).startswith(" (one repetition of transfuser, latefusion:")
     assert _one_rep_caveat(rows.assign(reps=1)).startswith(" (one repetition: no spread")
     assert _one_rep_caveat(rows.assign(reps=3)) == ""
+
+
+def _clean(ds: dict[str, float]) -> pd.DataFrame:
+    return pd.DataFrame({"model": list(ds), "attack_name": "clean", "suite": "long", "DS": list(ds.values()),
+                         "DS_std": 1.0, "reps": 3})
+
+
+def test_ablations_are_table_3_rows_not_table_1_rivals():
+    assert is_ablation("pcsg_no_csg") and is_ablation("pcsg_lambda1_0.3") and not is_ablation("pcsg") and not is_ablation("transfuser")
+    table = _clean({"pcsg": 60.0, "pcsg_no_penalty": 65.0, "pcsg_no_csg": 50.0, "transfuser_plus": 45.0})
+    assert claim_best_clean_ds(table).verdict == REPRODUCED, "a stronger ablation does not beat P-CSG in Table 1"
+    ablations = claim_ablations(table)
+    assert ablations.verdict == PARTLY and "vs pcsg_no_csg DS 50.00" in ablations.evidence
+    assert claim_ablations(table.assign(DS=[60.0, 55.0, 50.0, 45.0])).verdict == REPRODUCED
+    assert claim_ablations(table[table.model != "pcsg_no_csg"].assign(DS=[60.0, 55.0, 45.0])).verdict == PARTLY  # one not measured
+    assert claim_ablations(table[table.model == "transfuser_plus"]).verdict == NOT_MEASURED
