@@ -52,7 +52,7 @@ def _one_rep_caveat(rows: pd.DataFrame) -> str:
 
 def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a: str, b: str, attack: str = CLEAN) -> str:
     """" ; a - b: DS x, 95% CI [lo, hi] over n paired episodes (beyond / within noise)", or "" when
-    the two runs (same attack and suite) do not share every (route, repetition) pair."""
+    some episode of the smaller run (same attack and suite) has no finished partner in the other."""
     if groups is None or (a, attack, suite) not in groups or (b, attack, suite) not in groups:
         return ""
     ga, gb = groups[(a, attack, suite)], groups[(b, attack, suite)]
@@ -60,7 +60,7 @@ def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, 
     if math.isnan(mean):
         return ""
     noise = "within noise" if lo <= 0 <= hi else "beyond noise"
-    return f"; {a} - {b}: DS {mean:+.2f}, 95% CI [{lo:+.2f}, {hi:+.2f}] over {len(ga)} paired episodes ({noise})"
+    return f"; {a} - {b}: DS {mean:+.2f}, 95% CI [{lo:+.2f}, {hi:+.2f}] over {min(len(ga), len(gb))} paired episodes ({noise})"
 
 
 def is_ablation(model: str) -> bool:

@@ -193,11 +193,12 @@ def paired_ds_difference(a: list[EpisodeResult], b: list[EpisodeResult], planned
     """Mean route DS of ``a`` minus ``b`` over the (route, repetition) pairs both finished, and its
     percentile-bootstrap interval (the pairs resampled). The leaderboard's global DS is the mean
     route DS, so with every pair present the mean is the difference of the two DS. All NaN when
-    fewer than ``planned`` pairs (default: every episode of either side) or fewer than two. Seeded:
-    a report rebuilt from the same runs shows the same interval."""
+    fewer than ``planned`` pairs (default: every episode of the smaller side, so a 1-repetition run
+    pairs with repetition 0 of a 3-repetition one) or fewer than two. Seeded: a report rebuilt from
+    the same runs shows the same interval."""
     ds = [{(r.spec.route_id, r.spec.repetition): r.scores["driving_score"] for r in group if r.ok and r.scores} for group in (a, b)]
     pairs = sorted(ds[0].keys() & ds[1].keys())
-    need = max(len(a), len(b)) if planned is None else planned
+    need = min(len(a), len(b)) if planned is None else planned
     if len(pairs) < max(need, 2):
         return math.nan, math.nan, math.nan
     diffs = np.array([ds[0][k] - ds[1][k] for k in pairs])

@@ -203,7 +203,7 @@ class TownEnv(gym.Env):
             "prev_control": self.prev_control.astype(np.float32),
         }
         # nothing in the expert's plan feeds back into the world, so skipping it (a clean run of a
-        # learned model reads no label) changes no trajectory and saves ~12 % of a frame
+        # learned model reads no label) changes no trajectory and saves ~6 % of a frame
         plan = self.expert_plan = self.expert.plan() if self.config["expert_labels"] else None
         state, stop_dist, _ = w.light_for_ego()
         stop_line_x = stop_dist + 0.0 if state != LightState.NONE else float("inf")
@@ -214,8 +214,8 @@ class TownEnv(gym.Env):
             "light_state": int(state),
             "stop_line_x": float(stop_line_x),
             "stop_sign": bool(self.criteria.stop_sign_pending()),
-            "expert_waypoints": plan.waypoints if plan else None,
-            "expert_headings": plan.headings if plan else None,
+            "expert_waypoints": plan.waypoints if plan is not None else None,
+            "expert_headings": plan.headings if plan is not None else None,
             "boxes": self._boxes(),
             "route_progress": float(w.progress_m),
             "route_completion": float(self.criteria.route_completion_percent()),

@@ -6,6 +6,7 @@ import base64
 import math
 import re
 import sys
+from dataclasses import replace
 
 import pandas as pd
 import pytest
@@ -134,7 +135,10 @@ def test_the_delta_interval_brackets_the_paired_delta_and_needs_every_pair(grid_
     assert (mean, lo, hi) == pytest.approx((row.dDS, row.dDS_lo, row.dDS_hi)), "every pair present: the mean difference is ΔDS"
     clean = read_run(next(d for d in grid_runs if d.name == "pcsg-clean")).results
     assert paired_ds_difference(clean, clean) == (0.0, 0.0, 0.0), "an attack that changes nothing has a zero interval"
-    assert all(math.isnan(v) for v in paired_ds_difference(clean[:1], clean)), "a missing pair: no interval"
+    assert all(math.isnan(v) for v in paired_ds_difference(clean[:1], clean, planned=2)), "a missing pair: no interval"
+    assert all(math.isnan(v) for v in paired_ds_difference(clean[:1], clean)), "one pair has no spread to resample"
+    more = clean + [replace(r, spec=replace(r.spec, repetition=r.spec.repetition + 2)) for r in clean]
+    assert paired_ds_difference(clean, more) == (0.0, 0.0, 0.0), "a 2-repetition run pairs with the first 2 of a 4-repetition one"
     fgsm = read_run(next(d for d in grid_runs if d.name == "pcsg-fgsm@0.01"))
     with ResultStore(tmp_path / "one-episode", header={**fgsm.config, "reps": 1}) as store:
         store.append(fgsm.results[0])
