@@ -1,8 +1,15 @@
 """The P-CSG paper's claims, checked against the runs of a report.
 
-Each check reads the summary table (numbers from ``bench.aggregate.summarize``; claims 1, 3 and 4
-also the episodes, for paired intervals) and says whether the claim reproduces in this simulator, with the
-numbers, or that it was not measured (and which rows would be needed).
+Each check reads the summary table (numbers from ``bench.aggregate.summarize``; claims 1, 3, 4
+and 5 also the episodes, for paired intervals) and says whether the claim reproduces in this
+simulator, with the numbers, or that it was not measured (and which rows would be needed).
+
+A claim is a set of comparisons (P-CSG against a rival, an ablation, or an infraction rate of
+another model). Each comparison holds (+1), is contradicted (-1), or is within noise (0): a
+paired 95 % bootstrap interval over the shared (route, repetition) episodes that covers zero,
+or for infraction counts an exact Poisson-rate test at ``ALPHA``. Without the episodes (a bare
+table) a comparison falls back to the ordering of the means and says so. :func:`verdict` turns
+the comparisons into the claim's verdict.
 """
 
 from __future__ import annotations
@@ -13,14 +20,16 @@ from dataclasses import dataclass
 import pandas as pd
 
 from robustdrive.bench.evaluate import CLEAN
+from robustdrive.bench.grids import LAMBDA_ROWS  # the penalty-weight rows of Table 3 (claim 5)
 from robustdrive.bench.spec import EpisodeResult
 from robustdrive.report import paper
-from robustdrive.report.data import GroupKey, paired_ds_difference
+from robustdrive.report.data import GroupKey, paired_difference
 
 REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_MEASURED = "reproduced", "not reproduced", "partly reproduced", "not measured"
+WITHIN_NOISE = "within noise"  # every comparison of the claim is within noise: neither shown nor refuted
 REFERENCE = "pcsg"
 NOT_COMPETITORS = ("expert",)  # the privileged calibration row competes with nobody
-ALPHA = 0.05  # significance level of the infraction-rate comparison (claim 2)
+ALPHA = 0.05  # significance level of the infraction-rate comparisons (claim 2)
 ABLATIONS = ("pcsg_no_csg", "pcsg_no_penalty")  # the component ablations of Table 3 (claim 4)
 
 
@@ -29,7 +38,7 @@ class Claim:
     number: int
     claim: str
     paper: str  # what the paper shows for it (CARLA)
-    verdict: str  # one of the four verdicts above
+    verdict: str  # one of the verdicts above
     evidence: str  # our numbers behind the verdict
 
 
@@ -50,17 +59,38 @@ def _one_rep_caveat(rows: pd.DataFrame) -> str:
     return f" (one repetition of {', '.join(one.model)}: no spread, so their places are not tested against noise)"
 
 
-def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a: str, b: str, attack: str = CLEAN) -> str:
-    """" ; a - b: DS x, 95% CI [lo, hi] over n paired episodes (beyond / within noise)", or "" when
-    some episode of the smaller run (same attack and suite) has no finished partner in the other."""
+def verdict(directions: list[int]) -> str:
+    """The claim's verdict from its comparisons (+1 holds, -1 contradicted, 0 within noise):
+    reproduced when all hold, within noise when all are, partly when some hold, else not."""
+    if all(d == 1 for d in directions):
+        return REPRODUCED
+    if all(d == 0 for d in directions):
+        return WITHIN_NOISE
+    return PARTLY if 1 in directions else NOT_REPRODUCED
+
+
+def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a: str, b: str, attack: str = CLEAN,
+                metric: str = "DS") -> tuple[int | None, str]:
+    """The paired ``metric`` (DS or IS) gap a - b on ``suite`` under ``attack``: its direction (+1
+    above zero beyond noise, -1 below, 0 within noise; None when some episode of the smaller run
+    has no finished partner in the other) and the evidence text ("; a - b: DS x, 95% CI [lo, hi]
+    over n paired episodes (beyond noise)")."""
     if groups is None or (a, attack, suite) not in groups or (b, attack, suite) not in groups:
-        return ""
+        return None, ""
     ga, gb = groups[(a, attack, suite)], groups[(b, attack, suite)]
-    mean, lo, hi = paired_ds_difference(ga, gb)
+    score, fmt = {"DS": ("driving_score", "+.2f"), "IS": ("infraction_penalty", "+.3f")}[metric]
+    mean, lo, hi = paired_difference(ga, gb, score)
     if math.isnan(mean):
-        return ""
-    noise = "within noise" if lo <= 0 <= hi else "beyond noise"
-    return f"; {a} - {b}: DS {mean:+.2f}, 95% CI [{lo:+.2f}, {hi:+.2f}] over {min(len(ga), len(gb))} paired episodes ({noise})"
+        return None, ""
+    direction = 1 if lo > 0 else -1 if hi < 0 else 0
+    noise = "within noise" if direction == 0 else "beyond noise"
+    return direction, (f"; {a} - {b}: {metric} {mean:{fmt}}, 95% CI [{lo:{fmt}}, {hi:{fmt}}] over "
+                       f"{min(len(ga), len(gb))} paired episodes ({noise})")
+
+
+def _direction(paired: int | None, ordering_holds: bool) -> int:
+    """The paired direction where there is one, else the ordering of the means (+1 / -1)."""
+    return paired if paired is not None else 1 if ordering_holds else -1
 
 
 def is_ablation(model: str) -> bool:
@@ -69,13 +99,18 @@ def is_ablation(model: str) -> bool:
     return model.startswith(REFERENCE + "_")
 
 
+def _untested(paired: int | None, rows: pd.DataFrame) -> str:
+    """The one-repetition caveat, for a comparison that fell back to the ordering of the means."""
+    return _one_rep_caveat(rows) if paired is None else ""
+
+
 def claim_best_clean_ds(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> Claim:
     text = "P-CSG has the best Driving Score without attack (against the other methods of Table 1)."
     t05, l6 = paper.TOWN05_LONG, paper.LONGEST6
     paper_txt = (f"Town05 Long: P-CSG DS {t05['pcsg']['DS'][0]:.2f} vs best other {max(v['DS'][0] for k, v in t05.items() if k != 'pcsg'):.2f}; "
                  f"Longest6: {l6['pcsg']['DS'][0]:.2f} vs {max(v['DS'][0] for k, v in l6.items() if k != 'pcsg'):.2f}")
     clean = table[(table.attack_name == "clean") & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)]
-    parts, verdicts = [], []
+    parts, directions = [], []
     for suite, rows in clean.groupby("suite", sort=True):
         if REFERENCE not in set(rows.model) or len(rows) < 2:
             continue
@@ -83,16 +118,37 @@ def claim_best_clean_ds(table: pd.DataFrame, groups: dict[GroupKey, list[Episode
         best = ranked.iloc[0]
         ours = rows[rows.model == REFERENCE].iloc[0]
         ok = ours.DS >= best.DS
-        verdicts.append(ok)
         ranking = ", ".join(f"{r.model} {_ds(r).removeprefix('DS ')}" for r in ranked.itertuples())
         leader = "P-CSG is best" if ok else f"{best.model} is best"
         rival = ranked.iloc[1].model if ok else best.model
-        parts.append(f"suite {suite}: {leader} (DS, mean ± std over repetitions: {ranking}){_one_rep_caveat(rows)}"
-                     + _paired_gap(groups, suite, REFERENCE, rival))
-    if not verdicts:
+        paired, gap = _paired_gap(groups, suite, REFERENCE, rival)
+        directions.append(_direction(paired, ok))
+        parts.append(f"suite {suite}: {leader} (DS, mean ± std over repetitions: {ranking}){_untested(paired, rows)}{gap}")
+    if not directions:
         return Claim(1, text, paper_txt, NOT_MEASURED, "needs clean rows of pcsg and at least one other learned model on one suite")
-    verdict = REPRODUCED if all(verdicts) else NOT_REPRODUCED if not any(verdicts) else PARTLY
-    return Claim(1, text, paper_txt, verdict, "; ".join(parts))
+    return Claim(1, text, paper_txt, verdict(directions), "; ".join(parts))
+
+
+def _against_rows(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None,
+                  others: tuple[str, ...]) -> tuple[list[int], list[str], list[str]]:
+    """Clean P-CSG against each of ``others`` on every suite that has both: the comparisons'
+    directions (P-CSG's DS higher), their evidence, and the rows of ``others`` never measured."""
+    clean = table[table.attack_name == "clean"]
+    parts, directions, seen = [], [], set()
+    for suite, rows in clean.groupby("suite", sort=True):
+        if REFERENCE not in set(rows.model):
+            continue
+        ours = rows[rows.model == REFERENCE].iloc[0]
+        for model in others:
+            if model not in set(rows.model):
+                continue
+            seen.add(model)
+            other = rows[rows.model == model].iloc[0]
+            paired, gap = _paired_gap(groups, suite, REFERENCE, model)
+            directions.append(_direction(paired, ours.DS > other.DS))
+            parts.append(f"suite {suite}: P-CSG {_ds(ours)} vs {model} {_ds(other)}{gap}"
+                         + _untested(paired, rows[rows.model.isin([REFERENCE, model])]))
+    return directions, parts, [m for m in others if m not in seen]
 
 
 def claim_ablations(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> Claim:
@@ -100,28 +156,28 @@ def claim_ablations(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResu
     a = paper.ABLATION
     paper_txt = (f"Town05 Long: P-CSG DS {a['pcsg']['DS'][0]:.2f}, No CSG {a['pcsg_no_csg']['DS'][0]:.2f}, "
                  f"No Penalty {a['pcsg_no_penalty']['DS'][0]:.2f}")
-    clean = table[table.attack_name == "clean"]
-    parts, verdicts, seen = [], [], set()
-    for suite, rows in clean.groupby("suite", sort=True):
-        if REFERENCE not in set(rows.model):
-            continue
-        ours = rows[rows.model == REFERENCE].iloc[0]
-        for ablation in ABLATIONS:
-            if ablation not in set(rows.model):
-                continue
-            seen.add(ablation)
-            other = rows[rows.model == ablation].iloc[0]
-            verdicts.append(ours.DS > other.DS)
-            parts.append(f"suite {suite}: P-CSG {_ds(ours)} vs {ablation} {_ds(other)}"
-                         + _paired_gap(groups, suite, REFERENCE, ablation)
-                         + _one_rep_caveat(rows[rows.model.isin([REFERENCE, ablation])]))
-    if not verdicts:
+    directions, parts, missing = _against_rows(table, groups, ABLATIONS)
+    if not directions:
         return Claim(4, text, paper_txt, NOT_MEASURED, f"needs clean rows of pcsg and {' or '.join(ABLATIONS)} on the same suite")
-    verdict = REPRODUCED if all(verdicts) else NOT_REPRODUCED if not any(verdicts) else PARTLY
-    missing = [m for m in ABLATIONS if m not in seen]
-    if missing and verdict == REPRODUCED:
-        verdict = PARTLY
-    return Claim(4, text, paper_txt, verdict, "; ".join(parts) + (f"; {' and '.join(missing)} not measured" if missing else ""))
+    v = verdict(directions)
+    if missing and v == REPRODUCED:
+        v = PARTLY
+    return Claim(4, text, paper_txt, v, "; ".join(parts) + (f"; {' and '.join(missing)} not measured" if missing else ""))
+
+
+def claim_lambda_rows(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> Claim:
+    text = "The paper's penalty weights (lambda = 0.5, 0.05, 0.5) give a higher Driving Score than each lambda row of Table 3."
+    a = paper.ABLATION
+    rows = {k: v["DS"][0] for k, v in a.items() if k.startswith("lambda")}
+    paper_txt = (f"Town05 Long: P-CSG DS {a['pcsg']['DS'][0]:.2f}; lambda rows "
+                 + ", ".join(f"{k} {v:.2f}" for k, v in rows.items()))
+    directions, parts, missing = _against_rows(table, groups, LAMBDA_ROWS)
+    if not directions:
+        return Claim(5, text, paper_txt, NOT_MEASURED, "needs clean rows of pcsg and at least one lambda row (pcsg_lambda*) on the same suite")
+    v = verdict(directions)
+    if missing and v == REPRODUCED:
+        v = PARTLY
+    return Claim(5, text, paper_txt, v, "; ".join(parts) + (f"; {', '.join(missing)} not measured" if missing else ""))
 
 
 def rate_lower_p(k_a: int, km_a: float, k_b: int, km_b: float) -> float:
@@ -151,7 +207,7 @@ def claim_penalties(table: pd.DataFrame) -> Claim:
     paper_txt = (f"the paper gives no per-km breakdown; its ablation (Town05 Long) has No Penalty at DS {a['pcsg_no_penalty']['DS'][0]:.2f}, "
                  f"IS {a['pcsg_no_penalty']['IS'][0]:.2f} vs P-CSG DS {a['pcsg']['DS'][0]:.2f}, IS {a['pcsg']['IS'][0]:.2f}")
     clean = table[table.attack_name == "clean"]
-    parts, verdicts = [], []
+    parts, directions = [], []
     for suite, rows in clean.groupby("suite", sort=True):
         if not {REFERENCE, "pcsg_no_penalty"} <= set(rows.model):
             continue
@@ -161,17 +217,13 @@ def claim_penalties(table: pd.DataFrame) -> Claim:
             continue  # a rate needs distance
         compared = [_compare_rates(name, int(p[col]), int(n[col]), p.km_driven, n.km_driven)
                     for name, col in (("red light", "red_light"), ("stop sign", "stop_infraction"))]
-        directions = [d for d, _ in compared]
-        fewer = directions.count(-1)
-        v = REPRODUCED if fewer == 2 else PARTLY if fewer == 1 and 1 not in directions else NOT_REPRODUCED
-        verdicts.append(v)
+        directions += [-d for d, _ in compared]  # the claim holds where pcsg has fewer
         parts.append(f"suite {suite}: " + "; ".join(t for _, t in compared)
                      + f" (pcsg vs pcsg_no_penalty over {p.km_driven:.1f} vs {n.km_driven:.1f} km; "
                        f"one-sided exact Poisson-rate test, alpha {ALPHA})")
-    if not verdicts:
+    if not directions:
         return Claim(2, text, paper_txt, NOT_MEASURED, "needs clean rows of pcsg and pcsg_no_penalty on the same suite")
-    verdict = verdicts[0] if len(set(verdicts)) == 1 else PARTLY
-    return Claim(2, text, paper_txt, verdict, "; ".join(parts))
+    return Claim(2, text, paper_txt, verdict(directions), "; ".join(parts))
 
 
 def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> Claim:
@@ -182,30 +234,35 @@ def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
         f"{max(v['DS'][0] for k, v in rows.items() if k != 'pcsg'):.2f} / IS {max(v['IS'][0] for k, v in rows.items() if k != 'pcsg'):.2f}"
         for name, rows in atk.items()) + " (FGSM eps = 0.01)"
     attacked = table[table.attack_name.isin(["fgsm", "dot"]) & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)]
-    parts, verdicts, names = [], [], set()
+    parts, directions, names = [], [], set()
     for (suite, label), rows in attacked.groupby(["suite", "attack"], sort=True):
         if REFERENCE not in set(rows.model) or len(rows) < 2:
             continue
         names.add(rows.attack_name.iloc[0])
-        ours = rows[rows.model == REFERENCE].iloc[0]
-        best_ds, best_is = rows.DS.max(), rows.IS.max()
-        ok_ds, ok_is = ours.DS >= best_ds, ours.IS >= best_is
-        verdicts += [ok_ds, ok_is]
-        others = ", ".join(f"{r.model} DS {r.DS:.2f} IS {r.IS:.3f}" for r in rows.itertuples() if r.model != REFERENCE)
-        status = "highest DS and IS" if ok_ds and ok_is else "highest DS only" if ok_ds else "highest IS only" if ok_is else "neither highest"
-        rival = rows[rows.model != REFERENCE].sort_values("DS", ascending=False).iloc[0].model
-        parts.append(f"{label} on {suite}: P-CSG {_ds(ours)}, {_is(ours)} — {status} (others: {others}){_one_rep_caveat(rows)}"
-                     + _paired_gap(groups, suite, REFERENCE, rival, attack=label))
-    if not verdicts:
+        ours, others = rows[rows.model == REFERENCE].iloc[0], rows[rows.model != REFERENCE]
+        text_of, status = [], []
+        for metric in ("DS", "IS"):
+            rival = others.sort_values(metric, ascending=False).iloc[0]
+            ok = ours[metric] >= rival[metric]
+            paired, gap = _paired_gap(groups, suite, REFERENCE, rival.model, attack=label, metric=metric)
+            directions.append(_direction(paired, ok))
+            status.append(f"{'highest' if ok else 'not highest'} {metric}")
+            text_of.append(gap or _untested(paired, rows))
+        listed = ", ".join(f"{r.model} DS {r.DS:.2f} IS {r.IS:.3f}" for r in others.itertuples())
+        parts.append(f"{label} on {suite}: P-CSG {_ds(ours)}, {_is(ours)} — {', '.join(status)} (others: {listed})"
+                     + "".join(dict.fromkeys(text_of)))
+    if not directions:
         return Claim(3, text, paper_txt, NOT_MEASURED, "needs FGSM or Dot rows of pcsg and at least one other learned model on the same suite")
     missing = sorted({"fgsm", "dot"} - names)
-    verdict = REPRODUCED if all(verdicts) else NOT_REPRODUCED if not any(verdicts) else PARTLY
-    if missing and verdict == REPRODUCED:
-        verdict = PARTLY
+    v = verdict(directions)
+    if missing and v == REPRODUCED:
+        v = PARTLY
     evidence = "; ".join(parts) + (f"; {' and '.join(missing)} not measured" if missing else "")
-    return Claim(3, text, paper_txt, verdict, evidence)
+    return Claim(3, text, paper_txt, v, evidence)
 
 
 def check_claims(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> list[Claim]:
-    """The four claims; ``groups`` (the pooled episodes by group) adds paired intervals to claims 1, 3 and 4."""
-    return [claim_best_clean_ds(table, groups), claim_penalties(table), claim_attacks(table, groups), claim_ablations(table, groups)]
+    """The five claims; ``groups`` (the pooled episodes by group) adds the paired intervals that
+    claims 1, 3, 4 and 5 are decided by (without it, by the ordering of the means)."""
+    return [claim_best_clean_ds(table, groups), claim_penalties(table), claim_attacks(table, groups),
+            claim_ablations(table, groups), claim_lambda_rows(table, groups)]

@@ -155,7 +155,7 @@ def summary_table(pool: Pool) -> pd.DataFrame:
     clean score on the same suite over the same (route, repetition) episodes, a paired difference
     (a 1-repetition attack beside a 3-repetition clean run is compared with its repetition 0);
     NaN where there is no clean episode to pair; ``dDS_lo``/``dDS_hi``: the 95 % bootstrap interval
-    of ``dDS`` (:func:`paired_ds_difference`). Sorted by suite, clean first, model."""
+    of ``dDS`` (:func:`paired_difference`). Sorted by suite, clean first, model."""
     frames = []
     groups = pool.groups()
     for key, group in sorted(groups.items()):
@@ -183,25 +183,26 @@ def summary_table(pool: Pool) -> pd.DataFrame:
             clean = summarize(paired, n_routes=pool.n_routes[clean_key], mode=pool.modes[clean_key]).iloc[0]
             for m in METRICS:
                 table.loc[i, f"d{m}"] = row[m] - clean[m]
-            table.loc[i, ["dDS_lo", "dDS_hi"]] = paired_ds_difference(groups[(row.model, row.attack, row.suite)], paired,
-                                                                      planned=int(row.routes) * int(row.reps))[1:]
+            table.loc[i, ["dDS_lo", "dDS_hi"]] = paired_difference(groups[(row.model, row.attack, row.suite)], paired,
+                                                                   planned=int(row.routes) * int(row.reps))[1:]
     return table
 
 
-def paired_ds_difference(a: list[EpisodeResult], b: list[EpisodeResult], planned: int | None = None,
-                         level: float = 0.95, resamples: int = 4000) -> tuple[float, float, float]:
-    """Mean route DS of ``a`` minus ``b`` over the (route, repetition) pairs both finished, and its
-    percentile-bootstrap interval (the pairs resampled). The leaderboard's global DS is the mean
-    route DS, so with every pair present the mean is the difference of the two DS. All NaN when
-    fewer than ``planned`` pairs (default: every episode of the smaller side, so a 1-repetition run
-    pairs with repetition 0 of a 3-repetition one) or fewer than two. Seeded: a report rebuilt from
-    the same runs shows the same interval."""
-    ds = [{(r.spec.route_id, r.spec.repetition): r.scores["driving_score"] for r in group if r.ok and r.scores} for group in (a, b)]
-    pairs = sorted(ds[0].keys() & ds[1].keys())
+def paired_difference(a: list[EpisodeResult], b: list[EpisodeResult], score: str = "driving_score", planned: int | None = None,
+                      level: float = 0.95, resamples: int = 4000) -> tuple[float, float, float]:
+    """Mean route ``score`` (a key of the episodes' scores: ``driving_score``, ``infraction_penalty``,
+    ...) of ``a`` minus ``b`` over the (route, repetition) pairs both finished, and its
+    percentile-bootstrap interval (the pairs resampled). The leaderboard's global DS and IS are
+    means of route scores, so with every pair present the mean is the difference of the two
+    global scores. All NaN when fewer than ``planned`` pairs (default: every episode of the
+    smaller side, so a 1-repetition run pairs with repetition 0 of a 3-repetition one) or fewer
+    than two. Seeded: a report rebuilt from the same runs shows the same interval."""
+    by_pair = [{(r.spec.route_id, r.spec.repetition): r.scores[score] for r in group if r.ok and r.scores} for group in (a, b)]
+    pairs = sorted(by_pair[0].keys() & by_pair[1].keys())
     need = min(len(a), len(b)) if planned is None else planned
     if len(pairs) < max(need, 2):
         return math.nan, math.nan, math.nan
-    diffs = np.array([ds[0][k] - ds[1][k] for k in pairs])
+    diffs = np.array([by_pair[0][k] - by_pair[1][k] for k in pairs])
     means = np.random.default_rng(0).choice(diffs, size=(resamples, len(diffs))).mean(axis=1)
     lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
     return float(diffs.mean()), float(lo), float(hi)

@@ -14,7 +14,7 @@ import pytest
 from robustdrive.bench.aggregate import summarize
 from robustdrive.bench.store import read_run
 from robustdrive.report import write_report
-from robustdrive.report.claims import NOT_REPRODUCED, PARTLY, REPRODUCED
+from robustdrive.report.claims import NOT_MEASURED, PARTLY, WITHIN_NOISE
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -125,20 +125,20 @@ def test_a_delta_pairs_the_attack_with_the_clean_episodes_of_its_repetitions(gri
 
 def test_the_delta_interval_brackets_the_paired_delta_and_needs_every_pair(grid_runs, tmp_path):
     from robustdrive.bench.store import ResultStore
-    from robustdrive.report.data import load_runs, paired_ds_difference, summary_table
+    from robustdrive.report.data import load_runs, paired_difference, summary_table
 
     table = summary_table(load_runs(grid_runs)).set_index(["model", "attack"])
     row = table.loc[("transfuser", "fgsm@0.03")]
     assert row.dDS_lo <= row.dDS <= row.dDS_hi and row.dDS_lo < row.dDS_hi
     episodes = {d.name: read_run(d).results for d in grid_runs}
-    mean, lo, hi = paired_ds_difference(episodes["transfuser-fgsm@0.03"], episodes["transfuser-clean"])
+    mean, lo, hi = paired_difference(episodes["transfuser-fgsm@0.03"], episodes["transfuser-clean"])
     assert (mean, lo, hi) == pytest.approx((row.dDS, row.dDS_lo, row.dDS_hi)), "every pair present: the mean difference is ΔDS"
     clean = read_run(next(d for d in grid_runs if d.name == "pcsg-clean")).results
-    assert paired_ds_difference(clean, clean) == (0.0, 0.0, 0.0), "an attack that changes nothing has a zero interval"
-    assert all(math.isnan(v) for v in paired_ds_difference(clean[:1], clean, planned=2)), "a missing pair: no interval"
-    assert all(math.isnan(v) for v in paired_ds_difference(clean[:1], clean)), "one pair has no spread to resample"
+    assert paired_difference(clean, clean) == (0.0, 0.0, 0.0), "an attack that changes nothing has a zero interval"
+    assert all(math.isnan(v) for v in paired_difference(clean[:1], clean, planned=2)), "a missing pair: no interval"
+    assert all(math.isnan(v) for v in paired_difference(clean[:1], clean)), "one pair has no spread to resample"
     more = clean + [replace(r, spec=replace(r.spec, repetition=r.spec.repetition + 2)) for r in clean]
-    assert paired_ds_difference(clean, more) == (0.0, 0.0, 0.0), "a 2-repetition run pairs with the first 2 of a 4-repetition one"
+    assert paired_difference(clean, more) == (0.0, 0.0, 0.0), "a 2-repetition run pairs with the first 2 of a 4-repetition one"
     fgsm = read_run(next(d for d in grid_runs if d.name == "pcsg-fgsm@0.01"))
     with ResultStore(tmp_path / "one-episode", header={**fgsm.config, "reps": 1}) as store:
         store.append(fgsm.results[0])
@@ -205,14 +205,16 @@ def test_markdown_links_every_figure_relatively(report):
 def test_paper_section_states_each_claim_with_numbers(report):
     md = report.markdown.read_text()
     claims = {r[0]: r for r in _md_rows(md, "# | claim")}
-    assert set(claims) == {"1", "2", "3", "4"}
-    assert claims["1"][4] == REPRODUCED and "pcsg 80.00" in claims["1"][3]
+    assert set(claims) == {"1", "2", "3", "4", "5"}
+    assert claims["1"][4] == WITHIN_NOISE and "pcsg 80.00" in claims["1"][3]  # ahead, but 2 pairs: CI [+0, +70]
     assert "pcsg_no_penalty" not in claims["1"][3], "an ablation is Table 3's row (claim 4), not a Table 1 rival"
     assert re.search(r"pcsg - transfuser: DS \+\d+\.\d\d, 95% CI \[[-+]\d+\.\d\d, \+\d+\.\d\d\] over 2 paired episodes", claims["1"][3])
-    assert claims["2"][4] == NOT_REPRODUCED and "red light 0.000 vs" in claims["2"][3]  # 0 vs 2 red, 0 vs 1 stop: within noise
+    assert claims["2"][4] == WITHIN_NOISE and "red light 0.000 vs" in claims["2"][3]  # 0 vs 2 red, 0 vs 1 stop
     assert claims["3"][4] == PARTLY and "dot not measured" in claims["3"][3]
+    assert "pcsg - transfuser: IS +0.155, 95% CI [+0.110, +0.200] over 2 paired episodes (beyond noise)" in claims["3"][3]
     assert re.search(r"fgsm@0.01 on smoke: .*; pcsg - transfuser: DS [-+]\d+\.\d\d, 95% CI .* over 2 paired episodes", claims["3"][3])
     assert "59.10" in claims["1"][2]  # the paper's Town05 Long P-CSG DS
+    assert claims["5"][4] == NOT_MEASURED and "lambda1=0.3 56.80" in claims["5"][2]
     assert claims["4"][4] == PARTLY and "pcsg - pcsg_no_penalty: DS +" in claims["4"][3] and "pcsg_no_csg not measured" in claims["4"][3]
     assert "CARLA (paper)" in md and "this simulator" in md
     assert "FGSM attack (eps = 0.01): `fgsm@0.01` on suite `smoke`" in md

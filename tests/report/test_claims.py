@@ -2,20 +2,28 @@
 
 from __future__ import annotations
 
+import math
+
 import pandas as pd
 import pytest
 
+from robustdrive.bench.grids import LAMBDA_ROWS
+from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.report.claims import (
     NOT_MEASURED,
     NOT_REPRODUCED,
     PARTLY,
     REPRODUCED,
+    WITHIN_NOISE,
     _one_rep_caveat,
     claim_ablations,
+    claim_attacks,
     claim_best_clean_ds,
+    claim_lambda_rows,
     claim_penalties,
     is_ablation,
     rate_lower_p,
+    verdict,
 )
 
 
@@ -38,8 +46,9 @@ def _ablation(red: tuple[int, int], stop: tuple[int, int], km: tuple[float, floa
 @pytest.mark.parametrize(("red", "stop", "verdict", "evidence"), [
     ((16, 17), (0, 7), PARTLY, "red light 0.590 vs 0.594 /km (16 vs 17; no significant difference"),
     ((0, 9), (0, 7), REPRODUCED, "stop sign 0.000 vs 0.245 /km (0 vs 7; fewer, p = 0.00"),
-    ((1, 2), (0, 1), NOT_REPRODUCED, "no significant difference"),  # fewer, but within Poisson noise
-    ((12, 1), (0, 7), NOT_REPRODUCED, "(12 vs 1; more, p = 0.00"),  # one fewer, one more
+    ((1, 2), (0, 1), WITHIN_NOISE, "no significant difference"),  # fewer, but within Poisson noise
+    ((12, 1), (0, 7), PARTLY, "(12 vs 1; more, p = 0.00"),  # one fewer, one more
+    ((12, 1), (3, 2), NOT_REPRODUCED, "(12 vs 1; more, p = 0.00"),  # one more, one within noise
 ])
 def test_the_penalty_claim_counts_only_differences_beyond_poisson_noise(red, stop, verdict, evidence):
     claim = claim_penalties(_ablation(red, stop))
@@ -72,3 +81,58 @@ def test_ablations_are_table_3_rows_not_table_1_rivals():
     assert claim_ablations(table.assign(DS=[60.0, 55.0, 50.0, 45.0])).verdict == REPRODUCED
     assert claim_ablations(table[table.model != "pcsg_no_csg"].assign(DS=[60.0, 55.0, 45.0])).verdict == PARTLY  # one not measured
     assert claim_ablations(table[table.model == "transfuser_plus"]).verdict == NOT_MEASURED
+
+
+@pytest.mark.parametrize(("directions", "expected"), [
+    ([1, 1], REPRODUCED), ([0, 0], WITHIN_NOISE), ([1, 0], PARTLY), ([1, -1], PARTLY), ([0, -1], NOT_REPRODUCED),
+    ([-1], NOT_REPRODUCED),
+])
+def test_a_claim_is_reproduced_only_where_every_comparison_holds_beyond_noise(directions, expected):
+    assert verdict(directions) == expected
+
+
+def _episodes(model: str, ds: list[float], attack: str = "clean", ip: list[float] | None = None) -> list[EpisodeResult]:
+    """Finished episodes of ``model`` on routes r0, r1, ... with these route scores."""
+    ip = ip or [1.0] * len(ds)
+    return [EpisodeResult(EpisodeSpec(model, attack, "long", f"r{i}", 0, i, "h", {}), "ok", {},
+                          {"driving_score": d, "infraction_penalty": p}, [], {}, {}) for i, (d, p) in enumerate(zip(ds, ip))]
+
+
+def _groups(**ds: list[float]) -> dict:
+    return {(m, "clean", "long"): _episodes(m, v) for m, v in ds.items()}
+
+
+def test_the_clean_ranking_is_decided_by_the_paired_interval():
+    table = _clean({"pcsg": 50.0, "transfuser_plus": 40.0})
+    steady = claim_best_clean_ds(table, _groups(pcsg=[52, 48, 51, 49, 50], transfuser_plus=[41, 39, 42, 38, 40]))
+    assert steady.verdict == REPRODUCED and "pcsg - transfuser_plus: DS +10.00, 95% CI [+" in steady.evidence
+    assert "(beyond noise)" in steady.evidence
+    noisy = claim_best_clean_ds(table, _groups(pcsg=[90, 10, 90, 10, 50], transfuser_plus=[10, 90, 10, 90, 0]))
+    assert noisy.verdict == WITHIN_NOISE and "(within noise)" in noisy.evidence
+    assert claim_best_clean_ds(table).verdict == REPRODUCED, "without episodes: the ordering of the means"
+    behind = claim_best_clean_ds(table.assign(DS=[40.0, 50.0]), _groups(pcsg=[41, 39, 42, 38, 40], transfuser_plus=[52, 48, 51, 49, 50]))
+    assert behind.verdict == NOT_REPRODUCED and "transfuser_plus is best" in behind.evidence
+
+
+def test_the_attack_claim_compares_ds_and_is_each_with_its_best_rival():
+    table = pd.DataFrame({"model": ["pcsg", "interfuser"], "attack_name": "dot", "attack": "dot[pcsg]", "suite": "long",
+                          "DS": [45.0, 40.0], "IS": [0.50, 0.60], "DS_std": math.nan, "IS_std": math.nan, "reps": 1})
+    groups = {("pcsg", "dot[pcsg]", "long"): _episodes("pcsg", [46, 44, 45, 46, 44], "dot[pcsg]", [0.5] * 5),
+              ("interfuser", "dot[pcsg]", "long"): _episodes("interfuser", [41, 39, 40, 41, 39], "dot[pcsg]", [0.6] * 5)}
+    claim = claim_attacks(table, groups)
+    assert claim.verdict == PARTLY, "highest DS beyond noise, lower IS beyond noise"
+    assert "highest DS, not highest IS" in claim.evidence and "pcsg - interfuser: IS -0.100" in claim.evidence
+    assert "fgsm not measured" in claim.evidence
+
+
+def test_the_lambda_claim_compares_pcsg_with_every_measured_lambda_row():
+    assert all(is_ablation(m) for m in LAMBDA_ROWS), "lambda rows are not Table 1 rivals"
+    two = _clean({"pcsg": 60.0, "pcsg_lambda1_0.3": 55.0, "pcsg_lambda3_0.7": 50.0})
+    claim = claim_lambda_rows(two)
+    assert claim.verdict == PARTLY and "vs pcsg_lambda1_0.3 DS 55.00" in claim.evidence
+    assert "pcsg_lambda1_0.7, pcsg_lambda2_0.03, pcsg_lambda2_0.07, pcsg_lambda3_0.3 not measured" in claim.evidence
+    every = _clean({"pcsg": 60.0, **{m: 50.0 for m in LAMBDA_ROWS}})
+    assert claim_lambda_rows(every).verdict == REPRODUCED
+    assert claim_lambda_rows(every.assign(DS=[40.0] + [50.0] * 6)).verdict == NOT_REPRODUCED
+    assert claim_lambda_rows(_clean({"pcsg": 60.0, "transfuser": 50.0})).verdict == NOT_MEASURED
+    assert "lambda1=0.3 56.80" in claim.paper
