@@ -168,9 +168,8 @@ def claim_ablations(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResu
 def claim_lambda_rows(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> Claim:
     text = "The paper's penalty weights (lambda = 0.5, 0.05, 0.5) give a higher Driving Score than each lambda row of Table 3."
     a = paper.ABLATION
-    rows = {k: v["DS"][0] for k, v in a.items() if k.startswith("lambda")}
     paper_txt = (f"Town05 Long: P-CSG DS {a['pcsg']['DS'][0]:.2f}; lambda rows "
-                 + ", ".join(f"{k} {v:.2f}" for k, v in rows.items()))
+                 + ", ".join(f"{paper.PAPER_NAMES[m]} {a[m]['DS'][0]:.2f}" for m in LAMBDA_ROWS))
     directions, parts, missing = _against_rows(table, groups, LAMBDA_ROWS)
     if not directions:
         return Claim(5, text, paper_txt, NOT_MEASURED, "needs clean rows of pcsg and at least one lambda row (pcsg_lambda*) on the same suite")

@@ -31,17 +31,17 @@ LONGEST6: dict[str, Row] = {
 
 # Table "Ablation Study" (label tab:ablation); Town05 Long like the P-CSG row it repeats. The
 # lambda rows are penalty-weight variants (lambda_1 red light, lambda_2 speed, lambda_3 stop sign;
-# defaults 0.5, 0.05, 0.5).
+# defaults 0.5, 0.05, 0.5), keyed by the registry's config of each (``pcsg_lambda1_0.7``: lambda_1 = 0.7).
 ABLATION: dict[str, Row] = {
     "pcsg": {"DS": (59.10, 4.07), "RC": (86.84, 2.99), "IS": (0.68, 0.06)},
     "pcsg_no_csg": {"DS": (45.67, 5.51), "RC": (84.82, 2.25), "IS": (0.52, 0.10)},
     "pcsg_no_penalty": {"DS": (37.32, 3.58), "RC": (78.41, 11.32), "IS": (0.54, 0.21)},
-    "lambda1=0.7": {"DS": (54.36, 1.78), "RC": (84.37, 5.01), "IS": (0.64, 0.04)},
-    "lambda1=0.3": {"DS": (56.80, 2.22), "RC": (89.60, 1.90), "IS": (0.60, 0.02)},
-    "lambda2=0.07": {"DS": (51.54, 1.50), "RC": (81.49, 1.42), "IS": (0.63, 0.02)},
-    "lambda2=0.03": {"DS": (54.59, 2.88), "RC": (88.12, 1.95), "IS": (0.64, 0.02)},
-    "lambda3=0.7": {"DS": (55.98, 3.00), "RC": (89.81, 3.33), "IS": (0.63, 0.02)},
-    "lambda3=0.3": {"DS": (51.98, 1.93), "RC": (84.66, 3.53), "IS": (0.63, 0.01)},
+    "pcsg_lambda1_0.7": {"DS": (54.36, 1.78), "RC": (84.37, 5.01), "IS": (0.64, 0.04)},
+    "pcsg_lambda1_0.3": {"DS": (56.80, 2.22), "RC": (89.60, 1.90), "IS": (0.60, 0.02)},
+    "pcsg_lambda2_0.07": {"DS": (51.54, 1.50), "RC": (81.49, 1.42), "IS": (0.63, 0.02)},
+    "pcsg_lambda2_0.03": {"DS": (54.59, 2.88), "RC": (88.12, 1.95), "IS": (0.64, 0.02)},
+    "pcsg_lambda3_0.7": {"DS": (55.98, 3.00), "RC": (89.81, 3.33), "IS": (0.63, 0.02)},
+    "pcsg_lambda3_0.3": {"DS": (51.98, 1.93), "RC": (84.66, 3.53), "IS": (0.63, 0.01)},
 }
 
 # Table "Attack Results" (label tab:attack_results): FGSM with eps = 0.01 per frame, and the Dot
@@ -64,6 +64,8 @@ ATTACK_EPS = {"fgsm": 0.01}  # the paper's FGSM budget (L-inf, [0, 1] pixels)
 PAPER_NAMES = {
     "pcsg": "P-CSG (Ours)", "transfuser": "TransFuser", "transfuser_plus": "TransFuser+", "interfuser": "InterFuser",
     "latefusion": "Late Fusion", "pcsg_no_csg": "No CSG", "pcsg_no_penalty": "No Penalty",
+    "pcsg_lambda1_0.7": "lambda1 = 0.7", "pcsg_lambda1_0.3": "lambda1 = 0.3", "pcsg_lambda2_0.07": "lambda2 = 0.07",
+    "pcsg_lambda2_0.03": "lambda2 = 0.03", "pcsg_lambda3_0.7": "lambda3 = 0.7", "pcsg_lambda3_0.3": "lambda3 = 0.3",
 }
 
 # Which paper table our suites stand in for (DESIGN §4: long is the Town05 Long analogue, dense

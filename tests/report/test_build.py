@@ -214,7 +214,7 @@ def test_paper_section_states_each_claim_with_numbers(report):
     assert "pcsg - transfuser: IS +0.155, 95% CI [+0.110, +0.200] over 2 paired episodes (beyond noise)" in claims["3"][3]
     assert re.search(r"fgsm@0.01 on smoke: .*; pcsg - transfuser: DS [-+]\d+\.\d\d, 95% CI .* over 2 paired episodes", claims["3"][3])
     assert "59.10" in claims["1"][2]  # the paper's Town05 Long P-CSG DS
-    assert claims["5"][4] == NOT_MEASURED and "lambda1=0.3 56.80" in claims["5"][2]
+    assert claims["5"][4] == NOT_MEASURED and "lambda1 = 0.3 56.80" in claims["5"][2]
     assert claims["4"][4] == PARTLY and "pcsg - pcsg_no_penalty: DS +" in claims["4"][3] and "pcsg_no_csg not measured" in claims["4"][3]
     assert "CARLA (paper)" in md and "this simulator" in md
     assert "FGSM attack (eps = 0.01): `fgsm@0.01` on suite `smoke`" in md

@@ -135,4 +135,4 @@ def test_the_lambda_claim_compares_pcsg_with_every_measured_lambda_row():
     assert claim_lambda_rows(every).verdict == REPRODUCED
     assert claim_lambda_rows(every.assign(DS=[40.0] + [50.0] * 6)).verdict == NOT_REPRODUCED
     assert claim_lambda_rows(_clean({"pcsg": 60.0, "transfuser": 50.0})).verdict == NOT_MEASURED
-    assert "lambda1=0.3 56.80" in claim.paper
+    assert "lambda1 = 0.3 56.80" in claim.paper
