@@ -12,6 +12,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from robustdrive.bench import grids
+
 EXIT_OK, EXIT_FAILED_EPISODES, EXIT_USAGE = 0, 1, 2
 
 
@@ -146,14 +148,13 @@ def cmd_merge(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from robustdrive.bench.grids import run_grid
     from robustdrive.bench.store import StoreLockedError
 
     out = Path(args.out or Path("runs") / args.grid)
     models = [m.strip() for m in args.models.split(",")] if args.models else None
     attacks = [a.strip() for a in args.attacks.split(",")] if args.attacks else None
     try:
-        res = run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
+        res = grids.run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
                        models=models, attacks=attacks, executor=args.executor, workers=args.workers, address=args.address,
                        train_missing=not args.no_train, data=args.data, progress=not args.quiet)
     except (ValueError, ImportError, StoreLockedError) as exc:
@@ -467,7 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("bench", help="run a named grid (paper, curve, attacks, ablation) and write its report")
     s.add_argument("--grid", required=True, help="paper, curve, attacks or ablation")
-    s.add_argument("--reps", type=_positive_int, default=3, help="repetitions per route (default 3)")
+    s.add_argument("--reps", type=_positive_int, default=grids.REPS, help=f"repetitions per route (default {grids.REPS})")
     s.add_argument("--seed", type=_non_negative_int, default=0, help="base seed (default 0)")
     s.add_argument("--max-routes", type=_positive_int, default=None, help="only the first N routes of each suite")
     s.add_argument("--suite", default=None, help="run every cell on this suite instead of the grid's")

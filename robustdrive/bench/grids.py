@@ -29,6 +29,7 @@ LAMBDA_ROWS = ("pcsg_lambda1_0.3", "pcsg_lambda1_0.7", "pcsg_lambda2_0.03", "pcs
 ABLATION = ("pcsg", "pcsg_no_csg", "pcsg_no_penalty", *LAMBDA_ROWS)
 TABLE4_MODELS = ("pcsg", "transfuser_plus", "interfuser")
 CURVE_EPS = (0.0, 0.002, 0.005, 0.01, 0.02, 0.05)
+REPS = 3  # repetitions per route, as the paper's tables (mean ± std over 3 runs)
 FGSM = {"name": "fgsm", "params": {"eps": 0.01}}
 DOT = {"name": "dot", "params": {}}  # the model's committed (or freshly fitted) sticker, resolved per model
 ATTACKS = (FGSM, {"name": "pgd", "params": {"eps": 0.01, "steps": 10}}, {"name": "rfgsm", "params": {"eps": 0.01}}, DOT,
@@ -94,6 +95,17 @@ def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None 
     return out
 
 
+def cell_matches(cell: Cell, model: str, suite: str, attack_name: str, attack_params: dict[str, Any]) -> bool:
+    """Whether episodes of ``model`` on ``suite`` under that attack (``"clean"``, ``{}`` for none)
+    are this cell's: the cell's attack params must all agree (a Dot cell's sticker is resolved per
+    model, so any sticker matches)."""
+    if (cell.model, cell.suite) != (model, suite):
+        return False
+    if cell.attack is None:
+        return attack_name == "clean"
+    return attack_name == cell.attack["name"] and all(attack_params.get(k) == v for k, v in cell.attack["params"].items())
+
+
 @dataclass
 class GridResult:
     """What a grid run produced."""
@@ -111,7 +123,7 @@ class GridResult:
         return sum(len(r.failed) for r in self.runs)
 
 
-def run_grid(name: str, out: str | Path, *, reps: int = 3, seed: int = 0, max_routes: int | None = None,
+def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max_routes: int | None = None,
              suite: str | None = None, models: list[str] | None = None, attacks: list[str] | None = None,
              executor: str = "process",
              workers: int | None = None, address: str | None = None, train_missing: bool = True,

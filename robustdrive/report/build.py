@@ -3,6 +3,7 @@ figures/*.png (DESIGN §9)."""
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import traceback
@@ -12,9 +13,10 @@ from pathlib import Path
 
 import pandas as pd
 
+from robustdrive.bench.grids import REPS
 from robustdrive.report import claims as claims_mod
 from robustdrive.report import figures, tables
-from robustdrive.report.data import Pool, attack_info, episode_cost, load_runs, summary_table
+from robustdrive.report.data import Pool, attack_info, episode_cost, load_runs, paper_grid_cost, summary_table
 from robustdrive.report.document import (
     Block,
     Bullets,
@@ -118,6 +120,16 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
                      set(), f"The run directories pooled into this report. Episode time is the sum of the episodes' own wall "
                             f"times ({total_s / 60:.1f} min over {total_frames} frames in all); episodes run side by side "
                             f"share it, so a grid's wall time is about this sum divided by the processes it ran."))
+    grid_cost = paper_grid_cost(pool)
+    if grid_cost:
+        doc.append(Table(["paper-grid table", "cells run", "episodes", "episode time (min)", "whole table (min, projected)"],
+                         [[t.table, f"{t.cells_run} of {t.cells}", f"{t.episodes} of {t.planned}", f"{t.seconds / 60:.1f}",
+                           "n/a (a cell not run)" if math.isnan(t.projected_s) else f"{t.projected_s / 60:.1f}"]
+                          for t in grid_cost],
+                         set(), "The `paper` grid's tables (T1 clean on long, T2 clean on dense, T3 the ablations, T4 the "
+                                "attack table) in these runs: their summed episode time, and the whole table (every cell, "
+                                f"{REPS} repetitions of every route) projected at each cell's mean episode time. A clean cell of "
+                                "T4 is T1's too. Divide by the processes that run side by side for wall time."))
     if run_notes:
         doc.append(Heading(2, "Notes on these runs"))
         doc.append(Bullets(run_notes))

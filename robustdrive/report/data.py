@@ -149,6 +149,44 @@ def episode_cost(results: list[EpisodeResult]) -> tuple[float, int]:
     return sum(float(t.get("duration_system_s", 0.0)) for t in done), sum(int(t.get("frames", 0)) for t in done)
 
 
+@dataclass(frozen=True)
+class TableCost:
+    """The compute one table of the ``paper`` grid took in a report's runs."""
+
+    table: str  # "T1" .. "T4"
+    cells: int  # cells of the table
+    cells_run: int  # of them with at least one finished episode here
+    episodes: int  # finished episodes of those cells
+    planned: int  # episodes of the whole table at the grid's repetitions
+    seconds: float  # summed episode wall time of those episodes
+    projected_s: float  # the whole table: each cell's mean episode time x its planned episodes; NaN with a cell not run
+
+
+def paper_grid_cost(pool: Pool, reps: int | None = None) -> list[TableCost]:
+    """Per table of the ``paper`` grid, what its cells cost in these runs and what the whole table
+    (every cell, ``reps`` repetitions, default the grid's) would cost at the same episode times:
+    the "wall time of the grid and of its Table 4 part" from the runs themselves. A cell in two
+    tables (the clean Table 4 cells are Table 1's) counts in both. Empty when no run is a cell."""
+    from robustdrive.bench.grids import GRIDS, REPS, cell_matches
+    from robustdrive.sim.routes import load_suite
+
+    reps = reps or REPS
+    groups = pool.groups()
+    info = {key: attack_info(group[0]) for key, group in groups.items()}
+    by_table: dict[str, list[tuple[int, list[EpisodeResult]]]] = {}
+    for cell in GRIDS["paper"]():
+        mine = [r for key, group in groups.items() if cell_matches(cell, key[0], key[2], *info[key]) for r in group]
+        by_table.setdefault(cell.table, []).append((len(load_suite(cell.suite).routes) * reps, mine))
+    out = []
+    for name, cells in by_table.items():
+        costs = [(planned, *episode_cost(mine), len([r for r in mine if r.ok and r.timings])) for planned, mine in cells]
+        run = [c for c in costs if c[3]]
+        projected = sum(s / n * planned for planned, s, _, n in run) if len(run) == len(cells) else math.nan
+        out.append(TableCost(name, len(cells), len(run), sum(c[3] for c in run), sum(c[0] for c in costs),
+                             sum(c[1] for c in run), projected))
+    return out if any(t.cells_run for t in out) else []
+
+
 def summary_table(pool: Pool) -> pd.DataFrame:
     """One row per (model, attack, suite): :func:`summarize`'s columns plus ``attack_name``,
     ``family``, ``eps``, ``routes`` (planned) and ``dDS``/``dRC``/``dIS``: minus the same model's

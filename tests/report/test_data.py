@@ -1,0 +1,46 @@
+"""robustdrive.report.data: what the report reads out of the pooled episodes."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from robustdrive.bench.grids import TABLE4_MODELS, ZOO
+from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
+from robustdrive.report.data import Pool, paper_grid_cost
+
+FGSM = {"name": "fgsm", "params": {"eps": 0.01}}
+DOT = {"name": "dot", "params": {"path": "robustdrive/attacks/dots/pcsg.safetensors"}}
+
+
+def _episode(model: str, label: str, attack: dict | None, route: int, seconds: float, suite: str = "long") -> EpisodeResult:
+    params = {"attack": attack} if attack else {}
+    spec = EpisodeSpec(model, label, suite, f"{suite}_{route:02d}", 0, route, "h", params)
+    return EpisodeResult(spec, "ok", {}, {"driving_score": 50.0}, [], {}, {"duration_system_s": seconds, "frames": 100})
+
+
+def _pool(results: list[EpisodeResult]) -> Pool:
+    keys = {(r.spec.model, r.spec.attack, r.spec.suite) for r in results}
+    return Pool([], results, {k: 10 for k in keys}, {k: "lb1" for k in keys})
+
+
+def test_paper_grid_cost_sums_each_table_and_projects_the_whole_one():
+    part = [_episode("pcsg", "clean", None, i, 60.0) for i in range(2)] + [_episode("pcsg", "fgsm@0.01", FGSM, 0, 120.0)]
+    part.append(_episode("pcsg", "fgsm@0.03", {"name": "fgsm", "params": {"eps": 0.03}}, 0, 999.0))  # no cell's
+    cost = {t.table: t for t in paper_grid_cost(_pool(part))}
+    assert set(cost) == {"T1", "T2", "T3", "T4"}
+    t4 = cost["T4"]
+    assert (t4.cells, t4.cells_run, t4.episodes, t4.planned) == (9, 2, 3, 270)
+    assert t4.seconds == 240.0 and math.isnan(t4.projected_s), "eps 0.03 is not Table 4's FGSM; 7 cells not run"
+    assert (cost["T1"].cells, cost["T1"].cells_run, cost["T1"].seconds) == (7, 1, 120.0), "the clean pcsg cell is T1's too"
+    assert cost["T2"].cells_run == 0 and cost["T2"].seconds == 0.0
+
+    every = [_episode(m, label, atk, 0, 10.0 * (k + 1)) for m in TABLE4_MODELS
+             for k, (label, atk) in enumerate((("clean", None), ("fgsm@0.01", FGSM), ("dot[pcsg]", DOT)))]
+    t4 = {t.table: t for t in paper_grid_cost(_pool(every))}["T4"]
+    assert t4.cells_run == 9 and t4.projected_s == pytest.approx(3 * (10 + 20 + 30) * 30), "mean episode x 30 planned, per cell"
+
+
+def test_paper_grid_cost_is_empty_without_a_paper_cell():
+    assert paper_grid_cost(_pool([_episode(m, "clean", None, 0, 5.0, suite="smoke") for m in ZOO])) == []
