@@ -51,6 +51,13 @@ def _slug(*parts: str) -> str:
     return "-".join(re.sub(r"[^A-Za-z0-9.]+", "_", p).strip("_") for p in parts)
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the working directory when it is under it (a committed report then
+    names the run directories of its checkout, not of the machine that made it), else absolute."""
+    cwd = Path.cwd().resolve()
+    return path.relative_to(cwd).as_posix() if path.is_relative_to(cwd) else os.fspath(path)
+
+
 def _version() -> str:
     try:
         from importlib.metadata import version
@@ -113,7 +120,7 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
     cost = [episode_cost(r.results) for r in pool.runs]
     total_s, total_frames = sum(c[0] for c in cost), sum(c[1] for c in cost)
     doc.append(Table(["run directory", "config hash", "model", "attack", "suite", "episodes", "scoring", "frames", "episode time (min)", "ms/frame"],
-                     [[os.fspath(r.path), r.config_hash, str(r.config.get("model", "")), str(r.config.get("attack", "")),
+                     [[_shown(r.path), r.config_hash, str(r.config.get("model", "")), str(r.config.get("attack", "")),
                        str(r.config.get("suite", "")), str(len(r.results)), str(r.config.get("scoring", "lb1")),
                        str(frames), f"{seconds / 60:.1f}", f"{1000 * seconds / frames:.1f}" if frames else "n/a"]
                       for r, (seconds, frames) in zip(pool.runs, cost)],

@@ -7,6 +7,7 @@ import math
 import re
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -270,3 +271,12 @@ def test_an_episode_in_two_run_dirs_is_counted_once_and_noted(expert_run, tmp_pa
 def test_a_directory_without_episodes_is_refused(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a run directory"):
         write_report([tmp_path], tmp_path / "out")
+
+
+def test_run_dirs_under_the_working_directory_are_named_relative(tmp_path, monkeypatch):
+    from robustdrive.report.build import _shown
+
+    (tmp_path / "runs" / "x").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path)
+    assert _shown((tmp_path / "runs" / "x").resolve()) == "runs/x"
+    assert _shown(Path("/elsewhere/y")) == "/elsewhere/y"
