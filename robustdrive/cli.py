@@ -153,6 +153,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     out = Path(args.out or Path("runs") / args.grid)
     models = [m.strip() for m in args.models.split(",")] if args.models else None
     attacks = [a.strip() for a in args.attacks.split(",")] if args.attacks else None
+    if args.status:
+        return _print_grid_status(args, out, models, attacks)
     try:
         res = grids.run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
                        models=models, attacks=attacks, executor=args.executor, workers=args.workers, address=args.address,
@@ -171,6 +173,23 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(f"report: {files.markdown}, {files.html}, {files.latex}")
     print(f"{len(res.runs)} runs in {out}; {res.failed} failed episodes, {len(res.skipped)} cells skipped")
     return EXIT_FAILED_EPISODES if res.failed else EXIT_OK
+
+
+def _print_grid_status(args: argparse.Namespace, out: Path, models: list[str] | None, attacks: list[str] | None) -> int:
+    try:
+        status = grids.grid_status(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes,
+                                   suite=args.suite, models=models, attacks=attacks)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    for st in status:
+        c = st.cell
+        where = st.run_dir if st.run_dir is not None else st.note
+        print(f"{c.table:<7} {c.model:<18} {c.attack['name'] if c.attack else 'clean':<12} {c.suite:<6} "
+              f"{st.done:>4}/{st.planned:<4} {where}")
+    done, planned = sum(st.done for st in status), sum(st.planned for st in status)
+    complete = sum(st.done == st.planned for st in status)
+    print(f"{complete} of {len(status)} cells complete; {done} of {planned} episodes in {out} ({args.reps} repetition(s))")
+    return EXIT_OK
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -480,6 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
     s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
     s.add_argument("--no-report", action="store_true", help="do not write <out>/report")
+    s.add_argument("--status", action="store_true", help="print each cell's finished episodes in --out and exit (runs nothing)")
     s.add_argument("--out", default=None, help="grid directory (default runs/<grid>); rerunning resumes")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(fn=cmd_bench)

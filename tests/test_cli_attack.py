@@ -69,10 +69,22 @@ def test_attack_writes_the_run_and_report_reads_it(capsys, tmp_path):
 def test_bench_and_report_bad_input(capsys, tmp_path):
     code, _out, err = cli(capsys, "bench", "--grid", "table9", "--out", str(tmp_path))
     assert code == 2 and "valid grids: paper, curve, attacks, ablation" in error_lines(err)[0]
+    code, _out, err = cli(capsys, "bench", "--grid", "table9", "--status", "--out", str(tmp_path))
+    assert code == 2 and "valid grids: paper, curve, attacks, ablation" in error_lines(err)[0]
     code, _out, err = cli(capsys, "report", str(tmp_path / "nothing"))
     assert code == 2 and "neither a run directory" in error_lines(err)[0]
     code, _out, err = cli(capsys, "merge", str(tmp_path / "nothing"), "--out", str(tmp_path / "m"))
     assert code == 2 and "not a run directory" in error_lines(err)[0]
+
+
+def test_bench_status_lists_the_cells_and_runs_nothing(capsys, tmp_path):
+    code, out, _err = cli(capsys, "bench", "--grid", "curve", "--status", "--suite", "smoke", "--max-routes", "2",
+                          "--reps", "1", "--out", str(tmp_path / "grid"))
+    assert code == 0
+    lines = out.splitlines()
+    assert len(lines) == 19 and lines[-1] == f"0 of 18 cells complete; 0 of 36 episodes in {tmp_path / 'grid'} (1 repetition(s))"
+    assert lines[0].split()[:5] == ["curve", "pcsg", "fgsm", "smoke", "0/2"]
+    assert not (tmp_path / "grid").exists(), "a status run writes nothing"
 
 
 def test_render_draws_the_attacked_camera(capsys, tmp_path):

@@ -123,6 +123,27 @@ class GridResult:
         return sum(len(r.failed) for r in self.runs)
 
 
+def _cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
+              dot_sticker: Callable[[str], Path]) -> tuple[Any, list[str] | None, Path]:
+    """(attack or None, the routes to drive (None: every route of the suite), run directory) of
+    ``cell``; ``dot_sticker(model)`` gives the sticker of a Dot cell that names none."""
+    from robustdrive.attacks import create_attack
+    from robustdrive.models._zoo import model_identity, read_card
+    from robustdrive.sim.routes import load_suite
+
+    attack = None
+    if cell.attack is not None:
+        params = dict(cell.attack["params"])
+        if cell.attack["name"] == "dot" and "path" not in params and "sticker" not in params:
+            params["path"] = str(dot_sticker(cell.model))
+        attack = create_attack(cell.attack["name"], params)
+    every = [r.id for r in load_suite(cell.suite).routes]
+    routes = every[:max_routes] if max_routes else None
+    card = read_card(cell.model)
+    config = run_config(cell.model, cell.suite, routes or every, seed, "lb1", attack, model_identity(card) if card else None)
+    return attack, routes, out / default_run_dir(config).name
+
+
 def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max_routes: int | None = None,
              suite: str | None = None, models: list[str] | None = None, attacks: list[str] | None = None,
              executor: str = "process",
@@ -132,10 +153,9 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
     checkpoint is trained first with the zoo's recipe when ``train_missing`` (on ``data``), and
     skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite; ``suite``,
     ``models`` and ``attacks`` narrow the grid (:func:`grid_cells`)."""
-    from robustdrive.attacks import create_attack
+    from robustdrive.attacks.dot import sticker_for
     from robustdrive.models import load_model
-    from robustdrive.models._zoo import MissingCheckpointError, model_identity, read_card
-    from robustdrive.sim.routes import load_suite
+    from robustdrive.models._zoo import MissingCheckpointError
 
     out = Path(out)
     cells = grid_cells(name, suite=suite, models=models, attacks=attacks)
@@ -154,23 +174,58 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
                 log(f"[{i}/{len(cells)}] skip {cell.model}: no checkpoint (rerun without --no-train to train it)")
                 continue
             train_like_zoo(cell.model, data, progress=progress, log=log)
-        attack = None
-        if cell.attack is not None:
-            params = dict(cell.attack["params"])
-            if cell.attack["name"] == "dot" and "path" not in params and "sticker" not in params:
-                from robustdrive.attacks.dot import sticker_for
-
-                params["path"] = str(sticker_for(cell.model, progress=progress))
-            attack = create_attack(cell.attack["name"], params)
-        routes = [r.id for r in load_suite(cell.suite).routes][:max_routes] if max_routes else None
-        card = read_card(cell.model)
-        config = run_config(cell.model, cell.suite, routes or [r.id for r in load_suite(cell.suite).routes], seed, "lb1",
-                            attack, model_identity(card) if card else None)
-        run_dir = out / default_run_dir(config).name
+        attack, routes, run_dir = _cell_run(cell, out, seed, max_routes, lambda m: sticker_for(m, progress=progress))
         log(f"[{i}/{len(cells)}] {cell.table}: {cell.model} {attack.tag if attack else 'clean'} on {cell.suite} -> {run_dir}")
         result.runs.append(evaluate(cell.model, cell.suite, attack=attack, routes=routes, reps=reps, seed=seed,
                                     executor=executor, workers=workers, address=address, out=run_dir, progress=progress))
     return result
+
+
+@dataclass(frozen=True)
+class CellStatus:
+    """Where one cell of a grid stands in a grid directory."""
+
+    cell: Cell
+    run_dir: Path | None  # None while it cannot be named (no checkpoint or no sticker yet)
+    done: int  # finished episodes among the planned ones
+    planned: int  # routes x repetitions
+    note: str = ""  # why there is no run directory
+
+
+def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max_routes: int | None = None,
+                suite: str | None = None, models: list[str] | None = None,
+                attacks: list[str] | None = None) -> list[CellStatus]:
+    """What :func:`run_grid` with the same arguments would find done in ``out``, cell by cell,
+    without running, training or fitting anything."""
+    from robustdrive.attacks.dot import DOTS_DIR
+    from robustdrive.bench.store import read_run
+    from robustdrive.models import load_model
+    from robustdrive.models._zoo import MissingCheckpointError
+    from robustdrive.sim.routes import load_suite
+
+    def committed_sticker(model: str) -> Path:
+        path = Path(DOTS_DIR) / f"{model}.json"
+        if not path.is_file():
+            raise FileNotFoundError(path)
+        return path
+
+    out, status = Path(out), []
+    for cell in grid_cells(name, suite=suite, models=models, attacks=attacks):
+        planned = len(load_suite(cell.suite).routes[:max_routes] if max_routes else load_suite(cell.suite).routes) * reps
+        try:
+            load_model(cell.model)
+            _, _, run_dir = _cell_run(cell, out, seed, max_routes, committed_sticker)
+        except MissingCheckpointError:
+            status.append(CellStatus(cell, None, 0, planned, "no checkpoint (bench trains it)"))
+            continue
+        except FileNotFoundError:
+            status.append(CellStatus(cell, None, 0, planned, "no sticker (bench fits it)"))
+            continue
+        done = 0
+        if (run_dir / "episodes.jsonl").is_file():
+            done = sum(r.ok and r.spec.repetition < reps for r in read_run(run_dir).results)
+        status.append(CellStatus(cell, run_dir, done, planned))
+    return status
 
 
 def train_like_zoo(model: str, data: str, *, progress: bool = True, log: Callable[[str], None] = print) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pandas as pd
 import pytest
 
-from robustdrive.bench.grids import ABLATION, LAMBDA_ROWS, TABLE4_MODELS, ZOO, grid_cells, list_grids, run_grid
+from robustdrive.bench.grids import ABLATION, LAMBDA_ROWS, TABLE4_MODELS, ZOO, grid_cells, grid_status, list_grids, run_grid
 
 
 def test_paper_grid_has_the_four_tables():
@@ -31,16 +31,26 @@ def test_unknown_grid_names_the_valid_ones():
         grid_cells("table9")
 
 
-def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path):
-    from robustdrive.models._zoo import checkpoint_paths
+def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path, monkeypatch):
+    from robustdrive.models._zoo import ZOO_ENV, checkpoint_paths
 
-    missing = [m for m in LAMBDA_ROWS if not checkpoint_paths(m)[0].exists()]
-    if not missing:
-        pytest.skip("every lambda row has a checkpoint: no missing model to skip")
-    kw = dict(reps=1, suite="smoke", max_routes=1, models=["pcsg", missing[0]], executor="serial",
+    zoo = tmp_path / "zoo"  # a zoo holding pcsg alone, so the lambda row has no checkpoint
+    zoo.mkdir()
+    for path in checkpoint_paths("pcsg"):
+        (zoo / path.name).symlink_to(path.resolve())
+    monkeypatch.setenv(ZOO_ENV, str(zoo))
+    missing = LAMBDA_ROWS[0]
+    kw = dict(reps=1, suite="smoke", max_routes=1, models=["pcsg", missing], executor="serial",
               train_missing=False, progress=False, log=lambda _m: None)
+    narrow = {k: kw[k] for k in ("suite", "max_routes", "models")}
+    before = grid_status("ablation", tmp_path, reps=1, **narrow)[0]
+    assert (before.done, before.planned) == (0, 1) and not before.run_dir.exists(), "nothing run yet"
     first = run_grid("ablation", tmp_path, **kw)
-    assert [c.model for c, _ in first.skipped] == [missing[0]]
+    assert [c.model for c, _ in first.skipped] == [missing]
+    status = grid_status("ablation", tmp_path, reps=2, **narrow)
+    assert [(st.cell.model, st.done, st.planned) for st in status] == [("pcsg", 1, 2), (missing, 0, 2)]
+    assert status[0].run_dir == first.run_dirs[0], "the status names the directory the run used"
+    assert status[1].run_dir is None and "no checkpoint" in status[1].note
     assert len(first.runs) == 1 and first.runs[0].results[0].ok
     episodes = first.run_dirs[0] / "episodes.jsonl"
     before = episodes.read_text()
@@ -52,6 +62,7 @@ def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path):
     assert more.run_dirs == first.run_dirs, "more repetitions extend the run instead of starting a new one"
     assert episodes.read_text().startswith(before)
     assert [r.spec.repetition for r in more.runs[0].results] == [0, 1]
+    assert grid_status("ablation", tmp_path, reps=2, **narrow)[0].done == 2
     assert more.runs[0].results[0].to_dict() == first.runs[0].results[0].to_dict()
     fewer = run_grid("ablation", tmp_path, **kw)
     assert len(fewer.runs[0].results) == 1, "the returned results are the repetitions asked for"
