@@ -5,6 +5,8 @@ from __future__ import annotations
 import base64
 import math
 import re
+import shutil
+import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -182,6 +184,16 @@ def test_latex_tables_are_well_formed_and_carry_the_numbers(report, pooled):
         assert _close(mean, expected.loc[("pcsg", "clean"), metric], digits)
         assert _close(std, expected.loc[("pcsg", "clean"), f"{metric}_std"], digits)
     assert r"$\pm$" in tex and r" \pm " in tex
+
+
+@pytest.mark.skipif(shutil.which("pdflatex") is None, reason="no pdflatex (apt-get install texlive-latex-base)")
+def test_latex_tables_compile(report, tmp_path):
+    doc = tmp_path / "doc.tex"
+    doc.write_text("\\documentclass{article}\n\\begin{document}\n\\input{" + report.latex.as_posix() + "}\n\\end{document}\n")
+    run = subprocess.run(["pdflatex", "-interaction=nonstopmode", "-halt-on-error", doc.name], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stdout[-2000:]
+    assert (tmp_path / "doc.pdf").stat().st_size > 0
 
 
 def test_html_is_self_contained_and_embeds_every_figure(report):
