@@ -2,9 +2,10 @@
 driving case), one FGSM step on that frame (forward + input gradient of the expert-L1 objective:
 what a gradient attack pays per frame) and the training step (forward + loss + backward + AdamW,
 batch 32; also as samples/s) on random batches built to the data contract. Prints one JSON line
-per model.
+per model. ``--lockstep N`` adds what batching the N routes of a grid cell in lockstep would pay
+per frame: the forward and the forward + input gradient at batch 1 and at batch N (ms per frame).
 
-    python benchmarks/bench_models.py [--models pcsg,latefusion] [--preset cpu] [--threads 2] [--batch 32]
+    python benchmarks/bench_models.py [--models pcsg,latefusion] [--preset cpu] [--threads 2] [--batch 32] [--lockstep 10]
 
 On a shared machine, compare figures taken in the same run only: the machine's load (printed)
 moves them a lot, and more threads than free cores is much slower than one thread.
@@ -41,6 +42,33 @@ def random_batch(model, b: int) -> dict[str, torch.Tensor]:
             "light_state": light, "stop_line_x": torch.where(light > 0, torch.rand(b) * 10, torch.full((b,), 1000.0)),
             "stop_sign": (torch.rand(b) < 0.2).float(), "headings": torch.randn(b, 5) * 0.3, "boxes": boxes,
             "boxes_mask": torch.rand(b, 16) < 0.4}
+
+
+def _per_frame_ms(fn, frames: int, repeats: int) -> float:
+    times = []
+    for _ in range(repeats + 1):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return round(1000 * statistics.median(times[1:]) / frames, 2)
+
+
+def lockstep(model, data: dict[str, torch.Tensor], n: int, repeats: int) -> dict:
+    """Forward and forward + input gradient per frame, one frame at a time vs ``n`` frames at once."""
+    def forward(part: dict[str, torch.Tensor]) -> None:
+        with torch.no_grad():
+            model(part, aux=False)
+
+    def input_grad(part: dict[str, torch.Tensor]) -> None:
+        rgb = part["rgb"].clone().requires_grad_(True)
+        model({**part, "rgb": rgb}, aux=False)["waypoints"].sum().backward()
+
+    out = {}
+    for b in (1, n):
+        part = {k: v[:b] for k, v in data.items()}
+        out[f"forward_ms_b{b}"] = _per_frame_ms(lambda p=part: forward(p), b, repeats)
+        out[f"input_grad_ms_b{b}"] = _per_frame_ms(lambda p=part: input_grad(p), b, repeats)
+    return out
 
 
 def bench(name: str, preset: str, batch: int, steps: int) -> dict:
@@ -85,10 +113,14 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--lockstep", type=int, default=0, help="also time batch-N forward and input gradient (0: off)")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     for name in a.models.split(","):
         r = bench(name, a.preset, a.batch, a.steps)
+        if a.lockstep:
+            model = create_model(name, preset=a.preset).eval()
+            r.update(lockstep(model, random_batch(model, max(a.lockstep, 1)), a.lockstep, 2 * a.steps))
         r.update(threads=a.threads, load_avg_1min=round(os.getloadavg()[0], 2))
         print(json.dumps(r), flush=True)
 
