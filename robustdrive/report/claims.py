@@ -95,7 +95,7 @@ def _direction(paired: int | None, ordering_holds: bool) -> int:
 
 def is_ablation(model: str) -> bool:
     """P-CSG's own ablation configs (``pcsg_no_csg``, ``pcsg_no_penalty``, the lambda rows): the
-    registry names them ``pcsg_*``. They are Table 3's rows (claim 4), not Table 1's rivals."""
+    registry names them ``pcsg_*``. They are Table 3's rows (claims 4 and 5), not Table 1's rivals."""
     return model.startswith(REFERENCE + "_")
 
 
