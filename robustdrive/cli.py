@@ -224,8 +224,14 @@ def _run_evaluation(args: argparse.Namespace, attack, out: str | None) -> int:
     """Run eval/attack from ``args`` into ``out`` (None: the default run directory)."""
     from robustdrive.bench.evaluate import evaluate
     from robustdrive.bench.store import StoreLockedError
+    from robustdrive.models._zoo import SHARED_WEIGHTS
 
     routes = [r.strip() for r in args.routes.split(",") if r.strip()] if args.routes else None
+    record = getattr(args, "record", False)
+    if record and (routes or args.shard):
+        raise UsageError("--record needs the whole suite (no --routes or --shard)")
+    if record and args.model in SHARED_WEIGHTS:
+        raise UsageError(f"--record: {args.model} drives the {SHARED_WEIGHTS[args.model]} checkpoint and has no card of its own")
     try:
         ev = evaluate(args.model, args.suite, attack=attack, routes=routes, reps=args.reps, seed=args.seed,
                       executor=args.executor, workers=args.workers, address=args.address,
@@ -234,11 +240,9 @@ def _run_evaluation(args: argparse.Namespace, attack, out: str | None) -> int:
     except (ValueError, ImportError, StoreLockedError) as exc:
         raise UsageError(str(exc)) from None
     print(ev)
-    if getattr(args, "record", False):
+    if record:
         from robustdrive.models.zoo_table import record_closed_loop
 
-        if routes or args.shard:
-            raise UsageError("--record needs the whole suite (no --routes or --shard)")
         record_closed_loop(args.model, ev.table.iloc[0].to_dict(), " ".join(["robustdrive", *sys.argv[1:]]))
         print(f"recorded the clean closed-loop result in the {args.model} model card")
     d = ev.run_dir

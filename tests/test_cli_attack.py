@@ -17,7 +17,7 @@ def error_lines(err: str) -> list[str]:
 
 @pytest.mark.parametrize("args,names", [
     (["--method", "deepfool"], "valid methods: blur, brightness, contrast, dot, fgsm, fog, gaussian_noise, noise, pgd, random_dots, rfgsm"),
-    (["--method", "fgsm", "--model", "resnet"], "valid models: expert, interfuser, latefusion, pcsg"),
+    (["--method", "fgsm", "--model", "resnet"], "valid models: expert, interfuser, interfuser_pid, latefusion, pcsg"),
     (["--method", "fgsm", "--suite", "town05"], "valid suites: dense, long, smoke, train"),
     (["--method", "fgsm", "--eps", "-0.01"], "eps must be in [0, 1]"),
     (["--method", "fgsm", "--eps", "1.5"], "eps must be in [0, 1]"),

@@ -875,13 +875,22 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
     return path
 
 
+def sticker_path(model_name: str, dots_dir: str | Path | None = None) -> Path:
+    """Where the sticker of zoo model ``model_name`` is kept: ``<dots_dir>/<model>.json`` (default
+    the committed ``robustdrive/attacks/dots/``); a drive variant (``interfuser_pid``) has its
+    owner's network, so its owner's sticker."""
+    from robustdrive.models._zoo import weights_owner
+
+    return Path(dots_dir if dots_dir is not None else DOTS_DIR) / f"{weights_owner(model_name)}.json"
+
+
 def sticker_for(model_name: str, *, data_dir: str | Path = "data/train", dots_dir: str | Path | None = None,
                 refit: bool = False, progress: bool = True, **fit_kw: Any) -> Path:
-    """The sticker JSON of zoo model ``model_name``: ``<dots_dir>/<model>.json`` (default the
-    committed ``robustdrive/attacks/dots/``) if it exists and ``refit`` is off (a warning if the
-    model's weights changed since), else fitted now on ``data_dir`` (:func:`fit_sticker`, with
-    ``fit_kw``) and cached there. ``create_attack("dot", path=str(sticker_for(m)))`` attacks with it."""
-    path = Path(dots_dir if dots_dir is not None else DOTS_DIR) / f"{model_name}.json"
+    """The sticker JSON of zoo model ``model_name`` (:func:`sticker_path`) if it exists and
+    ``refit`` is off (a warning if the model's weights changed since), else fitted now on
+    ``data_dir`` (:func:`fit_sticker`, with ``fit_kw``) and cached there.
+    ``create_attack("dot", path=str(sticker_for(m)))`` attacks with it."""
+    path = sticker_path(model_name, dots_dir)
     if path.is_file() and not refit:
         reason = stale_reason(path)
         if reason:

@@ -3,7 +3,8 @@ run through :func:`~robustdrive.bench.evaluate.evaluate`, one resumable run dire
 
 * ``paper``: the analogues of the paper's four tables — T1 every zoo model clean on ``long``;
   T2 the same on ``dense``; T3 the ``pcsg`` ablations (No CSG, No Penalty, the six lambda rows)
-  on ``long``; T4 ``pcsg``, ``transfuser_plus``, ``interfuser`` under FGSM eps 0.01 and the Dot
+  on ``long``; T4 ``pcsg``, ``transfuser_plus``, ``interfuser_pid`` (the paper's "Interfuser*":
+  InterFuser's network with P-CSG's PID controller) clean, under FGSM eps 0.01 and under the Dot
   sticker on ``long``.
 * ``curve``: ``pcsg`` under FGSM, PGD-10 and random-sign noise at eps 0, 0.002 .. 0.05 on ``long``.
 * ``attacks``: every zoo model under every attack and control on ``long``.
@@ -27,7 +28,7 @@ from robustdrive.bench.evaluate import Evaluation, default_run_dir, evaluate, ru
 ZOO = ("pcsg", "transfuser", "transfuser_plus", "interfuser", "latefusion", "pcsg_no_csg", "pcsg_no_penalty")
 LAMBDA_ROWS = ("pcsg_lambda1_0.3", "pcsg_lambda1_0.7", "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7")
 ABLATION = ("pcsg", "pcsg_no_csg", "pcsg_no_penalty", *LAMBDA_ROWS)
-TABLE4_MODELS = ("pcsg", "transfuser_plus", "interfuser")
+TABLE4_MODELS = ("pcsg", "transfuser_plus", "interfuser_pid")  # the paper's Interfuser* drives with P-CSG's PID
 CURVE_EPS = (0.0, 0.002, 0.005, 0.01, 0.02, 0.05)
 REPS = 3  # repetitions per route, as the paper's tables (mean ± std over 3 runs)
 FGSM = {"name": "fgsm", "params": {"eps": 0.01}}
@@ -197,14 +198,14 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
                 attacks: list[str] | None = None) -> list[CellStatus]:
     """What :func:`run_grid` with the same arguments would find done in ``out``, cell by cell,
     without running, training or fitting anything."""
-    from robustdrive.attacks.dot import DOTS_DIR
+    from robustdrive.attacks.dot import sticker_path
     from robustdrive.bench.store import read_run
     from robustdrive.models import load_model
     from robustdrive.models._zoo import MissingCheckpointError
     from robustdrive.sim.routes import load_suite
 
     def committed_sticker(model: str) -> Path:
-        path = Path(DOTS_DIR) / f"{model}.json"
+        path = sticker_path(model)
         if not path.is_file():
             raise FileNotFoundError(path)
         return path

@@ -16,6 +16,9 @@ from typing import Any
 
 CARD_FORMAT = 1  # version of the model-card layout
 ZOO_ENV = "ROBUSTDRIVE_ZOO"  # environment variable that relocates the zoo
+# Drive variants: a model that drives another's checkpoint with another control law. It has no
+# files of its own; it is not trained, and its card (closed-loop record included) is the owner's.
+SHARED_WEIGHTS = {"interfuser_pid": "interfuser"}
 
 
 class MissingCheckpointError(FileNotFoundError, ValueError):
@@ -31,10 +34,15 @@ def zoo_dir(directory: str | Path | None = None) -> Path:
     return Path(__file__).resolve().parents[2] / "models"
 
 
+def weights_owner(name: str) -> str:
+    """The model whose checkpoint ``name`` drives: itself, or the owner of a drive variant."""
+    return SHARED_WEIGHTS.get(name, name)
+
+
 def checkpoint_paths(name: str, directory: str | Path | None = None) -> tuple[Path, Path]:
-    """(weights, card) paths of ``name`` in the zoo."""
-    d = zoo_dir(directory)
-    return d / f"{name}.safetensors", d / f"{name}.json"
+    """(weights, card) paths of ``name`` in the zoo (a drive variant's are its owner's)."""
+    d, owner = zoo_dir(directory), weights_owner(name)
+    return d / f"{owner}.safetensors", d / f"{owner}.json"
 
 
 def file_sha256(path: Path) -> str:
@@ -51,6 +59,9 @@ def save_checkpoint(model: Any, directory: str | Path | None = None, card: dict[
     adds fields (e.g. ``{"training": {...}}``). Files are replaced atomically."""
     from safetensors.torch import save_file
 
+    if model.name in SHARED_WEIGHTS:
+        raise ValueError(f"{model.name} drives the {SHARED_WEIGHTS[model.name]} checkpoint and has none of its own; "
+                         f"train {SHARED_WEIGHTS[model.name]}")
     weights, card_path = checkpoint_paths(model.name, directory)
     weights.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}

@@ -7,7 +7,9 @@ positional encoding, a learned view embedding and a learned global embedding. A 
 transformer encoder-decoder decodes three kinds of learned queries: a grid of BEV cells (with a
 sine encoding of their position) -> the 7-channel object density map; one traffic-state query ->
 red light and stop sign; four waypoint queries -> a GRU (initial state from the goal point and
-speed) whose cumulative sum gives the waypoints. Driving uses :class:`SafetyController`.
+speed) whose cumulative sum gives the waypoints. Driving uses :class:`SafetyController`;
+``interfuser_pid`` drives the same network with P-CSG's PID controller, as the paper's attack table
+does ("Interfuser*").
 
 Differences to the original, for this simulator: one front camera (no side cameras); the focus
 view is the central crop of the same image; the waypoints are the contract's 4 timed ones (not
@@ -33,7 +35,10 @@ from robustdrive.models.controllers import (
     HALF_LENGTH_SCALE_M,
     HALF_WIDTH_SCALE_M,
     SPEED_SCALE_MPS,
+    Controller,
     DensityGrid,
+    PIDConfig,
+    PIDController,
     SafetyConfig,
     SafetyController,
     density_peaks,
@@ -45,6 +50,7 @@ from robustdrive.sim.sensors import SensorConfig
 
 N_VIEWS = 3  # front, focus, LiDAR
 DENSITY_LOSSES = ("balanced_bce", "balanced_l1")
+DRIVE_WITH = ("safety", "pid")  # InterFuser's safety controller; P-CSG's PID (the paper's Interfuser* of Table 4)
 
 
 @dataclass(frozen=True)
@@ -72,10 +78,13 @@ class InterFuserConfig:
     light_label_range_m: float = 15.0  # a red light is the ego's only within this distance before its stop line, m (see traffic_light_target)
     density_loss: str = "balanced_bce"  # occupancy term of the density map: one of DENSITY_LOSSES (see InterFuser.loss)
     controller: SafetyConfig = field(default_factory=SafetyConfig)
+    drive_with: str = "safety"  # one of DRIVE_WITH: InterFuser's safety controller, or P-CSG's PID on the waypoints
 
     def __post_init__(self) -> None:
         if self.density_loss not in DENSITY_LOSSES:
             raise ValueError(f"unknown density_loss {self.density_loss!r}; valid: {', '.join(DENSITY_LOSSES)}")
+        if self.drive_with not in DRIVE_WITH:
+            raise ValueError(f"unknown drive_with {self.drive_with!r}; valid: {', '.join(DRIVE_WITH)}")
 
 
 PAPER = {"image_encoder": "resnet50", "lidar_encoder": "resnet18", "d_model": 256, "n_head": 8, "ffn_dim": 2048, "enc_layers": 6,
@@ -285,7 +294,9 @@ class InterFuser(DrivingPolicy):
         """(B,) long: the traffic-light label the light head learns (and is validated against)."""
         return traffic_light_target(batch["light_state"], batch["stop_line_x"], self.config.light_label_range_m)
 
-    def controller(self) -> SafetyController:
+    def controller(self) -> Controller:
+        if self.config.drive_with == "pid":
+            return PIDController(PIDConfig.pcsg(), self.sensors, self.control_dt)
         return SafetyController(self.config.controller, self.config.grid, self.control_dt)
 
     def validation_counts(self, out: Mapping[str, Tensor], batch: Mapping[str, Tensor]) -> dict[str, tuple[float, float]]:
@@ -315,3 +326,13 @@ def interfuser(preset: str = "cpu", sensors: SensorConfig | Mapping[str, Any] | 
     """InterFuser: token transformer, object density map, traffic-state query, safety controller."""
     cfg, sensors = preset_config(InterFuserConfig(), preset, PAPER, overrides, sensors, PAPER_SENSORS)
     return InterFuser("interfuser", cfg, sensors, preset)
+
+
+@register_model
+def interfuser_pid(preset: str = "cpu", sensors: SensorConfig | Mapping[str, Any] | None = None, **overrides: Any) -> InterFuser:
+    """The paper's "Interfuser*" (attack table): interfuser's network driven by P-CSG's PID
+    controller instead of its safety controller, "to ensure a fair comparison". It drives the
+    ``interfuser`` checkpoint (``_zoo.SHARED_WEIGHTS``): the weights are the same, only the control
+    law differs."""
+    cfg, sensors = preset_config(InterFuserConfig(), preset, PAPER, {**overrides, "drive_with": "pid"}, sensors, PAPER_SENSORS)
+    return InterFuser("interfuser_pid", cfg, sensors, preset)

@@ -8,7 +8,7 @@ import math
 from typing import Any
 
 from robustdrive.models._registry import list_models
-from robustdrive.models._zoo import checkpoint_paths, read_card, write_card
+from robustdrive.models._zoo import SHARED_WEIGHTS, checkpoint_paths, read_card, write_card
 
 
 def zoo_rows() -> list[dict[str, Any]]:
@@ -22,7 +22,7 @@ def zoo_rows() -> list[dict[str, Any]]:
             train = card.get("training") or {}
             row.update({"params_m": card.get("parameters", 0) / 1e6, "epochs": train.get("epochs"), "train_min": (train.get("time_s") or 0) / 60,
                         "frames": (card.get("data") or {}).get("frames"), "ade_m": val.get("ade_m"), "fde_m": val.get("fde_m")})
-            row["closed_loop"] = card.get("closed_loop")
+            row["closed_loop"] = None if name in SHARED_WEIGHTS else card.get("closed_loop")  # the owner's, not its own
         rows.append(row)
     return rows
 
@@ -56,6 +56,9 @@ def format_zoo(rows: list[dict[str, Any]], markdown: bool = False) -> str:
 
 def record_closed_loop(name: str, summary_row: dict[str, Any], command: str) -> None:
     """Write a clean closed-loop result (one row of ``summary.csv``) into the model's card."""
+    if name in SHARED_WEIGHTS:
+        raise ValueError(f"{name} drives the {SHARED_WEIGHTS[name]} checkpoint and has no card of its own to record into; "
+                         "its run directory keeps the result")
     _, card_path = checkpoint_paths(name)
     card = json.loads(card_path.read_text())
     keys = ("DS", "DS_std", "RC", "RC_std", "IS", "IS_std", "suite", "reps", "episodes", "failed", "km_driven")

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import pandas as pd
 
 from robustdrive.bench.evaluate import CLEAN
-from robustdrive.bench.grids import LAMBDA_ROWS  # the penalty-weight rows of Table 3 (claim 5)
+from robustdrive.bench.grids import LAMBDA_ROWS, TABLE4_MODELS  # Table 3's penalty-weight rows (claim 5), Table 4's models (claim 3)
 from robustdrive.bench.spec import EpisodeResult
 from robustdrive.report import paper
 from robustdrive.report.data import GroupKey, paired_difference
@@ -226,7 +226,8 @@ def claim_penalties(table: pd.DataFrame) -> Claim:
 
 
 def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult]] | None = None) -> Claim:
-    text = "Under FGSM and Dot attacks P-CSG keeps the highest IS and DS."
+    text = ("Under FGSM and Dot attacks P-CSG keeps the highest IS and DS (against the other models of Table 4: "
+            "TransFuser+ and Interfuser*, InterFuser with P-CSG's PID controller).")
     atk = paper.ATTACKS
     paper_txt = "; ".join(
         f"{name}: P-CSG DS {rows['pcsg']['DS'][0]:.2f} / IS {rows['pcsg']['IS'][0]:.2f}, best other DS "
@@ -239,6 +240,9 @@ def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
             continue
         names.add(rows.attack_name.iloc[0])
         ours, others = rows[rows.model == REFERENCE].iloc[0], rows[rows.model != REFERENCE]
+        table4 = others[others.model.isin(TABLE4_MODELS)]
+        aside = others[~others.model.isin(TABLE4_MODELS)] if len(table4) else others.iloc[:0]
+        others = table4 if len(table4) else others  # the paper's rivals where they ran, else every other model
         text_of, status = [], []
         for metric in ("DS", "IS"):
             rival = others.sort_values(metric, ascending=False).iloc[0]
@@ -248,8 +252,9 @@ def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
             status.append(f"{'highest' if ok else 'not highest'} {metric}")
             text_of.append(gap or _untested(paired, rows))
         listed = ", ".join(f"{r.model} DS {r.DS:.2f} IS {r.IS:.3f}" for r in others.itertuples())
+        also = ", ".join(f"{r.model} DS {r.DS:.2f} IS {r.IS:.3f}" for r in aside.itertuples())
         parts.append(f"{label} on {suite}: P-CSG {_ds(ours)}, {_is(ours)} — {', '.join(status)} (others: {listed})"
-                     + "".join(dict.fromkeys(text_of)))
+                     + "".join(dict.fromkeys(text_of)) + (f"; not a Table 4 row, so not counted: {also}" if also else ""))
     if not directions:
         return Claim(3, text, paper_txt, NOT_MEASURED, "needs FGSM or Dot rows of pcsg and at least one other learned model on the same suite")
     missing = sorted({"fgsm", "dot"} - names)

@@ -46,23 +46,25 @@ ABLATION: dict[str, Row] = {
 
 # Table "Attack Results" (label tab:attack_results): FGSM with eps = 0.01 per frame, and the Dot
 # attack with nine fitted dots. The paper does not say which routes; its text reads as Town05 Long.
-# Its "Interfuser*" drives with P-CSG's PID controller instead of InterFuser's safety controller.
+# Its "Interfuser*" drives with P-CSG's PID controller instead of InterFuser's safety controller:
+# robustdrive's interfuser_pid.
 ATTACKS: dict[str, dict[str, Row]] = {
     "fgsm": {
         "pcsg": {"DS": (12.80, 1.35), "RC": (21.70, 2.87), "IS": (0.59, 0.02)},
         "transfuser_plus": {"DS": (2.69, 0.73), "RC": (42.44, 3.65), "IS": (0.22, 0.06)},
-        "interfuser": {"DS": (8.37, 1.06), "RC": (72.04, 4.15), "IS": (0.15, 0.04)},
+        "interfuser_pid": {"DS": (8.37, 1.06), "RC": (72.04, 4.15), "IS": (0.15, 0.04)},
     },
     "dot": {
         "pcsg": {"DS": (36.60, 3.17), "RC": (75.53, 6.43), "IS": (0.56, 0.07)},
         "transfuser_plus": {"DS": (0.53, 0.21), "RC": (54.06, 5.48), "IS": (0.02, 0.01)},
-        "interfuser": {"DS": (12.56, 2.15), "RC": (73.62, 7.32), "IS": (0.19, 0.02)},
+        "interfuser_pid": {"DS": (12.56, 2.15), "RC": (73.62, 7.32), "IS": (0.19, 0.02)},
     },
 }
 ATTACK_EPS = {"fgsm": 0.01}  # the paper's FGSM budget (L-inf, [0, 1] pixels)
 
 PAPER_NAMES = {
     "pcsg": "P-CSG (Ours)", "transfuser": "TransFuser", "transfuser_plus": "TransFuser+", "interfuser": "InterFuser",
+    "interfuser_pid": "Interfuser*",
     "latefusion": "Late Fusion", "pcsg_no_csg": "No CSG", "pcsg_no_penalty": "No Penalty",
     "pcsg_lambda1_0.7": "lambda1 = 0.7", "pcsg_lambda1_0.3": "lambda1 = 0.3", "pcsg_lambda2_0.07": "lambda2 = 0.07",
     "pcsg_lambda2_0.03": "lambda2 = 0.03", "pcsg_lambda3_0.7": "lambda3 = 0.7", "pcsg_lambda3_0.3": "lambda3 = 0.3",

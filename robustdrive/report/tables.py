@@ -132,8 +132,9 @@ def paper_tables(table: pd.DataFrame) -> list[tuple[str, Table]]:
         for (suite, label), ours in rows.groupby(["suite", "attack"], sort=True):
             eps = f" (eps = {paper.ATTACK_EPS[name]})" if name in paper.ATTACK_EPS else ""
             out.append((f"{name.upper()} attack{eps}: `{label}` on suite `{suite}` vs the paper's attack table",
-                        Table(header, rows_for(ours, ref), set(), "CARLA (paper): Table \"Attack Results\" (its "
-                              "InterFuser row, \"Interfuser*\", drives with P-CSG's PID controller).")))
+                        Table(header, rows_for(ours, ref), set(), "CARLA (paper): Table \"Attack Results\". Its "
+                              "\"Interfuser*\" drives with P-CSG's PID controller, as `interfuser_pid` does here; "
+                              "`interfuser` drives with its own safety controller.")))
     return out
 
 

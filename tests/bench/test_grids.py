@@ -16,7 +16,8 @@ def test_paper_grid_has_the_four_tables():
     # T3 shares pcsg, No CSG and No Penalty with T1 (run once); the lambda rows are its own
     assert [c.model for c in by_table["T3"]] == [m for m in ABLATION if m not in ZOO]
     t4 = {(c.model, c.attack["name"] if c.attack else "clean") for c in by_table["T4"]}
-    assert t4 == {(m, a) for m in TABLE4_MODELS for a in ("fgsm", "dot")}
+    # the clean cells of pcsg and transfuser_plus are Table 1's; Interfuser* (interfuser_pid) is Table 4's own
+    assert t4 == {(m, a) for m in TABLE4_MODELS for a in ("fgsm", "dot")} | {("interfuser_pid", "clean")}
     assert len(cells) == len({(c.model, c.suite, str(c.attack)) for c in cells})
 
 

@@ -100,3 +100,27 @@ def test_missing_checkpoint_says_how_to_train_it(tmp_path):
 def test_expert_loads_without_a_checkpoint(tmp_path):
     expert = load_model("expert", zoo_dir=tmp_path)
     assert expert.name == "expert" and not expert.needs_sensors
+
+
+def test_interfuser_pid_drives_the_interfuser_checkpoint_with_the_pid_controller(tmp_path):
+    from robustdrive.attacks.dot import sticker_path
+    from robustdrive.models._zoo import model_identity
+    from robustdrive.models.controllers import PIDController, SafetyController
+    from robustdrive.models.zoo_table import record_closed_loop, zoo_rows
+    from robustdrive.training.trainer import TrainConfig
+
+    star, own = load_model("interfuser_pid"), load_model("interfuser")
+    assert isinstance(star.controller(), PIDController) and isinstance(own.controller(), SafetyController)
+    assert star.name == "interfuser_pid" and star.config.drive_with == "pid" and own.config.drive_with == "safety"
+    assert all(torch.equal(a, b) for a, b in zip(star.state_dict().values(), own.state_dict().values(), strict=True))
+    assert checkpoint_paths("interfuser_pid") == checkpoint_paths("interfuser")
+    assert model_identity(read_card("interfuser_pid")) == model_identity(read_card("interfuser"))
+    assert sticker_path("interfuser_pid") == sticker_path("interfuser"), "the same network, the same sticker"
+    with pytest.raises(ValueError, match="train interfuser"):
+        TrainConfig(model="interfuser_pid", data=str(tmp_path))
+    with pytest.raises(ValueError, match="train interfuser"):
+        save_checkpoint(star, tmp_path)
+    with pytest.raises(ValueError, match="no card of its own"):
+        record_closed_loop("interfuser_pid", {}, "robustdrive eval")
+    rows = {r["model"]: r for r in zoo_rows()}
+    assert rows["interfuser_pid"]["closed_loop"] is None and rows["interfuser"]["closed_loop"], "interfuser's record stays its own"

@@ -136,3 +136,14 @@ def test_the_lambda_claim_compares_pcsg_with_every_measured_lambda_row():
     assert claim_lambda_rows(every.assign(DS=[40.0] + [50.0] * 6)).verdict == NOT_REPRODUCED
     assert claim_lambda_rows(_clean({"pcsg": 60.0, "transfuser": 50.0})).verdict == NOT_MEASURED
     assert "lambda1 = 0.3 56.80" in claim.paper
+
+
+def test_the_attack_claim_counts_the_papers_table_4_rivals_where_they_ran():
+    table = pd.DataFrame({"model": ["pcsg", "interfuser_pid", "interfuser"], "attack_name": "dot", "attack": "dot[pcsg]",
+                          "suite": "long", "DS": [45.0, 30.0, 60.0], "IS": [0.50, 0.40, 0.70], "DS_std": math.nan,
+                          "IS_std": math.nan, "reps": 1})
+    claim = claim_attacks(table)
+    assert claim.verdict == PARTLY, "Interfuser* (PID) is Table 4's InterFuser; fgsm not measured"
+    assert "(others: interfuser_pid DS 30.00" in claim.evidence
+    assert "not a Table 4 row, so not counted: interfuser DS 60.00" in claim.evidence
+    assert claim_attacks(table[table.model != "interfuser_pid"]).evidence.count("not counted") == 0, "no Table 4 rival: every model"
