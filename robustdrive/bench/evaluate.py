@@ -61,8 +61,12 @@ def run_config(model: str, suite: str, route_ids: list[str], seed: int, scoring:
 
 
 def default_run_dir(config: Mapping[str, Any]) -> Path:
-    """``runs/<model>-<attack>-<suite>-<hash8>``."""
-    model = Path(str(config["model"])).stem
+    """``runs/<model>-<attack>-<suite>-<hash8>`` (a checkpoint path's model is its file stem)."""
+    from robustdrive.models._registry import is_checkpoint_path
+
+    model = str(config["model"])
+    if is_checkpoint_path(model):
+        model = Path(model).stem
     return Path("runs") / f"{model}-{config['attack']}-{config['suite']}-{config_hash(config)[:8]}"
 
 
