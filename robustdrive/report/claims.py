@@ -22,6 +22,7 @@ import pandas as pd
 from robustdrive.bench.evaluate import CLEAN
 from robustdrive.bench.grids import LAMBDA_ROWS, TABLE4_MODELS  # Table 3's penalty-weight rows (claim 5), Table 4's models (claim 3)
 from robustdrive.bench.spec import EpisodeResult
+from robustdrive.models._zoo import SHARED_WEIGHTS
 from robustdrive.report import paper
 from robustdrive.report.data import GroupKey, paired_difference
 
@@ -109,7 +110,8 @@ def claim_best_clean_ds(table: pd.DataFrame, groups: dict[GroupKey, list[Episode
     t05, l6 = paper.TOWN05_LONG, paper.LONGEST6
     paper_txt = (f"Town05 Long: P-CSG DS {t05['pcsg']['DS'][0]:.2f} vs best other {max(v['DS'][0] for k, v in t05.items() if k != 'pcsg'):.2f}; "
                  f"Longest6: {l6['pcsg']['DS'][0]:.2f} vs {max(v['DS'][0] for k, v in l6.items() if k != 'pcsg'):.2f}")
-    clean = table[(table.attack_name == "clean") & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)]
+    clean = table[(table.attack_name == "clean") & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)
+                  & ~table.model.isin(SHARED_WEIGHTS)]  # Table 1's InterFuser is interfuser, not Table 4's Interfuser*
     parts, directions = [], []
     for suite, rows in clean.groupby("suite", sort=True):
         if REFERENCE not in set(rows.model) or len(rows) < 2:

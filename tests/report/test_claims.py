@@ -76,6 +76,8 @@ def test_ablations_are_table_3_rows_not_table_1_rivals():
     assert is_ablation("pcsg_no_csg") and is_ablation("pcsg_lambda1_0.3") and not is_ablation("pcsg") and not is_ablation("transfuser")
     table = _clean({"pcsg": 60.0, "pcsg_no_penalty": 65.0, "pcsg_no_csg": 50.0, "transfuser_plus": 45.0})
     assert claim_best_clean_ds(table).verdict == REPRODUCED, "a stronger ablation does not beat P-CSG in Table 1"
+    star = claim_best_clean_ds(pd.concat([table, _clean({"interfuser_pid": 70.0})]))
+    assert star.verdict == REPRODUCED and "interfuser_pid" not in star.evidence, "Table 4's Interfuser* is not a Table 1 row"
     ablations = claim_ablations(table)
     assert ablations.verdict == PARTLY and "vs pcsg_no_csg DS 50.00" in ablations.evidence
     assert claim_ablations(table.assign(DS=[60.0, 55.0, 50.0, 45.0])).verdict == REPRODUCED
