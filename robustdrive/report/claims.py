@@ -111,7 +111,7 @@ def claim_best_clean_ds(table: pd.DataFrame, groups: dict[GroupKey, list[Episode
     paper_txt = (f"Town05 Long: P-CSG DS {t05['pcsg']['DS'][0]:.2f} vs best other {max(v['DS'][0] for k, v in t05.items() if k != 'pcsg'):.2f}; "
                  f"Longest6: {l6['pcsg']['DS'][0]:.2f} vs {max(v['DS'][0] for k, v in l6.items() if k != 'pcsg'):.2f}")
     clean = table[(table.attack_name == "clean") & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)
-                  & ~table.model.isin(SHARED_WEIGHTS)]  # Table 1's InterFuser is interfuser, not Table 4's Interfuser*
+                  & ~table.model.isin(list(SHARED_WEIGHTS))]  # Table 1's InterFuser is interfuser, not Table 4's Interfuser*
     parts, directions = [], []
     for suite, rows in clean.groupby("suite", sort=True):
         if REFERENCE not in set(rows.model) or len(rows) < 2:
