@@ -224,14 +224,17 @@ def _run_evaluation(args: argparse.Namespace, attack, out: str | None) -> int:
     """Run eval/attack from ``args`` into ``out`` (None: the default run directory)."""
     from robustdrive.bench.evaluate import evaluate
     from robustdrive.bench.store import StoreLockedError
-    from robustdrive.models._zoo import SHARED_WEIGHTS
+    from robustdrive.models._zoo import require_own_checkpoint
 
     routes = [r.strip() for r in args.routes.split(",") if r.strip()] if args.routes else None
     record = getattr(args, "record", False)
     if record and (routes or args.shard):
         raise UsageError("--record needs the whole suite (no --routes or --shard)")
-    if record and args.model in SHARED_WEIGHTS:
-        raise UsageError(f"--record: {args.model} drives the {SHARED_WEIGHTS[args.model]} checkpoint and has no card of its own")
+    if record:
+        try:
+            require_own_checkpoint(args.model, "--record")
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     try:
         ev = evaluate(args.model, args.suite, attack=attack, routes=routes, reps=args.reps, seed=args.seed,
                       executor=args.executor, workers=args.workers, address=args.address,

@@ -200,8 +200,7 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
     without running, training or fitting anything."""
     from robustdrive.attacks.dot import sticker_path
     from robustdrive.bench.store import read_run
-    from robustdrive.models import load_model
-    from robustdrive.models._zoo import MissingCheckpointError
+    from robustdrive.models._zoo import read_card
     from robustdrive.sim.routes import load_suite
 
     def committed_sticker(model: str) -> Path:
@@ -212,13 +211,12 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
 
     out, status = Path(out), []
     for cell in grid_cells(name, suite=suite, models=models, attacks=attacks):
-        planned = len(load_suite(cell.suite).routes[:max_routes] if max_routes else load_suite(cell.suite).routes) * reps
-        try:
-            load_model(cell.model)
-            _, _, run_dir = _cell_run(cell, out, seed, max_routes, committed_sticker)
-        except MissingCheckpointError:
+        planned = len(load_suite(cell.suite).routes[:max_routes]) * reps
+        if read_card(cell.model) is None:
             status.append(CellStatus(cell, None, 0, planned, "no checkpoint (bench trains it)"))
             continue
+        try:
+            _, _, run_dir = _cell_run(cell, out, seed, max_routes, committed_sticker)
         except FileNotFoundError:
             status.append(CellStatus(cell, None, 0, planned, "no sticker (bench fits it)"))
             continue

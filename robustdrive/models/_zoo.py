@@ -39,6 +39,14 @@ def weights_owner(name: str) -> str:
     return SHARED_WEIGHTS.get(name, name)
 
 
+def require_own_checkpoint(name: str, action: str) -> None:
+    """Raise a ValueError naming the owner when ``name`` is a drive variant: ``action`` (train,
+    save, record into its card) needs a checkpoint of its own."""
+    if name in SHARED_WEIGHTS:
+        raise ValueError(f"cannot {action} {name}: it drives the {SHARED_WEIGHTS[name]} checkpoint and has none of its own "
+                         f"(train {SHARED_WEIGHTS[name]})")
+
+
 def checkpoint_paths(name: str, directory: str | Path | None = None) -> tuple[Path, Path]:
     """(weights, card) paths of ``name`` in the zoo (a drive variant's are its owner's)."""
     d, owner = zoo_dir(directory), weights_owner(name)
@@ -59,9 +67,7 @@ def save_checkpoint(model: Any, directory: str | Path | None = None, card: dict[
     adds fields (e.g. ``{"training": {...}}``). Files are replaced atomically."""
     from safetensors.torch import save_file
 
-    if model.name in SHARED_WEIGHTS:
-        raise ValueError(f"{model.name} drives the {SHARED_WEIGHTS[model.name]} checkpoint and has none of its own; "
-                         f"train {SHARED_WEIGHTS[model.name]}")
+    require_own_checkpoint(model.name, "save")
     weights, card_path = checkpoint_paths(model.name, directory)
     weights.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}

@@ -8,7 +8,7 @@ import math
 from typing import Any
 
 from robustdrive.models._registry import list_models
-from robustdrive.models._zoo import SHARED_WEIGHTS, checkpoint_paths, read_card, write_card
+from robustdrive.models._zoo import SHARED_WEIGHTS, checkpoint_paths, read_card, require_own_checkpoint, write_card
 
 
 def zoo_rows() -> list[dict[str, Any]]:
@@ -56,9 +56,7 @@ def format_zoo(rows: list[dict[str, Any]], markdown: bool = False) -> str:
 
 def record_closed_loop(name: str, summary_row: dict[str, Any], command: str) -> None:
     """Write a clean closed-loop result (one row of ``summary.csv``) into the model's card."""
-    if name in SHARED_WEIGHTS:
-        raise ValueError(f"{name} drives the {SHARED_WEIGHTS[name]} checkpoint and has no card of its own to record into; "
-                         "its run directory keeps the result")
+    require_own_checkpoint(name, "record a result into the card of")
     _, card_path = checkpoint_paths(name)
     card = json.loads(card_path.read_text())
     keys = ("DS", "DS_std", "RC", "RC_std", "IS", "IS_std", "suite", "reps", "episodes", "failed", "km_driven")

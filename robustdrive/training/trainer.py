@@ -50,7 +50,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from robustdrive.models._zoo import SHARED_WEIGHTS, file_sha256, save_checkpoint
+from robustdrive.models._zoo import file_sha256, require_own_checkpoint, save_checkpoint
 from robustdrive.training.dataset import INPUT_KEYS, PULLAWAY_MAX_SPEED, PULLAWAY_MIN_AHEAD_M, DrivingDataset, ShardGroupedSampler, is_pullaway
 from robustdrive.training.shards import MANIFEST
 
@@ -96,9 +96,7 @@ class TrainConfig:
         if self.threads < 0:
             raise ValueError(f"threads must be >= 0, got {self.threads!r}")
         _check_recipe(self.speed_dropout, self.pullaway_repeat)
-        if self.model in SHARED_WEIGHTS:
-            raise ValueError(f"{self.model} drives the {SHARED_WEIGHTS[self.model]} checkpoint and is not trained itself; "
-                             f"train {SHARED_WEIGHTS[self.model]}")
+        require_own_checkpoint(self.model, "train")
         if isinstance(self.extra_data, (str, Path)):
             raise TypeError(f"extra_data must be a sequence of directories, got {self.extra_data!r}")
         object.__setattr__(self, "extra_data", tuple(str(d) for d in self.extra_data))

@@ -120,7 +120,7 @@ def test_interfuser_pid_drives_the_interfuser_checkpoint_with_the_pid_controller
         TrainConfig(model="interfuser_pid", data=str(tmp_path))
     with pytest.raises(ValueError, match="train interfuser"):
         save_checkpoint(star, tmp_path)
-    with pytest.raises(ValueError, match="no card of its own"):
+    with pytest.raises(ValueError, match="cannot record a result into the card of interfuser_pid"):
         record_closed_loop("interfuser_pid", {}, "robustdrive eval")
     rows = {r["model"]: r for r in zoo_rows()}
     assert rows["interfuser_pid"]["closed_loop"] is None and rows["interfuser"]["closed_loop"], "interfuser's record stays its own"
