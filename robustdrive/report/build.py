@@ -237,6 +237,9 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
         for heading, t in tables.paper_tables(table):
             doc.append(Heading(3, heading))
             doc.append(t)
+        weights = tables.penalty_weights_table(table)
+        if weights is not None:
+            doc += [Heading(3, "Penalty weights and the infractions they target (Table 3's lambda rows, suite `long`)"), weights]
 
     if notes:
         doc.append(Heading(2, "Notes"))

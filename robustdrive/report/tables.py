@@ -138,6 +138,50 @@ def paper_tables(table: pd.DataFrame) -> list[tuple[str, Table]]:
     return out
 
 
+PENALTIES = {"lambda_red": "lambda1 (red light)", "lambda_speed": "lambda2 (curvature speed)",
+             "lambda_stop": "lambda3 (stop sign)"}  # P-CSG's penalty-weight config fields, as Table 3 names them
+COLLISIONS = ("collisions_vehicle", "collisions_pedestrian", "collisions_layout")
+
+
+def _count_rate(r: pd.Series, cols: tuple[str, ...]) -> str:
+    n = int(sum(r[c] for c in cols))
+    return f"{n} ({fmt(n / r.km_driven if r.km_driven > 0 else math.nan, 2)}/km)"
+
+
+def penalty_weights_table(table: pd.DataFrame, suite: str = "long") -> Table | None:
+    """Table 3's lambda rows regrouped by the penalty weight they change: per weight, the
+    infractions per km next to DS, so a reader sees whether a penalty acts on the infraction it
+    targets (does a larger lambda_1 run fewer red lights?). P-CSG's own weight sits in every
+    group; No Penalty (all three 0, no label surgery) closes the table. None without a lambda row."""
+    from robustdrive.models.pcsg import ABLATIONS, PCSGConfig  # each row's config: the one source of its weights
+
+    clean = table[(table.suite == suite) & (table.attack_name == "clean")].set_index("model")
+    if "pcsg" not in clean.index:
+        return None
+
+    def row(penalty: str, weight: str, model: str) -> list[str]:
+        r = clean.loc[model]
+        return [penalty, weight, model, str(int(r.reps)), f"{r.km_driven:.2f}", _count_rate(r, ("red_light",)),
+                _count_rate(r, ("stop_infraction",)), _count_rate(r, COLLISIONS), pm(r.DS, r.DS_std, DIGITS["DS"])]
+
+    rows = []
+    for field_name, label in PENALTIES.items():
+        varied = {m: fixed[field_name] for m, (_doc, fixed) in ABLATIONS.items() if set(fixed) == {field_name} and m in clean.index}
+        if varied:
+            weights = sorted({**varied, "pcsg": getattr(PCSGConfig(), field_name)}.items(), key=lambda kv: kv[1])
+            rows += [row(label, f"{w:g}" + (" (paper)" if m == "pcsg" else ""), m) for m, w in weights]
+    if not rows:
+        return None
+    if "pcsg_no_penalty" in clean.index:
+        rows.append(row("all three", "0, no label surgery", "pcsg_no_penalty"))
+    header = ["penalty", "weight", "model", "reps", "km driven", "red light", "stop sign", "collisions", "DS"]
+    return Table(header, rows, set(), (
+        f"Suite `{suite}`, clean: infraction counts over all episodes (per km driven). lambda1 penalises "
+        "waypoints past a red or yellow light's stop line, lambda3 planned speed over 1.5 m/s in a stop-sign zone, "
+        "lambda2 planned speed over 2.5 m/s in curves (no infraction of its own). Each lambda row changes one "
+        "weight of P-CSG's (0.5, 0.05, 0.5)."))
+
+
 # ------------------------------------------------------------------ LaTeX
 _TEX_ESCAPES = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
                 "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}"}

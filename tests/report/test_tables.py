@@ -6,7 +6,7 @@ import math
 
 import pandas as pd
 
-from robustdrive.report.tables import paper_tables
+from robustdrive.report.tables import paper_tables, penalty_weights_table
 
 
 def _clean(models: dict[str, float], suite: str = "long") -> pd.DataFrame:
@@ -34,3 +34,35 @@ def test_the_dense_suite_stands_beside_longest6():
     rows = {r[0]: r for r in table.rows}
     assert rows["TransFuser+ (`transfuser_plus`)"][1:3] == ["47.30 ± 5.72", "45.00 ± 1.50"]
     assert "lambda1 = 0.3 (`pcsg_lambda1_0.3`)" not in rows, "the ablation table is Town05 Long's"
+
+
+def _with_infractions(rows: dict[str, tuple[int, int, int, float]]) -> pd.DataFrame:
+    """Clean long rows: model -> (red lights, stop signs, vehicle collisions, km driven)."""
+    t = _clean({m: 50.0 for m in rows})
+    t["reps"] = 1
+    t["red_light"] = [v[0] for v in rows.values()]
+    t["stop_infraction"] = [v[1] for v in rows.values()]
+    t["collisions_vehicle"] = [v[2] for v in rows.values()]
+    t["collisions_pedestrian"] = 0
+    t["collisions_layout"] = 0
+    t["km_driven"] = [v[3] for v in rows.values()]
+    return t
+
+
+def test_penalty_weights_group_each_lambda_row_with_pcsg_by_the_weight_it_changes():
+    t = _with_infractions({"pcsg": (4, 0, 2, 10.0), "pcsg_lambda1_0.7": (1, 1, 3, 10.0), "pcsg_lambda1_0.3": (8, 0, 1, 8.0),
+                           "pcsg_lambda3_0.3": (3, 5, 0, 10.0), "pcsg_no_penalty": (5, 7, 4, 10.0), "pcsg_no_csg": (9, 9, 9, 10.0)})
+    table = penalty_weights_table(t)
+    got = [(r[0], r[1], r[2]) for r in table.rows]
+    assert got == [("lambda1 (red light)", "0.3", "pcsg_lambda1_0.3"), ("lambda1 (red light)", "0.5 (paper)", "pcsg"),
+                   ("lambda1 (red light)", "0.7", "pcsg_lambda1_0.7"),
+                   ("lambda3 (stop sign)", "0.3", "pcsg_lambda3_0.3"), ("lambda3 (stop sign)", "0.5 (paper)", "pcsg"),
+                   ("all three", "0, no label surgery", "pcsg_no_penalty")], \
+        "sorted by weight within a penalty; no lambda2 group (none ran); No CSG changes no weight"
+    lam1_03 = table.rows[0]
+    assert lam1_03[5:8] == ["8 (1.00/km)", "0 (0.00/km)", "1 (0.12/km)"], "counts with their rate per km driven"
+
+
+def test_no_penalty_weights_table_without_a_lambda_row_or_pcsg():
+    assert penalty_weights_table(_with_infractions({"pcsg": (1, 0, 0, 5.0), "pcsg_no_penalty": (1, 1, 0, 5.0)})) is None
+    assert penalty_weights_table(_with_infractions({"pcsg_lambda1_0.3": (1, 0, 0, 5.0)})) is None
