@@ -525,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--route", required=True)
     s.add_argument("--seed", type=_non_negative_int, default=0)
     s.add_argument("--max-seconds", type=float, default=None, help="stop after this much driving")
-    s.add_argument("--out", required=True, help="output .mp4")
+    s.add_argument("--out", required=True, help="output .mp4 or .gif")
     s.add_argument("--quiet", action="store_true", help="no progress bar (while a Dot sticker is fitted)")
     _add_attack_flags(s, required=False)
     s.set_defaults(fn=cmd_render)
