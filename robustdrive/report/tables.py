@@ -164,11 +164,11 @@ def penalty_weights_table(table: pd.DataFrame, suite: str = "long") -> Table | N
         return [penalty, weight, model, str(int(r.reps)), f"{r.km_driven:.2f}", _count_rate(r, ("red_light",)),
                 _count_rate(r, ("stop_infraction",)), _count_rate(r, COLLISIONS), pm(r.DS, r.DS_std, DIGITS["DS"])]
 
-    rows = []
+    cfg, rows = PCSGConfig(), []
     for field_name, label in PENALTIES.items():
         varied = {m: fixed[field_name] for m, (_doc, fixed) in ABLATIONS.items() if set(fixed) == {field_name} and m in clean.index}
         if varied:
-            weights = sorted({**varied, "pcsg": getattr(PCSGConfig(), field_name)}.items(), key=lambda kv: kv[1])
+            weights = sorted({**varied, "pcsg": getattr(cfg, field_name)}.items(), key=lambda kv: kv[1])
             rows += [row(label, f"{w:g}" + (" (paper)" if m == "pcsg" else ""), m) for m, w in weights]
     if not rows:
         return None
@@ -177,9 +177,10 @@ def penalty_weights_table(table: pd.DataFrame, suite: str = "long") -> Table | N
     header = ["penalty", "weight", "model", "reps", "km driven", "red light", "stop sign", "collisions", "DS"]
     return Table(header, rows, set(), (
         f"Suite `{suite}`, clean: infraction counts over all episodes (per km driven). lambda1 penalises "
-        "waypoints past a red or yellow light's stop line, lambda3 planned speed over 1.5 m/s in a stop-sign zone, "
-        "lambda2 planned speed over 2.5 m/s in curves (no infraction of its own). Each lambda row changes one "
-        "weight of P-CSG's (0.5, 0.05, 0.5)."))
+        "waypoints past a red or yellow light's stop line, lambda3 planned speed over "
+        f"{cfg.eps_stop_mps:g} m/s in a stop-sign zone, lambda2 planned speed over {cfg.eps_speed_mps:g} m/s in curves "
+        "(no infraction of its own). Each lambda row changes one weight of P-CSG's "
+        f"({cfg.lambda_red:g}, {cfg.lambda_speed:g}, {cfg.lambda_stop:g})."))
 
 
 # ------------------------------------------------------------------ LaTeX
