@@ -153,11 +153,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     out = Path(args.out or Path("runs") / args.grid)
     models = [m.strip() for m in args.models.split(",")] if args.models else None
     attacks = [a.strip() for a in args.attacks.split(",")] if args.attacks else None
+    tables = [t.strip() for t in args.tables.split(",")] if args.tables else None
     if args.status:
-        return _print_grid_status(args, out, models, attacks)
+        return _print_grid_status(args, out, models, attacks, tables)
     try:
         res = grids.run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
-                       models=models, attacks=attacks, executor=args.executor, workers=args.workers, address=args.address,
+                       models=models, attacks=attacks, tables=tables, executor=args.executor, workers=args.workers,
+                       address=args.address,
                        train_missing=not args.no_train, data=args.data, progress=not args.quiet)
     except (ValueError, ImportError, StoreLockedError) as exc:
         raise UsageError(str(exc)) from None
@@ -165,6 +167,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(f"skipped {cell.table} {cell.model} {cell.attack['name'] if cell.attack else 'clean'}: {why}", file=sys.stderr)
     if res.runs and not args.no_report:
         notes = [f"grid {args.grid}: {len(res.cells)} cells, {args.reps} repetition(s)"
+                 + (f", tables {args.tables}" if args.tables else "")
                  + (f", models {args.models}" if args.models else "") + (f", attacks {args.attacks}" if args.attacks else "")
                  + (f", the first {args.max_routes} routes of each suite" if args.max_routes else ", every route")
                  + (f", every cell on suite {args.suite}" if args.suite else "")]
@@ -175,10 +178,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_FAILED_EPISODES if res.failed else EXIT_OK
 
 
-def _print_grid_status(args: argparse.Namespace, out: Path, models: list[str] | None, attacks: list[str] | None) -> int:
+def _print_grid_status(args: argparse.Namespace, out: Path, models: list[str] | None, attacks: list[str] | None,
+                       tables: list[str] | None) -> int:
     try:
         status = grids.grid_status(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes,
-                                   suite=args.suite, models=models, attacks=attacks)
+                                   suite=args.suite, models=models, attacks=attacks, tables=tables)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     for st in status:
@@ -500,6 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--suite", default=None, help="run every cell on this suite instead of the grid's")
     s.add_argument("--models", default=None, help="comma-separated subset of the grid's models")
     s.add_argument("--attacks", default=None, help="comma-separated subset of the grid's attacks (names; clean for the clean cells)")
+    s.add_argument("--tables", default=None, help="comma-separated subset of the grid's tables, e.g. T4 (with the cells it shares)")
     s.add_argument("--no-train", action="store_true", help="skip models without a checkpoint instead of training them")
     s.add_argument("--data", default="data/train", help="training data for missing checkpoints (default data/train)")
     s.add_argument("--executor", default="process", help="serial, process (default) or ray")

@@ -71,6 +71,9 @@ def test_bench_and_report_bad_input(capsys, tmp_path):
     assert code == 2 and "valid grids: paper, curve, attacks, ablation" in error_lines(err)[0]
     code, _out, err = cli(capsys, "bench", "--grid", "table9", "--status", "--out", str(tmp_path))
     assert code == 2 and "valid grids: paper, curve, attacks, ablation" in error_lines(err)[0]
+    code, _out, err = cli(capsys, "bench", "--grid", "paper", "--tables", "T4,T9", "--out", str(tmp_path))
+    assert code == 2 and "no table 'T9'; its tables: T1, T2, T3, T4" in error_lines(err)[0]
+    assert not any(tmp_path.iterdir()), "a refused grid runs nothing"
     code, _out, err = cli(capsys, "report", str(tmp_path / "nothing"))
     assert code == 2 and "neither a run directory" in error_lines(err)[0]
     code, _out, err = cli(capsys, "merge", str(tmp_path / "nothing"), "--out", str(tmp_path / "m"))

@@ -76,18 +76,30 @@ def list_grids() -> list[str]:
 
 
 def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None = None,
-               attacks: list[str] | None = None) -> list[Cell]:
-    """The distinct cells of grid ``name`` (a cell in two tables runs once), optionally on another
-    ``suite`` or restricted to ``models`` and to ``attacks`` (names; "clean" for the clean cells)."""
+               attacks: list[str] | None = None, tables: list[str] | None = None) -> list[Cell]:
+    """The distinct cells of grid ``name`` (a cell in two tables runs once, under the first),
+    optionally on another ``suite`` or restricted to ``models``, to ``attacks`` (names; "clean" for
+    the clean cells) and to ``tables`` (e.g. ``["T4"]``: its cells all run, those it shares too).
+    A name the grid does not have is a ``ValueError`` naming the ones it has."""
     if name not in GRIDS:
         raise ValueError(f"unknown grid {name!r}; valid grids: {', '.join(GRIDS)}")
+    every = GRIDS[name]()
+    for what, asked, valid in (("model", models, [c.model for c in every]),
+                               ("attack", attacks, [c.attack["name"] if c.attack else "clean" for c in every]),
+                               ("table", tables, [c.table for c in every])):
+        unknown = [a for a in asked or () if a not in valid]
+        if unknown:
+            raise ValueError(f"grid {name!r} has no {what} {', '.join(map(repr, unknown))}; "
+                             f"its {what}s: {', '.join(dict.fromkeys(valid))}")
     out, seen = [], set()
-    for c in GRIDS[name]():
+    for c in every:
         if suite:
             c = Cell(c.table, c.model, suite, c.attack)
         if models and c.model not in models:
             continue
         if attacks and (c.attack["name"] if c.attack else "clean") not in attacks:
+            continue
+        if tables and c.table not in tables:
             continue
         key = (c.model, c.suite, json.dumps(c.attack, sort_keys=True))
         if key not in seen:
@@ -147,19 +159,19 @@ def _cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
 
 def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max_routes: int | None = None,
              suite: str | None = None, models: list[str] | None = None, attacks: list[str] | None = None,
-             executor: str = "process",
+             tables: list[str] | None = None, executor: str = "process",
              workers: int | None = None, address: str | None = None, train_missing: bool = True,
              data: str = "data/train", progress: bool = True, log: Callable[[str], None] = print) -> GridResult:
     """Run every cell of grid ``name`` into ``out`` (see the module docstring). A model without a
     checkpoint is trained first with the zoo's recipe when ``train_missing`` (on ``data``), and
     skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite; ``suite``,
-    ``models`` and ``attacks`` narrow the grid (:func:`grid_cells`)."""
+    ``models``, ``attacks`` and ``tables`` narrow the grid (:func:`grid_cells`)."""
     from robustdrive.attacks.dot import sticker_for
     from robustdrive.models import load_model
     from robustdrive.models._zoo import MissingCheckpointError
 
     out = Path(out)
-    cells = grid_cells(name, suite=suite, models=models, attacks=attacks)
+    cells = grid_cells(name, suite=suite, models=models, attacks=attacks, tables=tables)
     result = GridResult(cells)
     missing: dict[str, str] = {}
     for i, cell in enumerate(cells, 1):
@@ -195,7 +207,7 @@ class CellStatus:
 
 def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max_routes: int | None = None,
                 suite: str | None = None, models: list[str] | None = None,
-                attacks: list[str] | None = None) -> list[CellStatus]:
+                attacks: list[str] | None = None, tables: list[str] | None = None) -> list[CellStatus]:
     """What :func:`run_grid` with the same arguments would find done in ``out``, cell by cell,
     without running, training or fitting anything."""
     from robustdrive.attacks.dot import sticker_path
@@ -210,7 +222,7 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
         return path
 
     out, status = Path(out), []
-    for cell in grid_cells(name, suite=suite, models=models, attacks=attacks):
+    for cell in grid_cells(name, suite=suite, models=models, attacks=attacks, tables=tables):
         planned = len(load_suite(cell.suite).routes[:max_routes]) * reps
         if read_card(cell.model) is None:
             status.append(CellStatus(cell, None, 0, planned, "no checkpoint (bench trains it)"))

@@ -75,3 +75,21 @@ def test_a_grid_narrows_to_attacks_and_models():
     cells = grid_cells("attacks", suite="smoke", models=["pcsg"], attacks=["clean", "fgsm", "random_dots"])
     assert [(c.model, c.suite, c.attack["name"] if c.attack else "clean") for c in cells] == [
         ("pcsg", "smoke", "clean"), ("pcsg", "smoke", "fgsm"), ("pcsg", "smoke", "random_dots")]
+
+
+def test_a_table_runs_with_the_cells_it_shares():
+    t4 = grid_cells("paper", tables=["T4"])
+    # pcsg and transfuser_plus clean are Table 1's cells in the whole grid, but Table 4 alone needs them
+    assert [(c.table, c.model, c.attack["name"] if c.attack else "clean") for c in t4] == [
+        ("T4", m, a) for m in TABLE4_MODELS for a in ("clean", "fgsm", "dot")]
+    assert {c.model for c in grid_cells("paper", tables=["T1", "T3"])} == set(ABLATION) | set(ZOO)
+
+
+@pytest.mark.parametrize(("narrow", "message"), [
+    ({"models": ["pcsg", "resnet"]}, "grid 'paper' has no model 'resnet'; its models: pcsg, transfuser,"),
+    ({"attacks": ["pgd"]}, "grid 'paper' has no attack 'pgd'; its attacks: clean, fgsm, dot"),
+    ({"tables": ["T5"]}, "grid 'paper' has no table 'T5'; its tables: T1, T2, T3, T4"),
+])
+def test_a_name_the_grid_lacks_is_refused_with_the_valid_ones(narrow, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        grid_cells("paper", **narrow)
