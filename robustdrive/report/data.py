@@ -139,8 +139,32 @@ def load_runs(run_dirs: list[str | os.PathLike[str]]) -> Pool:
     for key, m in modes.items():
         if len(m) > 1:
             notes.append(f"{'/'.join(key)} mixes scoring modes {sorted(m)}; scored as {sorted(m)[0]}")
-    results = [r for r, _ in by_id.values()]
-    return Pool(runs, results, {k: len(v) for k, v in planned.items()}, {k: sorted(v)[0] for k, v in modes.items()}, notes)
+    results, left_out = _complete_repetitions([r for r, _ in by_id.values()], planned)
+    return Pool(runs, results, {k: len(v) for k, v in planned.items()}, {k: sorted(v)[0] for k, v in modes.items()},
+                notes + left_out)
+
+
+def _complete_repetitions(results: list[EpisodeResult], planned: dict[GroupKey, set[str]]) -> tuple[list[EpisodeResult], list[str]]:
+    """``results`` without the repetitions that have not finished every planned route, where the
+    group has a repetition that has (a run killed or still going mid-repetition would otherwise
+    enter the tables with its missing routes scored 0), and a note for each left out or kept."""
+    routes: dict[GroupKey, dict[int, set[str]]] = {}
+    for r in results:
+        routes.setdefault(group_key(r), {}).setdefault(r.spec.repetition, set()).add(r.spec.route_id)
+    drop: set[tuple[GroupKey, int]] = set()
+    notes = []
+    for key, by_rep in sorted(routes.items()):
+        n = len(planned[key])
+        partial = {k: len(v) for k, v in sorted(by_rep.items()) if len(v) < n}
+        if not partial:
+            continue
+        what = ", ".join(f"repetition {k} has {m} of {n} routes" for k, m in partial.items())
+        if len(partial) < len(by_rep):
+            drop.update((key, k) for k in partial)
+            notes.append(f"{'/'.join(key)}: {what}; left out until finished (rerun its run to resume)")
+        else:
+            notes.append(f"{'/'.join(key)}: {what} and none is complete; its missing routes score 0, as on the leaderboard")
+    return [r for r in results if (group_key(r), r.spec.repetition) not in drop], notes
 
 
 def episode_cost(results: list[EpisodeResult]) -> tuple[float, int]:

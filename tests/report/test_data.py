@@ -44,3 +44,31 @@ def test_paper_grid_cost_sums_each_table_and_projects_the_whole_one():
 
 def test_paper_grid_cost_is_empty_without_a_paper_cell():
     assert paper_grid_cost(_pool([_episode(m, "clean", None, 0, 5.0, suite="smoke") for m in ZOO])) == []
+
+
+def test_an_unfinished_repetition_is_left_out_while_a_finished_one_exists(expert_run, tmp_path):
+    """A run killed mid-repetition: its finished repetition makes the table, the partial one is
+    noted instead of entering it with its missing route scored 0."""
+    from dataclasses import replace
+
+    from robustdrive.bench.store import ResultStore, read_run
+    from robustdrive.report.data import load_runs, summary_table
+
+    run = read_run(expert_run)
+    rep0, rep1 = sorted(run.results, key=lambda r: r.spec.repetition)
+    other = replace(rep0, spec=replace(rep0.spec, route_id="smoke_01"))  # the same record filed as a second route
+    header = {**run.config, "routes": ["smoke_00", "smoke_01"]}
+    with ResultStore(tmp_path / "killed", header=header) as store:
+        for r in (rep0, other, rep1):
+            store.append(r)
+    pool = load_runs([tmp_path / "killed"])
+    assert sorted((r.spec.route_id, r.spec.repetition) for r in pool.results) == [("smoke_00", 0), ("smoke_01", 0)]
+    assert pool.notes == ["expert/clean/smoke: repetition 1 has 1 of 2 routes; left out until finished (rerun its run to resume)"]
+    row = summary_table(pool).iloc[0]
+    assert (row.reps, row.episodes, row.DS) == (1, 2, pytest.approx(rep0.scores["driving_score"]))
+
+    with ResultStore(tmp_path / "first", header=header) as store:
+        store.append(rep0)
+    pool = load_runs([tmp_path / "first"])
+    assert len(pool.results) == 1 and "none is complete; its missing routes score 0" in pool.notes[0]
+    assert summary_table(pool).iloc[0].DS == pytest.approx(rep0.scores["driving_score"] / 2), "the leaderboard's rule"
