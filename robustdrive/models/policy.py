@@ -62,8 +62,6 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)  # RGB mean of ImageNet, on [0, 1] pixels
 IMAGENET_STD = (0.229, 0.224, 0.225)  # RGB std of ImageNet
 N_COMMANDS = 4  # follow, left, right, straight
 FEATURE_KEYS = ("rgb", "lidar_bev", "speed", "target_point", "command", "prev_control")
-LABEL_KEYS = ("waypoints", "seg_front", "seg_bev", "depth_front", "light_state", "stop_line_x", "stop_sign",
-              "headings", "boxes", "boxes_mask")
 MAX_BOXES = 16  # rows of the ``boxes`` label
 _SENSOR_FLAGS = ("render_camera", "render_lidar", "render_seg_bev")  # SensorConfig fields that do not change the observation
 

@@ -7,7 +7,6 @@ the pooled episodes, writes one PNG and returns its path.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import matplotlib
@@ -173,7 +172,3 @@ def route_map(group: list[EpisodeResult], title: str, path: Path) -> Path:
 def count_positioned_events(group: list[EpisodeResult]) -> int:
     """How many of the group's events the route map can place (for the caption)."""
     return sum(1 for r in group for e in r.events if e.get("type") in EVENT_STYLE and "x" in (e.get("data") or {}))
-
-
-def nan_safe(v: float) -> float:
-    return 0.0 if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)

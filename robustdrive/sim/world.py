@@ -27,7 +27,6 @@ class EgoDynamics:
 
     length_m: float = 4.6
     width_m: float = 2.0
-    height_m: float = 1.5
     max_steer_rad: float = 1.0  # front-wheel angle at steer = 1 (about CARLA's 70 degrees)
     accel_max_mps2: float = 4.0  # at throttle = 1 from standstill
     brake_max_mps2: float = 8.0  # at brake = 1
