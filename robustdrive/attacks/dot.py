@@ -555,6 +555,15 @@ class Dot(Attack):
     def tag(self) -> str:
         return f"dot[{self.config.preset}{',beta' if self.config.optimize_beta else ''}]"
 
+    @property
+    def params(self) -> dict[str, Any]:
+        """The config without the file it was read from once the sticker is inline: the sticker's
+        values are the attack, so a run's identity does not depend on where the checkout lies."""
+        params = super().params
+        if params["sticker"] is not None:
+            del params["path"]
+        return params
+
     def bounds(self, height: int) -> Bounds:
         return dot_bounds(self.config.preset, height, self.config.optimize_beta)
 

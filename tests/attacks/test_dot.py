@@ -258,6 +258,10 @@ def test_save_load_round_trip(fitted, tmp_path):
     assert torch.equal(create_attack("dot", path=str(path)).apply(x), want)
     # the spec alone (inline physical parameters, no file) rebuilds the sticker in another process
     spec = json.loads(json.dumps(dot.to_spec()))
+    moved = tmp_path / "elsewhere" / "lf.json"  # the same sticker in another checkout: the same run identity
+    moved.parent.mkdir()
+    moved.write_bytes(path.read_bytes())
+    assert create_attack("dot", path=str(moved)).to_spec() == create_attack("dot", path=str(path)).to_spec() == spec
     path.unlink()
     assert torch.equal(create_attack(spec["name"], spec["params"]).apply(x), want)
     assert not torch.equal(want, x)
