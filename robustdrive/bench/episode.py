@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from robustdrive.bench.host import host_info
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.scoring import score_route
 
@@ -142,4 +143,5 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
     timings = {"duration_game_s": env.world.time, "duration_system_s": wall, "frames": frames, "policy_s": t_policy,
                "ms_per_frame": 1000.0 * wall / max(frames, 1), "policy_ms_per_frame": 1000.0 * t_policy / max(frames, 1)}
     attack_stats = {"attack": repr(attack), **meter.summary()} if attack is not None else {}
-    return EpisodeResult(spec, "ok", record.to_dict(), scores, [e.to_dict() for e in record.events], attack_stats, timings)
+    return EpisodeResult(spec, "ok", record.to_dict(), scores, [e.to_dict() for e in record.events], attack_stats, timings,
+                         host=host_info())

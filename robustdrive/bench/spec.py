@@ -148,6 +148,7 @@ class EpisodeResult:
     attack_stats: dict[str, Any] = field(default_factory=dict)  # e.g. mean perturbation, steps
     timings: dict[str, Any] = field(default_factory=dict)  # seconds, e.g. {"wall_s": 12.3}
     error: str = ""  # traceback when status == "failed"
+    host: dict[str, Any] = field(default_factory=dict)  # the machine that drove it (bench.host.host_info)
 
     def __post_init__(self) -> None:
         if not isinstance(self.spec, EpisodeSpec):
@@ -191,6 +192,7 @@ class EpisodeResult:
             "attack_stats": self.attack_stats,
             "timings": self.timings,
             "error": self.error,
+            "host": self.host,
         }
 
     @classmethod
@@ -208,4 +210,5 @@ class EpisodeResult:
             attack_stats=dict(data.get("attack_stats") or {}),
             timings=dict(data.get("timings") or {}),
             error=data.get("error", ""),
+            host=dict(data.get("host") or {}),
         )

@@ -16,7 +16,7 @@ import pandas as pd
 from robustdrive.bench.grids import REPS
 from robustdrive.report import claims as claims_mod
 from robustdrive.report import figures, tables
-from robustdrive.report.data import Pool, attack_info, episode_cost, load_runs, paper_grid_cost, summary_table
+from robustdrive.report.data import Pool, attack_info, episode_cost, episode_cpus, load_runs, paper_grid_cost, summary_table
 from robustdrive.report.document import (
     Block,
     Bullets,
@@ -119,14 +119,18 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
     doc.append(Code(command or "(command not recorded)"))
     cost = [episode_cost(r.results) for r in pool.runs]
     total_s, total_frames = sum(c[0] for c in cost), sum(c[1] for c in cost)
-    doc.append(Table(["run directory", "config hash", "model", "attack", "suite", "episodes", "scoring", "frames", "episode time (min)", "ms/frame"],
+    doc.append(Table(["run directory", "config hash", "model", "attack", "suite", "episodes", "scoring", "frames", "episode time (min)", "ms/frame", "CPU"],
                      [[_shown(r.path), r.config_hash, str(r.config.get("model", "")), str(r.config.get("attack", "")),
                        str(r.config.get("suite", "")), str(len(r.results)), str(r.config.get("scoring", "lb1")),
-                       str(frames), f"{seconds / 60:.1f}", f"{1000 * seconds / frames:.1f}" if frames else "n/a"]
+                       str(frames), f"{seconds / 60:.1f}", f"{1000 * seconds / frames:.1f}" if frames else "n/a",
+                       ", ".join(episode_cpus(r.results))]
                       for r, (seconds, frames) in zip(pool.runs, cost)],
                      set(), f"The run directories pooled into this report. Episode time is the sum of the episodes' own wall "
                             f"times ({total_s / 60:.1f} min over {total_frames} frames in all); episodes run side by side "
-                            f"share it, so a grid's wall time is about this sum divided by the processes it ran."))
+                            f"share it, so a grid's wall time is about this sum divided by the processes it ran. CPU is the "
+                            f"SIMD level torch ran the episodes at: a policy's outputs differ at ~1e-7 between levels and a "
+                            f"closed-loop drive amplifies that, so an episode rerun on another kind of CPU is another sample "
+                            f"of the route, not the same drive."))
     grid_cost = paper_grid_cost(pool)
     if grid_cost:
         doc.append(Table(["paper-grid table", "cells run", "episodes", "episode time (min)", "whole table (min, projected)"],

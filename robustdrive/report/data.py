@@ -173,6 +173,12 @@ def episode_cost(results: list[EpisodeResult]) -> tuple[float, int]:
     return sum(float(t.get("duration_system_s", 0.0)) for t in done), sum(int(t.get("frames", 0)) for t in done)
 
 
+def episode_cpus(results: list[EpisodeResult]) -> list[str]:
+    """The SIMD levels (``host.cpu_capability``) the finished episodes ran at, in first-seen order;
+    "unrecorded" for episodes stored before robustdrive recorded it."""
+    return list(dict.fromkeys(str(r.host.get("cpu_capability", "unrecorded")) for r in results if r.ok))
+
+
 @dataclass(frozen=True)
 class TableCost:
     """The compute one table of the ``paper`` grid took in a report's runs."""

@@ -51,6 +51,13 @@ def test_attacked_episode_records_its_statistics(runs):
     assert st["attack_ms_mean"] > 0
 
 
+def test_an_episode_records_the_machine_that_drove_it(runs):
+    for run in runs.values():
+        host = run.results[0].host
+        assert host["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+        assert host["torch"] == torch.__version__ and host["threads"] == 1 and host["cpu"]
+
+
 def test_attacked_run_prints_the_clean_row_beside_it(runs):
     from robustdrive.bench.evaluate import Evaluation, clean_table
 

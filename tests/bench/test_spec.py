@@ -120,10 +120,13 @@ def test_result_round_trip():
         events=[{"type": "COLLISION_PEDESTRIAN", "frame": 120, "position": [3.0, -1.0]}],
         attack_stats={"linf": 0.01},
         timings={"wall_s": 1.25},
+        host={"cpu": "Intel(R) Xeon(R) Processor", "cpu_capability": "AVX512", "torch": "2.13.0+cpu", "threads": 1},
     )
     data = json.loads(json.dumps(result.to_dict()))
     assert data["episode_id"] == SPEC.episode_id
     assert EpisodeResult.from_dict(data) == result
+    before_hosts = {k: v for k, v in data.items() if k != "host"}  # stored before episodes recorded their machine
+    assert EpisodeResult.from_dict(before_hosts).host == {}
     with pytest.raises(ValueError, match="does not match"):
         EpisodeResult.from_dict({**data, "episode_id": "x"})
 

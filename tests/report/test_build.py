@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 
 from robustdrive.bench.aggregate import summarize
 from robustdrive.bench.store import read_run
@@ -267,6 +268,7 @@ def test_the_run_table_states_the_compute_each_run_took(expert_run, tmp_path):
     assert frames > 0 and int(row[7]) == frames
     assert float(row[8]) == pytest.approx(seconds / 60, abs=0.051)
     assert float(row[9]) == pytest.approx(1000 * seconds / frames, abs=0.051)
+    assert row[10] == torch.backends.cpu.get_cpu_capability()
 
 
 def test_an_episode_in_two_run_dirs_is_counted_once_and_noted(expert_run, tmp_path):

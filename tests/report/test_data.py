@@ -8,7 +8,7 @@ import pytest
 
 from robustdrive.bench.grids import TABLE4_MODELS, ZOO
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
-from robustdrive.report.data import Pool, paper_grid_cost
+from robustdrive.report.data import Pool, episode_cpus, paper_grid_cost
 
 FGSM = {"name": "fgsm", "params": {"eps": 0.01}}
 DOT = {"name": "dot", "params": {"path": "robustdrive/attacks/dots/pcsg.safetensors"}}
@@ -40,6 +40,15 @@ def test_paper_grid_cost_sums_each_table_and_projects_the_whole_one():
              for k, (label, atk) in enumerate((("clean", None), ("fgsm@0.01", FGSM), ("dot[pcsg]", DOT)))]
     t4 = {t.table: t for t in paper_grid_cost(_pool(every))}["T4"]
     assert t4.cells_run == 9 and t4.projected_s == pytest.approx(3 * (10 + 20 + 30) * 30), "mean episode x 30 planned, per cell"
+
+
+def test_episode_cpus_lists_each_simd_level_once_and_marks_older_records():
+    avx512, avx2, old = (_episode("pcsg", "clean", None, i, 1.0) for i in range(3))
+    avx512.host["cpu_capability"] = "AVX512"
+    avx2.host["cpu_capability"] = "AVX2"
+    failed = EpisodeResult.failed(avx2.spec, "Traceback ...")
+    assert episode_cpus([avx512, avx2, failed, avx512]) == ["AVX512", "AVX2"]
+    assert episode_cpus([old]) == ["unrecorded"]
 
 
 def test_paper_grid_cost_is_empty_without_a_paper_cell():
