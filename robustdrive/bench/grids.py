@@ -80,7 +80,8 @@ def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None 
     """The distinct cells of grid ``name`` (a cell in two tables runs once, under the first),
     optionally on another ``suite`` or restricted to ``models``, to ``attacks`` (names; "clean" for
     the clean cells) and to ``tables`` (e.g. ``["T4"]``: its cells all run, those it shares too).
-    A name the grid does not have is a ``ValueError`` naming the ones it has."""
+    A name the grid does not have, or names that select no cell together, is a ``ValueError``
+    naming what the grid has."""
     if name not in GRIDS:
         raise ValueError(f"unknown grid {name!r}; valid grids: {', '.join(GRIDS)}")
     every = GRIDS[name]()
@@ -105,6 +106,12 @@ def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None 
         if key not in seen:
             seen.add(key)
             out.append(c)
+    if not out:
+        asked = " and ".join(f"{what} {', '.join(values)}" for what, values in (("model", models), ("attack", attacks), ("table", tables)) if values)
+        theirs = dict.fromkeys(f"{c.attack['name'] if c.attack else 'clean'} on {c.suite} ({c.table})"
+                               for c in every if not models or c.model in models)
+        raise ValueError(f"grid {name!r} has no cell with {asked}; "
+                         f"{'the cells of ' + ', '.join(models) if models else 'its cells'}: {', '.join(theirs)}")
     return out
 
 

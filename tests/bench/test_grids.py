@@ -32,6 +32,14 @@ def test_unknown_grid_names_the_valid_ones():
         grid_cells("table9")
 
 
+def test_names_that_select_no_cell_together_name_the_cells_there_are():
+    # interfuser is a model of the paper grid and dot one of its attacks, but interfuser is not a
+    # Table 4 model: before, the pair gave an empty grid, "0 runs" and exit status 0
+    with pytest.raises(ValueError, match=r"no cell with model interfuser and attack dot; the cells of interfuser: clean on long \(T1\), clean on dense \(T2\)$"):
+        grid_cells("paper", models=["interfuser"], attacks=["dot"])
+    assert [c.model for c in grid_cells("attacks", models=["interfuser"], attacks=["dot"])] == ["interfuser"]
+
+
 def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path, monkeypatch):
     from robustdrive.models._zoo import ZOO_ENV, checkpoint_paths
 
