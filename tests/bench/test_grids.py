@@ -35,7 +35,8 @@ def test_unknown_grid_names_the_valid_ones():
 def test_names_that_select_no_cell_together_name_the_cells_there_are():
     # interfuser is a model of the paper grid and dot one of its attacks, but interfuser is not a
     # Table 4 model: before, the pair gave an empty grid, "0 runs" and exit status 0
-    with pytest.raises(ValueError, match=r"no cell with model interfuser and attack dot; the cells of interfuser: clean on long \(T1\), clean on dense \(T2\)$"):
+    expected = r"no cell with model interfuser and attack dot; the cells of interfuser: clean on long \(T1\), clean on dense \(T2\)$"
+    with pytest.raises(ValueError, match=expected):
         grid_cells("paper", models=["interfuser"], attacks=["dot"])
     assert [c.model for c in grid_cells("attacks", models=["interfuser"], attacks=["dot"])] == ["interfuser"]
 
