@@ -164,14 +164,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
     except (ValueError, ImportError, StoreLockedError) as exc:
         raise UsageError(str(exc)) from None
     for cell, why in res.skipped:
-        print(f"skipped {cell.table} {cell.model} {cell.attack['name'] if cell.attack else 'clean'}: {why}", file=sys.stderr)
+        print(f"skipped {cell.table} {cell.model} {cell.attack_name}: {why}", file=sys.stderr)
     if res.runs and not args.no_report:
         notes = [f"grid {args.grid}: {len(res.cells)} cells, {args.reps} repetition(s)"
                  + (f", tables {args.tables}" if args.tables else "")
                  + (f", models {args.models}" if args.models else "") + (f", attacks {args.attacks}" if args.attacks else "")
                  + (f", the first {args.max_routes} routes of each suite" if args.max_routes else ", every route")
                  + (f", every cell on suite {args.suite}" if args.suite else "")]
-        notes += [f"not run: {c.table} {c.model} {c.attack['name'] if c.attack else 'clean'} ({why})" for c, why in res.skipped]
+        notes += [f"not run: {c.table} {c.model} {c.attack_name} ({why})" for c, why in res.skipped]
         files = _write_report(res.run_dirs, out / "report", title=f"robustdrive bench --grid {args.grid}", notes=notes)
         print(f"report: {files.markdown}, {files.html}, {files.latex}")
     print(f"{len(res.runs)} runs in {out}; {res.failed} failed episodes, {len(res.skipped)} cells skipped")
@@ -188,7 +188,7 @@ def _print_grid_status(args: argparse.Namespace, out: Path, models: list[str] | 
     for st in status:
         c = st.cell
         where = st.run_dir if st.run_dir is not None else st.note
-        print(f"{c.table:<7} {c.model:<18} {c.attack['name'] if c.attack else 'clean':<12} {c.suite:<6} "
+        print(f"{c.table:<7} {c.model:<18} {c.attack_name:<12} {c.suite:<6} "
               f"{st.done:>4}/{st.planned:<4} {where}")
     done, planned = sum(st.done for st in status), sum(st.planned for st in status)
     complete = sum(st.done == st.planned for st in status)

@@ -47,6 +47,11 @@ class Cell:
     suite: str
     attack: dict[str, Any] | None = None  # Attack.to_spec()-like {"name", "params"}; None = clean
 
+    @property
+    def attack_name(self) -> str:
+        """The attack's registry name, "clean" for a clean cell (what ``--attacks`` selects by)."""
+        return self.attack["name"] if self.attack else "clean"
+
 
 def _paper() -> list[Cell]:
     cells = [Cell("T1", m, "long") for m in ZOO] + [Cell("T2", m, "dense") for m in ZOO]
@@ -86,7 +91,7 @@ def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None 
         raise ValueError(f"unknown grid {name!r}; valid grids: {', '.join(GRIDS)}")
     every = GRIDS[name]()
     for what, asked, valid in (("model", models, [c.model for c in every]),
-                               ("attack", attacks, [c.attack["name"] if c.attack else "clean" for c in every]),
+                               ("attack", attacks, [c.attack_name for c in every]),
                                ("table", tables, [c.table for c in every])):
         unknown = [a for a in asked or () if a not in valid]
         if unknown:
@@ -98,7 +103,7 @@ def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None 
             c = Cell(c.table, c.model, suite, c.attack)
         if models and c.model not in models:
             continue
-        if attacks and (c.attack["name"] if c.attack else "clean") not in attacks:
+        if attacks and c.attack_name not in attacks:
             continue
         if tables and c.table not in tables:
             continue
@@ -108,7 +113,7 @@ def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None 
             out.append(c)
     if not out:
         asked = " and ".join(f"{what} {', '.join(values)}" for what, values in (("model", models), ("attack", attacks), ("table", tables)) if values)
-        theirs = dict.fromkeys(f"{c.attack['name'] if c.attack else 'clean'} on {c.suite} ({c.table})"
+        theirs = dict.fromkeys(f"{c.attack_name} on {c.suite} ({c.table})"
                                for c in every if not models or c.model in models)
         raise ValueError(f"grid {name!r} has no cell with {asked}; "
                          f"{'the cells of ' + ', '.join(models) if models else 'its cells'}: {', '.join(theirs)}")
