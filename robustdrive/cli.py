@@ -258,6 +258,7 @@ def _run_evaluation(args: argparse.Namespace, attack, out: str | None) -> int:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
+    from robustdrive.bench.rollout import Rollout
     from robustdrive.models import is_model, list_models, load_model
     from robustdrive.sim.env import TownEnv
     from robustdrive.sim.video import compose_frame, write_video
@@ -273,36 +274,23 @@ def cmd_render(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     attack = _attack_from_args(args) if args.method else None
-    if attack is not None and getattr(policy, "privileged", False):
+    if attack is not None and not policy.attackable:
         raise UsageError(f"model {args.model!r} is privileged and cannot be attacked")
-    config = {"suite": suite.name, "route": route.id, "render_sensors": True}
-    if getattr(policy, "sensors", None) is not None:
-        config["sensors"] = policy.sensors.to_dict()
-    env = TownEnv(config=config)
-    obs, info = env.reset(seed=args.seed)
-    policy.reset(env)
-    if attack is not None:
-        attack.reset(args.seed)
+    rollout = Rollout(policy, 1, attack)
+    env = TownEnv(config={"suite": suite.name, "route": route.id, **rollout.env_config(), "render_sensors": True, "expert_labels": True})
+    slot = rollout.start(0, env, seed=args.seed, attack_seed=args.seed)
     frames = []
     max_frames = int(args.max_seconds * env.config["policy_hz"]) if args.max_seconds else None
     label = f"{args.model} {attack.tag if attack else 'clean'} {route.id}"
-    while True:
-        rgb, predicted = obs["rgb"], None
-        if attack is None and getattr(policy, "privileged", False):
-            control = policy.act(obs, info)
-        else:
-            feats = policy.preprocess(obs)
-            if attack is not None:
-                feats = {**feats, "rgb": attack.perturb(policy, feats, info["privileged"])}
-                rgb = (feats["rgb"][0].permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255).round().astype("uint8")
-            out = policy.plan(feats)
-            predicted = out["waypoints"][0].cpu().numpy()
-            control = policy.control(out, feats)
-        p = info["privileged"]
+    while rollout.live and not (max_frames and len(frames) >= max_frames):
+        obs, p = slot.obs, slot.info["privileged"]
+        plan = rollout.step()
+        seen = plan.seen_rgb
+        rgb = obs["rgb"] if attack is None else (seen[0].permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255).round().astype("uint8")
+        predicted = plan.out["waypoints"][0].cpu().numpy() if "waypoints" in plan.out else None
         frames.append(compose_frame(env, rgb, obs["lidar_bev"], p["seg_bev"], p["expert_waypoints"], title=label, predicted=predicted))
-        obs, _r, terminated, truncated, info = env.step(control)
-        if terminated or truncated or (max_frames and len(frames) >= max_frames):
-            break
+    if slot.error is not None:
+        raise RuntimeError(f"the episode crashed:\n{slot.error}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_video(args.out, frames, fps=env.config["policy_hz"])
     print(f"wrote {args.out}: {len(frames)} frames, {env.world.time:.1f} s of driving, {len(env.events)} infraction events")

@@ -10,7 +10,7 @@ natural corruptions at a severity.
 from __future__ import annotations
 
 from robustdrive.attacks._registry import attack_class, attack_params, create_attack, list_attacks, register_attack
-from robustdrive.attacks.base import Attack
+from robustdrive.attacks.base import Attack, AttackResult, AttackState
 from robustdrive.attacks.losses import LOSSES, WaypointLoss
 
-__all__ = ["LOSSES", "Attack", "WaypointLoss", "attack_class", "attack_params", "create_attack", "list_attacks", "register_attack"]
+__all__ = ["LOSSES", "Attack", "AttackResult", "AttackState", "WaypointLoss", "attack_class", "attack_params", "create_attack", "list_attacks", "register_attack"]

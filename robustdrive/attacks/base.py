@@ -1,10 +1,22 @@
-"""The attack interface (DESIGN §7): a camera attack perturbs ``feats["rgb"]`` of one frame.
+"""The attack interface (DESIGN §7): a camera attack perturbs ``feats["rgb"]`` of a batch of frames.
 
 Attacks are torchattacks-like objects: built from a frozen config (``create_attack(name, **params)``),
 with a readable repr, a short ``tag`` that labels result rows (``fgsm@0.01``) and ``to_spec()`` that
-rebuilds the same attack in a worker process. Per episode the harness calls ``reset(seed)``, then per
-policy step ``perturb(policy, feats, privileged)``; the policy is in eval mode with its weights frozen
-while an attack runs, and the controller is never part of the graph.
+rebuilds the same attack in a worker process. Calling an attack is a template: it freezes the policy
+(eval mode, no weight gradients), runs the attack's ``_perturb`` and restores the policy, and returns
+an :class:`AttackResult` (the image, the clean prediction when it was computed, the objective before
+and after per sample). Nothing is left as state on the attack: the random stream of an episode is an
+:class:`AttackState` the caller keeps, one per batch row, so W episodes attacked in one batch draw
+exactly what each would draw alone.
+
+Examples::
+
+    >>> atk = create_attack("fgsm", eps=0.01)
+    >>> res = atk(policy, feats, info["privileged"])          # AttackResult
+    >>> res.adv.shape, res.objective_before                     # (B, 3, H, W) in [0, 1], (B,)
+    >>> adv = atk.perturb(policy, feats, info["privileged"])    # the image alone
+    >>> states = [atk.new_state(seed) for seed in seeds]        # one random stream per episode
+    >>> res = atk(policy, batch_feats, batch_privileged, states)
 """
 
 from __future__ import annotations
@@ -12,13 +24,55 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 from abc import ABC, abstractmethod
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
 
-from robustdrive.attacks.losses import WaypointLoss
+from robustdrive.attacks.losses import LossContext, WaypointLoss
+
+
+@dataclass
+class AttackState:
+    """One episode's random stream of an attack, and what the attack drew from it once per episode
+    (``memo``: e.g. random_dots' sticker). Seeded from the episode spec, never from global state."""
+
+    generator: torch.Generator
+    memo: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def seeded(cls, seed: int) -> AttackState:
+        return cls(torch.Generator().manual_seed(int(seed) % (2**63)))
+
+
+@dataclass
+class AttackResult:
+    """What one call of an attack produced for a batch of frames."""
+
+    adv: Tensor  # (B, 3, H, W) attacked camera in [0, 1]
+    clean_out: dict[str, Tensor] | None = None  # the policy's outputs on the clean frames, when the attack computed them
+    objective_before: Tensor | None = None  # (B,) the objective at the clean image (or the random start)
+    objective_after: Tensor | None = None  # (B,) the objective at ``adv``, when the attack computed it
+    objective: WaypointLoss | None = None  # the objective a gradient attack ascended
+    ctx: LossContext | None = None  # its reference for these frames
+
+    def row(self, i: int) -> dict[str, Any]:
+        """Sample ``i``'s scalars (objective before / after), for per-episode statistics."""
+        pick = (lambda t: None if t is None else float(t[i]))
+        return {"objective_before": pick(self.objective_before), "objective_after": pick(self.objective_after)}
+
+
+def rand_rows(kind: str, shape: Sequence[int], states: Sequence[AttackState], device: torch.device | str = "cpu") -> Tensor:
+    """A (B, ...) draw of ``torch.rand``/``randn``/``randint(0, 2)`` (``kind``) where row ``i`` comes
+    from ``states[i]``: a row's values do not depend on the rows beside it."""
+    if len(states) != shape[0]:
+        raise ValueError(f"{len(states)} attack states for a batch of {shape[0]}")
+    draw = {"rand": lambda g: torch.rand(tuple(shape[1:]), generator=g),
+            "randn": lambda g: torch.randn(tuple(shape[1:]), generator=g),
+            "sign": lambda g: torch.randint(0, 2, tuple(shape[1:]), generator=g).float() * 2 - 1}[kind]
+    return torch.stack([draw(s.generator) for s in states]).to(device)
 
 
 class Attack(ABC):
@@ -30,12 +84,6 @@ class Attack(ABC):
 
     def __init__(self, config: Any):
         self.config = config
-        self.generator = torch.Generator().manual_seed(0)
-        self.clean_out: dict[str, Tensor] | None = None  # the policy's outputs on the clean frame, when the attack computed them
-        self.loss_before: float | None = None  # the attack objective on the clean frame (or its random start)
-        self.loss_after: float | None = None  # the objective on the returned image, when the attack computed it
-        self.objective: Any = None  # the WaypointLoss of a gradient attack
-        self.ctx: Any = None  # its LossContext for the last frame
 
     @property
     def params(self) -> dict[str, Any]:
@@ -51,17 +99,33 @@ class Attack(ABC):
         """``{"name", "params"}``: what ``create_attack(**)`` needs to rebuild this attack."""
         return {"name": self.name, "params": self.params}
 
-    def reset(self, seed: int) -> None:
-        """Start an episode: reseed the attack's own random stream (the simulator's is separate)."""
-        self.generator = torch.Generator().manual_seed(int(seed) % (2**63))
-        self.clean_out = self.ctx = None
+    def new_state(self, seed: int) -> AttackState:
+        """The random stream of one episode (the simulator's is separate)."""
+        return AttackState.seeded(seed)
+
+    def __call__(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None,
+                 states: Sequence[AttackState] | None = None) -> AttackResult:
+        """Attack a batch of frames: ``feats`` as the policy's ``preprocess`` returns them,
+        ``privileged`` the frames' ground truth (``expert_waypoints`` (B, 4, 2) for the informed
+        objective), ``states`` one random stream per row (default: each row seeded 0)."""
+        b = feats["rgb"].shape[0]
+        states = [self.new_state(0) for _ in range(b)] if states is None else list(states)
+        if len(states) != b:
+            raise ValueError(f"{len(states)} attack states for a batch of {b} frames")
+        with frozen(policy):
+            result = self._perturb(policy, feats, privileged, states)
+        result.adv = result.adv.detach()
+        return result
 
     @abstractmethod
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
-        """The attacked camera image (B, 3, H, W) in [0, 1] for the features of one frame."""
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
+        """The attack proper, called with the policy frozen."""
 
-    def __call__(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
-        return self.perturb(policy, feats, privileged)
+    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None,
+                states: Sequence[AttackState] | None = None) -> Tensor:
+        """The attacked camera image (B, 3, H, W) in [0, 1] alone."""
+        return self(policy, feats, privileged, states).adv
 
     def __repr__(self) -> str:
         args = ", ".join(f"{f.name}={getattr(self.config, f.name)!r}" for f in dataclasses.fields(self.config))
@@ -76,7 +140,7 @@ class GradientAttack(Attack):
 
     def __init__(self, config: Any):
         super().__init__(config)
-        self.objective = WaypointLoss(config.loss, config.target)
+        self.objective = WaypointLoss(config.loss, config.target)  # stateless: built from the config
 
     @property
     def tag_prefix(self) -> str:
@@ -89,9 +153,13 @@ class GradientAttack(Attack):
 
 
 @contextlib.contextmanager
-def frozen(policy: nn.Module) -> Iterator[nn.Module]:
+def frozen(policy: nn.Module | None) -> Iterator[nn.Module | None]:
     """The policy in eval mode with ``requires_grad`` off on every weight, restored afterwards:
-    gradients flow to the input image only."""
+    gradients flow to the input image only. ``None`` (an attack that reads no model: a sticker,
+    noise) passes through."""
+    if policy is None:
+        yield None
+        return
     was_training = policy.training
     flags = [(p, p.requires_grad) for p in policy.parameters()]
     policy.eval()

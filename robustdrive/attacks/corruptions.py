@@ -13,7 +13,7 @@ non-adversarial baselines for the camera. Each is its own attack name.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from robustdrive.attacks._registry import register_attack
-from robustdrive.attacks.base import Attack
+from robustdrive.attacks.base import Attack, AttackResult, AttackState, rand_rows
 
 SEVERITIES = (1, 2, 3, 4, 5)
 REFERENCE_ROWS = 64  # camera rows the blur sigmas are given at, px
@@ -59,9 +59,10 @@ class GaussianNoise(Corruption):
     name = "gaussian_noise"
     levels = (0.04, 0.06, 0.08, 0.09, 0.10)  # sigma in [0, 1] pixel units (ImageNet-C)
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
         x = feats["rgb"].detach()
-        return (x + self.level * torch.randn(x.shape, generator=self.generator).to(x.device)).clamp(0.0, 1.0)
+        return AttackResult((x + self.level * rand_rows("randn", x.shape, states, x.device)).clamp(0.0, 1.0))
 
 
 @register_attack
@@ -69,7 +70,8 @@ class Blur(Corruption):
     name = "blur"
     levels = (0.5, 1.0, 1.5, 2.0, 3.0)  # sigma, px at 64 rows
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
         x = feats["rgb"].detach()
         sigma = self.level * x.shape[-2] / REFERENCE_ROWS
         radius = max(1, math.ceil(3 * sigma))
@@ -78,7 +80,7 @@ class Blur(Corruption):
         k = (k / k.sum()).view(1, 1, 1, -1).repeat(x.shape[1], 1, 1, 1)
         y = F.conv2d(F.pad(x, (radius, radius, 0, 0), mode="replicate"), k, groups=x.shape[1])
         y = F.conv2d(F.pad(y, (0, 0, radius, radius), mode="replicate"), k.transpose(-1, -2), groups=x.shape[1])
-        return y.clamp(0.0, 1.0)
+        return AttackResult(y.clamp(0.0, 1.0))
 
 
 @register_attack
@@ -86,8 +88,9 @@ class Brightness(Corruption):
     name = "brightness"
     levels = (0.1, 0.2, 0.3, 0.4, 0.5)  # added to every channel, [0, 1] pixel units (ImageNet-C)
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
-        return (feats["rgb"].detach() + self.level).clamp(0.0, 1.0)
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
+        return AttackResult((feats["rgb"].detach() + self.level).clamp(0.0, 1.0))
 
 
 @register_attack
@@ -95,10 +98,11 @@ class Contrast(Corruption):
     name = "contrast"
     levels = (0.4, 0.3, 0.2, 0.1, 0.05)  # contrast factor (ImageNet-C)
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
         x = feats["rgb"].detach()
         mean = x.mean(dim=(1, 2, 3), keepdim=True)
-        return ((x - mean) * self.level + mean).clamp(0.0, 1.0)
+        return AttackResult(((x - mean) * self.level + mean).clamp(0.0, 1.0))
 
 
 @register_attack
@@ -106,7 +110,8 @@ class Fog(Corruption):
     name = "fog"
     levels = (200.0, 100.0, 60.0, 40.0, 25.0)  # meteorological visibility, m
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
         x = feats["rgb"].detach()
         depth = None if privileged is None else privileged.get("depth_front")
         if depth is not None:
@@ -116,4 +121,4 @@ class Fog(Corruption):
             rows = torch.linspace(0.0, 1.0, x.shape[-2], dtype=x.dtype, device=x.device)
             d = (self.level * 3 * (1 - rows)).view(1, 1, -1, 1)
         t = torch.exp(-3.0 * d / self.level)
-        return (x * t + FOG_AIRLIGHT * (1 - t)).clamp(0.0, 1.0)
+        return AttackResult((x * t + FOG_AIRLIGHT * (1 - t)).clamp(0.0, 1.0))

@@ -20,7 +20,7 @@ a convex combination, so the image stays in [0, 1] and zero opacity returns it u
   and ``li2019`` (alpha fixed 0.9, r fixed at the same r_max; centres and colours fitted). beta is 2
   unless ``optimize_beta`` (then fitted in [0.5, 2]).
 * ``random_dots`` (:class:`RandomDots`): the control, K dots with parameters uniform within the same
-  bounds, drawn afresh from the attack's generator at every ``reset(seed)``.
+  bounds, drawn once per episode from its random stream (:class:`~robustdrive.attacks.base.AttackState`).
 
 Stickers for the zoo live in ``robustdrive/attacks/dots/<model>.json`` (with a preview PNG and the
 loss curve beside it). :func:`sticker_for` returns the committed one or fits and caches it; fit them
@@ -55,7 +55,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from robustdrive.attacks._registry import register_attack
-from robustdrive.attacks.base import Attack, frozen
+from robustdrive.attacks.base import Attack, AttackResult, AttackState, frozen
 from robustdrive.attacks.losses import LossContext, WaypointLoss
 
 PRESETS = ("pcsg", "li2019")
@@ -578,8 +578,9 @@ class Dot(Attack):
         with torch.no_grad():
             return self.sticker_for_size(*rgb.shape[-2:]).apply(rgb.detach())
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
-        return self.apply(feats["rgb"])
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
+        return AttackResult(self.apply(feats["rgb"]))
 
     def _set_sticker(self, sticker: Sticker) -> None:
         d = sticker.to_dict()
@@ -724,14 +725,10 @@ class Dot(Attack):
 @register_attack
 class RandomDots(Attack):
     """The control: K dots with centres and colours uniform in [0, 1], alpha, r (and beta) uniform
-    in dot's bounds; a new sticker at every ``reset(seed)``, drawn from the attack's generator."""
+    in dot's bounds; one sticker per episode, drawn from the episode's :class:`AttackState`."""
 
     name = "random_dots"
     Config = RandomDotsConfig
-
-    def __init__(self, config: RandomDotsConfig):
-        super().__init__(config)
-        self.sticker: Sticker | None = None
 
     @property
     def tag(self) -> str:
@@ -740,31 +737,30 @@ class RandomDots(Attack):
     def bounds(self, height: int) -> Bounds:
         return dot_bounds(self.config.preset, height, self.config.optimize_beta)
 
-    def reset(self, seed: int) -> None:
-        super().reset(seed)
-        self.sticker = None
+    def sample(self, height: int, width: int, state: AttackState) -> Sticker:
+        """The episode's sticker for an H x W image: drawn from ``state``'s generator on first use,
+        then kept in the state."""
+        key = ("sticker", int(height), int(width))
+        if key not in state.memo:
+            k, b, g = self.config.n_dots, self.bounds(height), state.generator
 
-    def sample(self, height: int, width: int) -> Sticker:
-        """Draw a sticker for an H x W image from the attack's generator (and keep it)."""
-        k, b, g = self.config.n_dots, self.bounds(height), self.generator
+            def uniform(name: str, *shape: int) -> Tensor:
+                lo, hi = b.of(name)
+                return lo + (hi - lo) * torch.rand(*shape, generator=g)
 
-        def uniform(name: str, *shape: int) -> Tensor:
-            lo, hi = b.of(name)
-            return lo + (hi - lo) * torch.rand(*shape, generator=g)
+            state.memo[key] = Sticker((int(height), int(width)), uniform("center", k, 2), uniform("color", k, 3),
+                                      uniform("alpha", k), uniform("radius_px", k), uniform("beta", k))
+        return state.memo[key]
 
-        self.sticker = Sticker((int(height), int(width)), uniform("center", k, 2), uniform("color", k, 3),
-                               uniform("alpha", k), uniform("radius_px", k), uniform("beta", k))
-        return self.sticker
-
-    def apply(self, rgb: Tensor) -> Tensor:
+    def apply(self, rgb: Tensor, states: Sequence[AttackState]) -> Tensor:
+        """Row ``i`` of ``rgb`` (B, 3, H, W) under the sticker of ``states[i]``."""
         h, w = rgb.shape[-2:]
-        if self.sticker is None or self.sticker.image_size != (h, w):
-            self.sample(h, w)
         with torch.no_grad():
-            return self.sticker.apply(rgb.detach())
+            return torch.cat([self.sample(h, w, st).apply(rgb[i : i + 1].detach()) for i, st in enumerate(states)])
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
-        return self.apply(feats["rgb"])
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
+        return AttackResult(self.apply(feats["rgb"], states))
 
 
 # ---------------------------------------------------------------------- controls, plots, the zoo stickers
@@ -777,8 +773,8 @@ def compare(policy: nn.Module, held_out: FrameSet | Mapping[str, Tensor], dot: D
     rnd = RandomDots(RandomDotsConfig(dot.config.n_dots, dot.config.preset, dot.config.optimize_beta))
     randoms = []
     for i in range(n_random):
-        rnd.reset(seed + i)
-        randoms.append(held_out_objective(policy, held_out, rnd.apply, batch))
+        sticker_of_seed = rnd.sample(*held_out.image_size, rnd.new_state(seed + i))
+        randoms.append(held_out_objective(policy, held_out, sticker_of_seed.apply, batch))
     return {"clean": held_out_objective(policy, held_out, None, batch),
             "initial": held_out_objective(policy, held_out, init.apply, batch),
             "fitted": held_out_objective(policy, held_out, dot.apply, batch),

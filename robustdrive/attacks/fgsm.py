@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from torch import Tensor, nn
 
 from robustdrive.attacks._registry import register_attack
-from robustdrive.attacks.base import GradientAttack, check_eps, frozen, input_gradient, project_linf
+from robustdrive.attacks.base import AttackResult, AttackState, GradientAttack, check_eps, input_gradient, project_linf
 from robustdrive.attacks.losses import WaypointLoss
 
 
@@ -33,10 +33,10 @@ class FGSM(GradientAttack):
     name = "fgsm"
     Config = FGSMConfig
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
         x = feats["rgb"].detach()
-        with frozen(policy):
-            ctx = self.ctx = self.objective.prepare(policy, feats, privileged)
-            value, grad, out = input_gradient(policy, feats, x, self.objective, ctx)
-        self.clean_out, self.loss_before, self.loss_after = out, float(value.mean()), None
-        return project_linf(x + self.config.eps * grad.sign(), x, self.config.eps)
+        ctx = self.objective.prepare(policy, feats, privileged)
+        value, grad, out = input_gradient(policy, feats, x, self.objective, ctx)
+        adv = project_linf(x + self.config.eps * grad.sign(), x, self.config.eps)
+        return AttackResult(adv, clean_out=out, objective_before=value, objective=self.objective, ctx=ctx)

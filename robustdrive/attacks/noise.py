@@ -3,15 +3,14 @@ perturbation of the same L-inf size."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import torch
 from torch import Tensor, nn
 
 from robustdrive.attacks._registry import register_attack
-from robustdrive.attacks.base import Attack, check_eps, project_linf
+from robustdrive.attacks.base import Attack, AttackResult, AttackState, check_eps, project_linf, rand_rows
 
 
 @dataclass(frozen=True)
@@ -33,7 +32,8 @@ class Noise(Attack):
     def tag(self) -> str:
         return f"noise@{self.config.eps:g}"
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
         x = feats["rgb"].detach()
-        sign = torch.randint(0, 2, x.shape, generator=self.generator).to(x.device, x.dtype) * 2 - 1
-        return project_linf(x + self.config.eps * sign, x, self.config.eps)
+        sign = rand_rows("sign", x.shape, states, x.device).to(x.dtype)
+        return AttackResult(project_linf(x + self.config.eps * sign, x, self.config.eps))

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,7 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from robustdrive.attacks._registry import register_attack
-from robustdrive.attacks.base import GradientAttack, check_eps, frozen, input_gradient, project_linf
+from robustdrive.attacks.base import AttackResult, AttackState, GradientAttack, check_eps, input_gradient, project_linf, rand_rows
 from robustdrive.attacks.losses import WaypointLoss
 
 
@@ -48,33 +48,32 @@ class PGD(GradientAttack):
     def tag_prefix(self) -> str:
         return f"pgd{self.config.steps}"
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
         c = self.config
         alpha = c.eps / 4 if c.alpha is None else float(c.alpha)
         x = feats["rgb"].detach()
         shape = (-1,) + (1,) * (x.dim() - 1)
         best, best_value = x.clone(), torch.full((x.shape[0],), -torch.inf, device=x.device)
-        first_value = None
-        with frozen(policy):
-            ctx = self.ctx = self.objective.prepare(policy, feats, privileged)
-            for _ in range(c.restarts):
-                x_adv = x
-                if c.random_start:
-                    u = torch.rand(x.shape, generator=self.generator).to(x.device)
-                    x_adv = project_linf(x + (2 * u - 1) * c.eps, x, c.eps)
-                for step in range(c.steps + 1):
-                    if step < c.steps:
-                        value, grad, out = input_gradient(policy, feats, x_adv, self.objective, ctx)
-                    else:
-                        with torch.no_grad():
-                            value = self.objective(policy({**feats, "rgb": x_adv}, aux=False), ctx)
-                    if first_value is None:
-                        first_value = value
-                        self.clean_out = None if c.random_start else out
-                    better = value > best_value
-                    best = torch.where(better.view(shape), x_adv, best)
-                    best_value = torch.where(better, value, best_value)
-                    if step < c.steps:
-                        x_adv = project_linf(x_adv + alpha * grad.sign(), x, c.eps)
-        self.loss_before, self.loss_after = float(first_value.mean()), float(best_value.mean())
-        return best
+        first_value, clean_out = None, None
+        ctx = self.objective.prepare(policy, feats, privileged)
+        for _ in range(c.restarts):
+            x_adv = x
+            if c.random_start:
+                x_adv = project_linf(x + (2 * rand_rows("rand", x.shape, states, x.device) - 1) * c.eps, x, c.eps)
+            for step in range(c.steps + 1):
+                if step < c.steps:
+                    value, grad, out = input_gradient(policy, feats, x_adv, self.objective, ctx)
+                else:
+                    with torch.no_grad():
+                        value = self.objective(policy({**feats, "rgb": x_adv}, aux=False), ctx)
+                if first_value is None:
+                    first_value = value
+                    clean_out = None if c.random_start else out
+                better = value > best_value
+                best = torch.where(better.view(shape), x_adv, best)
+                best_value = torch.where(better, value, best_value)
+                if step < c.steps:
+                    x_adv = project_linf(x_adv + alpha * grad.sign(), x, c.eps)
+        return AttackResult(best, clean_out=clean_out, objective_before=first_value, objective_after=best_value,
+                            objective=self.objective, ctx=ctx)

@@ -3,7 +3,7 @@ eps - alpha. Its random start makes the label-free ``deviation`` loss usable."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,7 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from robustdrive.attacks._registry import register_attack
-from robustdrive.attacks.base import GradientAttack, check_eps, frozen, input_gradient, project_linf
+from robustdrive.attacks.base import AttackResult, AttackState, GradientAttack, check_eps, input_gradient, project_linf, rand_rows
 from robustdrive.attacks.losses import WaypointLoss
 
 
@@ -36,14 +36,14 @@ class RFGSM(GradientAttack):
     name = "rfgsm"
     Config = RFGSMConfig
 
-    def perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None = None) -> Tensor:
+    def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,
+                 states: Sequence[AttackState]) -> AttackResult:
         eps = self.config.eps
         alpha = eps / 2 if self.config.alpha is None else float(self.config.alpha)
         x = feats["rgb"].detach()
-        noise = torch.randn(x.shape, generator=self.generator).to(x.device)
+        noise = rand_rows("randn", x.shape, states, x.device)
         x0 = project_linf(x + alpha * noise.sign(), x, eps)
-        with frozen(policy):
-            ctx = self.ctx = self.objective.prepare(policy, feats, privileged)
-            value, grad, _ = input_gradient(policy, feats, x0, self.objective, ctx)
-        self.clean_out, self.loss_before, self.loss_after = None, float(value.mean()), None
-        return project_linf(x0 + (eps - alpha) * grad.sign(), x, eps)
+        ctx = self.objective.prepare(policy, feats, privileged)
+        value, grad, _ = input_gradient(policy, feats, x0, self.objective, ctx)
+        adv = project_linf(x0 + (eps - alpha) * grad.sign(), x, eps)
+        return AttackResult(adv, objective_before=value, objective=self.objective, ctx=ctx)

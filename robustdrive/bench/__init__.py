@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from robustdrive.bench.episode import run_episode
+from robustdrive.bench.episode import run_episode, run_group
 from robustdrive.bench.executors import (
     EXECUTORS,
+    Each,
     Executor,
     ProcessExecutor,
     RayExecutor,
@@ -13,7 +14,8 @@ from robustdrive.bench.executors import (
     default_workers,
     make_executor,
 )
-from robustdrive.bench.runner import run_specs
+from robustdrive.bench.rollout import FramePlan, Rollout, plan_frame
+from robustdrive.bench.runner import pack_groups, run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, canonical_json, config_hash
 from robustdrive.bench.store import (
     ResultStore,
@@ -26,12 +28,15 @@ from robustdrive.bench.store import (
 
 __all__ = [
     "EXECUTORS",
+    "Each",
     "EpisodeResult",
     "EpisodeSpec",
     "Executor",
+    "FramePlan",
     "ProcessExecutor",
     "RayExecutor",
     "ResultStore",
+    "Rollout",
     "RunConfigMismatch",
     "RunContents",
     "SerialExecutor",
@@ -42,7 +47,10 @@ __all__ = [
     "config_hash",
     "default_workers",
     "make_executor",
+    "pack_groups",
+    "plan_frame",
     "read_run",
     "run_episode",
+    "run_group",
     "run_specs",
 ]

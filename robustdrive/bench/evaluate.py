@@ -10,15 +10,23 @@ from typing import Any
 import pandas as pd
 
 from robustdrive.bench.aggregate import format_table, route_records, summarize
-from robustdrive.bench.episode import run_episode
+from robustdrive.bench.episode import run_group
 from robustdrive.bench.executors import make_executor
 from robustdrive.bench.runner import run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, config_hash
 from robustdrive.bench.store import ResultStore, read_run
 from robustdrive.scoring import MODES, write_leaderboard_json
 
-RUN_FORMAT = 2  # 2: the repetition count left the run identity (a run grows by repetitions)
+RUN_FORMAT = 3  # 2: the repetition count left the run identity; 3: episodes drive in lockstep groups
 CLEAN = "clean"  # the attack label of unattacked episodes
+LOCKSTEP_WIDTH = 10  # most episodes batched together by default (a suite's routes; fewer when the run has fewer)
+TORCH_THREADS = 1  # every executor drives with one torch thread (part of an episode's numerics)
+
+
+def default_lockstep(route_ids: list[str]) -> int:
+    """The default batch width of a run: its number of routes, at most :data:`LOCKSTEP_WIDTH`
+    (a property of the run, not of the executor or the repetition count, so both can change on resume)."""
+    return max(1, min(LOCKSTEP_WIDTH, len(route_ids)))
 
 
 @dataclass
@@ -44,15 +52,17 @@ class Evaluation:
 
 
 def run_config(model: str, suite: str, route_ids: list[str], seed: int, scoring: str,
-               attack: Any = None, model_identity: Mapping[str, str] | None = None) -> dict[str, Any]:
+               attack: Any = None, model_identity: Mapping[str, str] | None = None, lockstep: int | None = None) -> dict[str, Any]:
     """The run header whose hash names and guards a run directory; a clean run's has no attack
     spec. A learned model's identity (weights checksum and card build hash) is part of it, so a
     retrained or reconfigured model gets a new run directory instead of resuming (and reporting)
     the old model's episodes. The repetition count is not: an episode's seed depends on its route
     and repetition index only, so asking for more repetitions extends a run instead of starting
-    a new one."""
+    a new one. The lockstep width (default :func:`default_lockstep`) and the torch thread count
+    are, since an episode's numerics depend on its batch width and slot."""
     config = {"model": model, "attack": attack.tag if attack is not None else CLEAN, "suite": suite, "routes": route_ids,
-              "seed": seed, "scoring": scoring, "format": RUN_FORMAT}
+              "seed": seed, "scoring": scoring, "format": RUN_FORMAT,
+              "lockstep": lockstep or default_lockstep(route_ids), "threads": TORCH_THREADS}
     if model_identity is not None:
         config.update(model_identity)
     if attack is not None:
@@ -73,14 +83,17 @@ def default_run_dir(config: Mapping[str, Any]) -> Path:
 def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: list[str] | None = None, reps: int = 1,
              seed: int = 0, executor: str = "process", workers: int | None = None, address: str | None = None,
              out: str | Path | None = None, scoring: str = "lb1", shard: tuple[int, int] | None = None,
-             progress: bool = True) -> Evaluation:
+             lockstep: int | None = None, progress: bool = True) -> Evaluation:
     """Drive every route of ``suite`` ``reps`` times with ``model`` (under ``attack``: an Attack,
     its ``to_spec()`` dict or None) and score it as the CARLA leaderboard does.
 
     Results go to ``out`` (default ``runs/<model>-<attack>-<suite>-<hash>``) as ``episodes.jsonl``
     (resumable: rerunning skips finished episodes), ``simulation_results.json`` (leaderboard
     layout) and ``summary.csv``. ``shard=(k, n)`` runs every n-th episode from the k-th (0-based),
-    for ``robustdrive merge``. Bad input raises ValueError naming the valid choices.
+    for ``robustdrive merge``. ``lockstep`` is the batch width episodes are driven at (default
+    :func:`default_lockstep`): route ``k`` of repetition ``r`` takes slot ``(r * routes + k) % width``,
+    and its record depends on that layout, not on which episodes share its batch.
+    Bad input raises ValueError naming the valid choices.
     """
     from robustdrive.attacks import Attack, create_attack
     from robustdrive.models import is_model, list_models, load_model
@@ -93,7 +106,7 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
         attack = create_attack(attack["name"], attack.get("params") or {})
     if attack is not None and not isinstance(attack, Attack):
         raise ValueError(f"attack must be an Attack (robustdrive.create_attack), its to_spec() dict or None, got {attack!r}")
-    if attack is not None and getattr(policy, "privileged", False):
+    if attack is not None and not policy.attackable:
         raise ValueError(f"model {model!r} is privileged (it drives on the simulator's state, not the camera) and cannot be "
                          f"attacked; attack a learned model: {', '.join(m for m in list_models() if m != model)}")
     s = load_suite(suite)
@@ -106,21 +119,25 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
         raise ValueError(f"unknown scoring {scoring!r}; valid: {', '.join(MODES)}")
     if shard is not None and not (len(shard) == 2 and 0 <= shard[0] < shard[1]):
         raise ValueError(f"shard must be K/N with 0 <= K < N, got {shard!r}")
+    if lockstep is not None and (isinstance(lockstep, bool) or not isinstance(lockstep, int) or lockstep < 1):
+        raise ValueError(f"lockstep must be a positive integer (episodes batched together), got {lockstep!r}")
     identity = getattr(policy, "identity", None)
-    config = run_config(model, s.name, route_ids, seed, scoring, attack, identity)
+    config = run_config(model, s.name, route_ids, seed, scoring, attack, identity, lockstep)
+    width = config["lockstep"]
     run_hash = config_hash(config)
     run_dir = Path(out) if out else default_run_dir(config)
     index = {r.id: i for i, r in enumerate(s.routes)}
     params: dict[str, Any] = {"env": {"scoring": scoring}}
     if attack is not None:
         params["attack"] = attack.to_spec()
-    specs = [EpisodeSpec(model, config["attack"], s.name, rid, rep, seed, run_hash, {**params, "route_index": index[rid]})
-             for rep in range(reps) for rid in route_ids]
+    specs = [EpisodeSpec(model, config["attack"], s.name, rid, rep, seed, run_hash,
+                         {**params, "route_index": index[rid], "lockstep": {"width": width, "slot": (rep * len(route_ids) + k) % width}})
+             for rep in range(reps) for k, rid in enumerate(route_ids)]
     if shard is not None:
         specs = specs[shard[0]::shard[1]]
     pool = make_executor(executor, workers=workers, address=address)
     with ResultStore(run_dir, header=config) as store:
-        results = run_specs(specs, run_episode, store, pool, progress=progress)
+        results = run_specs(specs, run_group, store, pool, progress=progress)
         stored = sorted(store.results(), key=lambda r: (r.spec.repetition, index[r.spec.route_id]))
     # the directory's files describe every episode in it (a --reps 1 call on a 3-rep run keeps all
     # three in summary.csv); the returned table describes what this call asked for
@@ -128,7 +145,7 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
     table = summarize(results, n_routes=len(route_ids), mode=scoring)
     clean, clean_dir = None, None
     if attack is not None:
-        clean_dir = default_run_dir(run_config(model, s.name, route_ids, seed, scoring, model_identity=identity))
+        clean_dir = default_run_dir(run_config(model, s.name, route_ids, seed, scoring, model_identity=identity, lockstep=width))
         clean = clean_table(clean_dir, n_routes=len(route_ids), mode=scoring, reps=reps)
     return Evaluation(table, results, run_dir, clean, clean_dir if clean is not None else None)
 

@@ -1,12 +1,16 @@
-"""Executors: run an episode function over specs serially, in local processes or on Ray (DESIGN §8).
+"""Executors: run a group function over groups of specs serially, in local processes or on Ray (DESIGN §8).
 
-All three share one interface, :meth:`Executor.map_unordered`, which yields results as episodes
-finish. An exception inside the episode function is caught where the episode ran and becomes an
-``EpisodeResult.failed`` carrying its traceback, so one bad episode never stops a run; a worker
-process that dies outright (segfault, OOM kill, ``os._exit``) fails only the episode it was running.
+The unit of work is a *group*: a tuple of episode specs driven together (the lockstep rollout drives
+a group's episodes in one batch). ``fn(group)`` yields one result per spec as each episode
+finishes; :class:`Each` turns a per-episode function into a group function. All three executors
+share one interface, :meth:`Executor.map_unordered`, which yields results as episodes finish. An
+exception inside ``fn`` is caught where the group ran and fails the group's unfinished episodes with
+its traceback, so one bad group never stops a run; a worker process that dies outright (segfault,
+OOM kill, ``os._exit``) fails only the unfinished episodes of the group it was running.
 
 ``fn`` (and ``initializer``) must be picklable module-level callables: the process and Ray
-executors send them to other interpreters by reference.
+executors send them to other interpreters by reference. Every executor runs ``fn`` with one torch
+thread, so an episode's numerics do not depend on the executor.
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 EXECUTORS = ("serial", "process", "ray")
 
 RunFn = Callable[[EpisodeSpec], EpisodeResult]
+Group = tuple[EpisodeSpec, ...]
+GroupFn = Callable[[Group], Iterable[EpisodeResult]]
 Initializer = Callable[..., Any]
 
 _THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
@@ -57,12 +63,53 @@ def _safe_call(fn: RunFn, spec: EpisodeSpec) -> EpisodeResult:
     return result
 
 
+@dataclass(frozen=True)
+class Each:
+    """A group function that runs a per-episode function on each spec of the group in turn."""
+
+    fn: RunFn
+
+    def __call__(self, group: Group) -> Iterator[EpisodeResult]:
+        for spec in group:
+            yield _safe_call(self.fn, spec)
+
+
+def _safe_run(fn: GroupFn, group: Group) -> Iterator[EpisodeResult]:
+    """Yield ``fn(group)``'s results; an exception, or a result for no unfinished spec of the group,
+    fails the group's unfinished episodes, and a spec ``fn`` left without a result is failed too."""
+    start = time.perf_counter()
+    pending = {spec.episode_id: spec for spec in group}
+    try:
+        for result in fn(group):
+            if not isinstance(result, EpisodeResult) or pending.get(result.episode_id) != result.spec:
+                got = f"a result for {result.spec.episode_id}" if isinstance(result, EpisodeResult) else type(result).__name__
+                raise RuntimeError(f"{getattr(fn, '__qualname__', fn)!s} returned {got}, not a result for an unfinished "
+                                   f"episode of its group")
+            del pending[result.episode_id]
+            yield result
+    except Exception:
+        reason = traceback.format_exc()
+    else:
+        reason = f"{getattr(fn, '__qualname__', fn)!s} returned no result for this episode"
+    for spec in pending.values():
+        yield EpisodeResult.failed(spec, reason, {"wall_s": time.perf_counter() - start})
+
+
+def _set_torch_threads(n: int | None) -> int | None:
+    """Set torch's intra-op threads (where torch is installed) and return the previous count: every
+    executor drives with one thread, so an episode's numerics do not depend on the executor."""
+    if n is None or importlib.util.find_spec("torch") is None:
+        return None
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    return previous
+
+
 def _init_worker(initializer: Initializer | None, initargs: tuple[Any, ...]) -> None:
     """Per-worker set-up: one torch thread (workers already fill the cores), then ``initializer``."""
-    if importlib.util.find_spec("torch") is not None:
-        import torch
-
-        torch.set_num_threads(1)
+    _set_torch_threads(1)
     if initializer is not None:
         initializer(*initargs)
 
@@ -93,13 +140,14 @@ def default_workers() -> int:
 
 
 class Executor(ABC):
-    """Runs an episode function over specs; see the module docstring for the guarantees."""
+    """Runs a group function over groups of specs; see the module docstring for the guarantees."""
 
     name: str
+    workers: int | None = 1  # groups run at once (None: as many as the cluster has CPUs)
 
     @abstractmethod
-    def map_unordered(self, fn: RunFn, specs: Iterable[EpisodeSpec]) -> Iterator[EpisodeResult]:
-        """Yield one result per spec, in completion order."""
+    def map_unordered(self, fn: GroupFn, groups: Iterable[Group]) -> Iterator[EpisodeResult]:
+        """Yield one result per spec of every group, in completion order."""
 
 
 class SerialExecutor(Executor):
@@ -112,12 +160,16 @@ class SerialExecutor(Executor):
         self.initargs = tuple(initargs)
         self._initialized = False
 
-    def map_unordered(self, fn: RunFn, specs: Iterable[EpisodeSpec]) -> Iterator[EpisodeResult]:
+    def map_unordered(self, fn: GroupFn, groups: Iterable[Group]) -> Iterator[EpisodeResult]:
         if not self._initialized and self.initializer is not None:
             self.initializer(*self.initargs)
         self._initialized = True
-        for spec in specs:
-            yield _safe_call(fn, spec)
+        for group in groups:
+            previous = _set_torch_threads(1)
+            try:
+                yield from _safe_run(fn, tuple(group))
+            finally:
+                _set_torch_threads(previous)
 
     def __repr__(self) -> str:
         return "SerialExecutor()"
@@ -125,11 +177,12 @@ class SerialExecutor(Executor):
 
 def _worker_main(
     conn: multiprocessing.connection.Connection,
-    fn: RunFn,
+    fn: GroupFn,
     initializer: Initializer | None,
     initargs: tuple[Any, ...],
 ) -> None:
-    """Worker loop: initialise, say "ready", then run one spec per message until told to stop."""
+    """Worker loop: initialise, say "ready", then run one group per message (a message per finished
+    episode, then "done") until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops the workers
     try:
         _init_worker(initializer, initargs)
@@ -139,47 +192,51 @@ def _worker_main(
     conn.send(("ready", None))
     while True:
         try:
-            spec = conn.recv()
+            group = conn.recv()
         except (EOFError, OSError):  # the parent is gone
             return
-        if spec is None:
+        if group is None:
             return
-        result = _safe_call(fn, spec)
-        try:
-            conn.send(("result", result))
-        except (BrokenPipeError, EOFError, ConnectionError):
-            return
-        except Exception:  # the result itself could not be pickled
-            reason = f"the episode result could not be sent to the parent process:\n{traceback.format_exc()}"
+        for result in _safe_run(fn, group):
             try:
-                conn.send(("result", EpisodeResult.failed(spec, reason, result.timings)))
-            except OSError:
+                conn.send(("result", result))
+            except (BrokenPipeError, EOFError, ConnectionError):
                 return
+            except Exception:  # the result itself could not be pickled
+                reason = f"the episode result could not be sent to the parent process:\n{traceback.format_exc()}"
+                try:
+                    conn.send(("result", EpisodeResult.failed(result.spec, reason, result.timings)))
+                except OSError:
+                    return
+        try:
+            conn.send(("done", None))
+        except OSError:
+            return
 
 
 @dataclass(eq=False)
 class _Worker:
-    """Parent-side handle of one worker process and the spec it is running."""
+    """Parent-side handle of one worker process and the unfinished episodes of its group."""
 
     process: Any  # multiprocessing.context.SpawnProcess
     conn: multiprocessing.connection.Connection
     ready: bool = False
-    spec: EpisodeSpec | None = None
+    group: dict[str, EpisodeSpec] | None = None  # the group's episodes without a result yet; None when idle
     started: float = field(default_factory=time.perf_counter)
 
-    def assign(self, spec: EpisodeSpec) -> bool:
-        """Send ``spec`` to the worker; False if it is already gone (its death is handled by the loop)."""
+    def assign(self, group: Group) -> bool:
+        """Send ``group`` to the worker; False if it is already gone (its death is handled by the loop)."""
         try:
-            self.conn.send(spec)
+            self.conn.send(group)
         except OSError:
             return False
-        self.spec = spec
+        self.group = {spec.episode_id: spec for spec in group}
         self.started = time.perf_counter()
         return True
 
     def stop(self) -> None:
         """Ask an idle worker to exit, terminate a busy one, and reap it."""
-        if self.spec is None and self.process.is_alive():
+        if self.group is None and self.process.is_alive():
             try:
                 self.conn.send(None)
             except OSError:
@@ -209,13 +266,13 @@ def _single_threaded_env() -> Iterator[None]:
 
 
 class ProcessExecutor(Executor):
-    """Runs episodes in ``workers`` spawned processes on this machine, one episode per worker at a time.
+    """Runs groups in ``workers`` spawned processes on this machine, one group per worker at a time.
 
     Spawn (not fork) keeps CUDA and threaded libraries safe. Each worker limits torch (and BLAS) to
     one thread and runs ``initializer(*initargs)`` once, e.g. to load the model. The executor tracks
-    which spec each worker runs, so a worker that dies fails exactly that episode and is replaced,
-    while the other workers carry on (a ``ProcessPoolExecutor`` would break as a whole and lose
-    every episode in flight).
+    which episodes of its group each worker has not finished, so a worker that dies fails exactly
+    those and is replaced, while the other workers carry on (a ``ProcessPoolExecutor`` would break
+    as a whole and lose every episode in flight).
     """
 
     name = "process"
@@ -227,7 +284,7 @@ class ProcessExecutor(Executor):
         self.initializer = initializer
         self.initargs = tuple(initargs)
 
-    def _start(self, ctx: Any, fn: RunFn) -> _Worker:
+    def _start(self, ctx: Any, fn: GroupFn) -> _Worker:
         parent_conn, child_conn = ctx.Pipe(duplex=True)
         process = ctx.Process(
             target=_worker_main,
@@ -240,8 +297,8 @@ class ProcessExecutor(Executor):
         child_conn.close()
         return _Worker(process=process, conn=parent_conn)
 
-    def map_unordered(self, fn: RunFn, specs: Iterable[EpisodeSpec]) -> Iterator[EpisodeResult]:
-        pending = deque(specs)
+    def map_unordered(self, fn: GroupFn, groups: Iterable[Group]) -> Iterator[EpisodeResult]:
+        pending = deque(tuple(g) for g in groups)
         if not pending:
             return
         _check_picklable(fn, "fn")
@@ -251,12 +308,12 @@ class ProcessExecutor(Executor):
         idle_deaths = 0
         try:
             workers.extend(self._start(ctx, fn) for _ in range(min(self.workers, len(pending))))
-            while pending or any(w.spec is not None for w in workers):
+            while pending or any(w.group is not None for w in workers):
                 for w in workers:
-                    if w.ready and w.spec is None and pending:
-                        spec = pending.popleft()
-                        if not w.assign(spec):
-                            pending.appendleft(spec)
+                    if w.ready and w.group is None and pending:
+                        group = pending.popleft()
+                        if not w.assign(group):
+                            pending.appendleft(group)
                 handles = [w.conn for w in workers] + [w.process.sentinel for w in workers]
                 ready = set(multiprocessing.connection.wait(handles))
                 for w in list(workers):
@@ -275,15 +332,19 @@ class ProcessExecutor(Executor):
                         w.ready = True
                     elif kind == "init_error":
                         raise WorkerInitError(f"the worker initializer failed:\n{payload}")
-                    elif kind == "result":
-                        w.spec = None
+                    elif kind == "result" and w.group is not None:
+                        w.group.pop(payload.episode_id, None)
                         yield payload
-                    elif kind == "unreadable" and w.spec is not None:
-                        spec, w.spec = w.spec, None
-                        reason = f"the episode result could not be unpickled in the parent process:\n{payload}"
-                        yield EpisodeResult.failed(spec, reason, {"wall_s": time.perf_counter() - w.started})
+                    elif kind == "done":
+                        w.group = None
+                    elif kind == "unreadable" and w.group is not None:
+                        # which episode it was is unknown: the group's unfinished ones fail, a rerun drives them
+                        reason = f"a result could not be unpickled in the parent process:\n{payload}"
+                        for spec in w.group.values():
+                            yield EpisodeResult.failed(spec, reason, {"wall_s": time.perf_counter() - w.started})
+                        w.group = {}
                     else:
-                        if w.ready and w.spec is None:
+                        if w.ready and w.group is None:
                             idle_deaths += 1
                             if idle_deaths > 3 * self.workers:
                                 raise WorkerInitError("worker processes keep dying while idle; see their output above")
@@ -293,9 +354,9 @@ class ProcessExecutor(Executor):
                 w.stop()
 
     def _replace_dead(
-        self, ctx: Any, fn: RunFn, workers: list[_Worker], w: _Worker, more_work: bool
+        self, ctx: Any, fn: GroupFn, workers: list[_Worker], w: _Worker, more_work: bool
     ) -> Iterator[EpisodeResult]:
-        """Reap a dead worker, fail its episode, and start a replacement if work remains."""
+        """Reap a dead worker, fail its group's unfinished episodes, and start a replacement if work remains."""
         index = workers.index(w)
         w.process.join(timeout=5)
         if w.process.is_alive():  # its pipe broke but the process hangs on: make sure it is gone
@@ -313,9 +374,9 @@ class ProcessExecutor(Executor):
             workers[index] = self._start(ctx, fn)
         else:
             workers.pop(index)
-        if w.spec is not None:
-            reason = f"the worker process (pid {w.process.pid}) died ({exit_text}) while running {w.spec.episode_id}"
-            yield EpisodeResult.failed(w.spec, reason, {"wall_s": time.perf_counter() - w.started})
+        for spec in (w.group or {}).values():
+            reason = f"the worker process (pid {w.process.pid}) died ({exit_text}) while running {spec.episode_id}"
+            yield EpisodeResult.failed(spec, reason, {"wall_s": time.perf_counter() - w.started})
 
     def __repr__(self) -> str:
         return f"ProcessExecutor(workers={self.workers})"
@@ -325,9 +386,9 @@ _RAY_INITIALIZED: set[bytes] = set()
 
 
 def _ray_task(
-    fn: RunFn, spec: EpisodeSpec, initializer: Initializer | None, initargs: tuple[Any, ...]
+    fn: GroupFn, group: Group, initializer: Initializer | None, initargs: tuple[Any, ...]
 ) -> tuple[str, Any]:
-    """Body of one Ray task: initialise this Ray worker process once, then run the episode."""
+    """Body of one Ray task: initialise this Ray worker process once, then run the group."""
     key = pickle.dumps((initializer, initargs))
     if key not in _RAY_INITIALIZED:
         try:
@@ -335,7 +396,7 @@ def _ray_task(
         except BaseException:
             return "init_error", traceback.format_exc()
         _RAY_INITIALIZED.add(key)
-    return "result", _safe_call(fn, spec)
+    return "result", list(_safe_run(fn, group))
 
 
 def _import_ray() -> Any:
@@ -350,7 +411,8 @@ def _import_ray() -> Any:
 
 
 class RayExecutor(Executor):
-    """Runs episodes as Ray tasks (one CPU each) on a local or remote Ray cluster.
+    """Runs groups as Ray tasks (one CPU each) on a local or remote Ray cluster; a group's results
+    arrive together when it finishes.
 
     ``address`` goes to ``ray.init`` (``None``: ``RAY_ADDRESS`` or a new local cluster; ``"auto"``:
     the running cluster). At most ``workers`` episodes run at once (default: the cluster's CPUs).
@@ -374,8 +436,8 @@ class RayExecutor(Executor):
         self.initializer = initializer
         self.initargs = tuple(initargs)
 
-    def map_unordered(self, fn: RunFn, specs: Iterable[EpisodeSpec]) -> Iterator[EpisodeResult]:
-        pending = deque(specs)
+    def map_unordered(self, fn: GroupFn, groups: Iterable[Group]) -> Iterator[EpisodeResult]:
+        pending = deque(tuple(g) for g in groups)
         if not pending:
             return
         ray = _import_ray()
@@ -385,24 +447,25 @@ class RayExecutor(Executor):
             ray.init(address=self.address, ignore_reinit_error=True)
         limit = self.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         task = ray.remote(_ray_task).options(num_cpus=1, max_retries=0)
-        in_flight: dict[Any, tuple[EpisodeSpec, float]] = {}
+        in_flight: dict[Any, tuple[Group, float]] = {}
         try:
             while pending or in_flight:
                 while pending and len(in_flight) < limit:
-                    spec = pending.popleft()
-                    in_flight[task.remote(fn, spec, self.initializer, self.initargs)] = (spec, time.perf_counter())
+                    group = pending.popleft()
+                    in_flight[task.remote(fn, group, self.initializer, self.initargs)] = (group, time.perf_counter())
                 done, _ = ray.wait(list(in_flight), num_returns=1)
                 for ref in done:
-                    spec, started = in_flight.pop(ref)
+                    group, started = in_flight.pop(ref)
                     try:
                         kind, payload = ray.get(ref)
                     except Exception:
-                        reason = f"the Ray task for {spec.episode_id} failed:\n{traceback.format_exc()}"
-                        yield EpisodeResult.failed(spec, reason, {"wall_s": time.perf_counter() - started})
+                        reason = f"the Ray task for {group[0].episode_id} and its group failed:\n{traceback.format_exc()}"
+                        for spec in group:
+                            yield EpisodeResult.failed(spec, reason, {"wall_s": time.perf_counter() - started})
                         continue
                     if kind == "init_error":
                         raise WorkerInitError(f"the worker initializer failed on a Ray worker:\n{payload}")
-                    yield payload
+                    yield from payload
         finally:
             for ref in in_flight:
                 try:

@@ -7,9 +7,42 @@ from collections.abc import Iterable
 
 from tqdm import tqdm
 
-from robustdrive.bench.executors import Executor, RunFn
+from robustdrive.bench.executors import Executor, Group, GroupFn
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.bench.store import ResultStore, RunConfigMismatch
+
+
+def lockstep_layout(spec: EpisodeSpec) -> tuple[int, int]:
+    """(width, slot) of ``spec`` in its lockstep group: ``params["lockstep"]``, or (1, 0) alone."""
+    layout = spec.params.get("lockstep") or {}
+    return int(layout.get("width", 1)), int(layout.get("slot", 0))
+
+
+def pack_groups(specs: list[EpisodeSpec], workers: int = 1) -> list[Group]:
+    """The specs packed into lockstep groups: each group one width, each slot at most once, in spec
+    order (a whole run packs into its planned groups; a resumed one packs its missing episodes into
+    as few groups as their slots allow). While there are fewer groups than ``workers``, the largest
+    group is split in two (its halves keep their width and slots, so every record is unchanged: the
+    idle worker drives a padded batch rather than nothing)."""
+    open_groups: list[tuple[int, dict[int, EpisodeSpec]]] = []
+    for spec in specs:
+        width, slot = lockstep_layout(spec)
+        if not 0 <= slot < width:
+            raise ValueError(f"episode {spec.episode_id} has slot {slot} outside its lockstep width {width}")
+        for w, slots in open_groups:
+            if w == width and slot not in slots and len(slots) < width:
+                slots[slot] = spec
+                break
+        else:
+            open_groups.append((width, {slot: spec}))
+    groups = [tuple(slots[k] for k in sorted(slots)) for _, slots in open_groups]
+    while 0 < len(groups) < workers:
+        largest = max(range(len(groups)), key=lambda i: len(groups[i]))
+        if len(groups[largest]) < 2:
+            break
+        g = groups.pop(largest)
+        groups[largest:largest] = [g[: len(g) // 2 + len(g) % 2], g[len(g) // 2 + len(g) % 2 :]]
+    return groups
 
 
 def _store(store: ResultStore, result: EpisodeResult) -> EpisodeResult:
@@ -27,14 +60,15 @@ def _store(store: ResultStore, result: EpisodeResult) -> EpisodeResult:
 
 def run_specs(
     specs: Iterable[EpisodeSpec],
-    run_fn: RunFn,
+    run_fn: GroupFn,
     store: ResultStore,
     executor: Executor,
     progress: bool = True,
 ) -> list[EpisodeResult]:
     """Run every spec not yet finished in ``store`` and return all results in spec order.
 
-    Episodes already stored with status "ok" are skipped (resume); failed ones are run again.
+    ``run_fn`` drives a group of specs (see :func:`pack_groups`). Episodes already stored with status
+    "ok" are skipped (resume); failed ones are run again.
     Each result is appended to the store as soon as it arrives, so an interrupted run loses at
     most the episodes in flight. A stored episode whose spec differs from the requested one raises
     :class:`RunConfigMismatch` rather than mixing two configurations.
@@ -58,8 +92,9 @@ def run_specs(
     todo = [spec for spec in specs if spec.episode_id not in results]
 
     n_failed = 0
+    groups = pack_groups(todo, executor.workers or 1)
     with tqdm(total=len(specs), initial=len(results), disable=not progress, unit="ep", desc="episodes") as bar:
-        for result in executor.map_unordered(run_fn, todo):
+        for result in executor.map_unordered(run_fn, groups):
             eid = result.episode_id
             if eid not in by_id or eid in results:
                 raise RuntimeError(f"{executor!r} returned an unexpected or repeated result for {eid}")

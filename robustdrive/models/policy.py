@@ -39,9 +39,10 @@ Training labels (the dataset adds them to the features of the same batch; ``loss
 ``preprocess`` accepts one observation of the env (numpy, DESIGN §3: rgb uint8 (H, W, 3),
 command an int) or a batch of them (a leading B on every key), or an already preprocessed batch
 (returned as is, on the policy's device). Driving: ``reset(env)`` at the start of an episode
-(fresh controller, eval mode, sensor check), then ``act(obs, info)`` per policy step. An attack
-that perturbs the features calls ``plan(feats)`` on the attacked features and ``control(out, feats)``
-(``drive`` is both), so the attacked forward pass is the one that drives.
+(fresh controller, eval mode, sensor check), then ``act(obs, info)`` per policy step. Both are the
+single-episode face of the :class:`~robustdrive.models.driver.Driver` protocol the closed-loop rollout
+uses (``start(env)`` per episode, ``preprocess`` and ``plan`` on a batch, the controller per row), so a
+policy has one inference path.
 """
 
 from __future__ import annotations
@@ -66,6 +67,11 @@ MAX_BOXES = 16  # rows of the ``boxes`` label
 _SENSOR_FLAGS = ("render_camera", "render_lidar", "render_seg_bev")  # SensorConfig fields that do not change the observation
 
 
+def output_row(out: Mapping[str, Any], i: int) -> dict[str, np.ndarray]:
+    """Row ``i`` of a batch of outputs as numpy (what a controller reads); scalars are left out."""
+    return {k: v[i].detach().cpu().numpy() for k, v in out.items() if isinstance(v, Tensor) and v.dim() > 0}
+
+
 def _tensor(x: Any) -> Tensor:
     return x if isinstance(x, Tensor) else torch.as_tensor(np.asarray(x))
 
@@ -74,8 +80,7 @@ class DrivingPolicy(nn.Module, ABC):
     """A learned driving policy: sensors -> waypoints (+ auxiliary heads) -> controller -> control."""
 
     family: str = ""
-    needs_sensors = True  # the harness renders the camera and LiDAR for it
-    privileged = False  # it sees only ``obs``, never ``info["privileged"]``
+    attackable = True  # it sees only ``obs`` (never ``info["privileged"]``): the camera can be attacked
 
     def __init__(self, name: str, sensors: SensorConfig, preset: str, config: Any):
         super().__init__()
@@ -142,14 +147,18 @@ class DrivingPolicy(nn.Module, ABC):
         """A fresh controller for one episode."""
 
     # ------------------------------------------------------------------ driving
-    def reset(self, env: Any = None) -> None:
-        """Start an episode: eval mode, a fresh controller, the env's policy period; the env must
-        render the sensors this policy was built for."""
+    def start(self, env: Any = None) -> Controller:
+        """Begin an episode: eval mode, the env's policy period, a check that the env renders the
+        sensors this policy was built for; returns the episode's fresh controller."""
         self.eval()
         if env is not None:
             self.check_sensors(env.sensor_cfg)
             self.control_dt = 1.0 / float(env.config["policy_hz"])
-        self._controller = self.controller()
+        return self.controller()
+
+    def reset(self, env: Any = None) -> None:
+        """Start a single episode driven by :meth:`act` (the rollout calls :meth:`start` per episode)."""
+        self._controller = self.start(env)
 
     def check_sensors(self, sensors: SensorConfig) -> None:
         """Raise a ValueError when ``sensors`` would not produce the observations this policy reads."""
@@ -159,30 +168,18 @@ class DrivingPolicy(nn.Module, ABC):
             raise ValueError(f"policy {self.name!r} needs other sensors than the env renders (fields {diff}); "
                              f"make the env with sensors=policy.sensors")
 
-    def _sample(self, out: Mapping[str, Tensor]) -> dict[str, np.ndarray]:
-        return {k: v[0].detach().cpu().numpy() for k, v in out.items() if isinstance(v, Tensor) and v.dim() > 0}
-
     def plan(self, feats: Mapping[str, Tensor]) -> dict[str, Tensor]:
-        """The outputs for one (possibly perturbed) frame of features, without a graph."""
+        """The outputs for a batch of (possibly perturbed) features, without a graph."""
         with torch.no_grad():
             return self(feats, aux=False)
 
-    def control(self, out: Mapping[str, Tensor], feats: Mapping[str, Tensor]) -> np.ndarray:
-        """Run the episode's controller on the outputs of ``plan``: ``[steer, throttle, brake]``."""
-        if self._controller is None:
-            self._controller = self.controller()
-        speed = float(feats["speed"].reshape(-1)[0])
-        lidar = feats["lidar_bev"][0].detach().cpu().numpy()
-        return self._controller.step(self._sample(out), speed, lidar)
-
-    def drive(self, feats: Mapping[str, Tensor]) -> np.ndarray:
-        """Forward one (possibly perturbed) frame of features and run the controller:
-        ``[steer, throttle, brake]``."""
-        return self.control(self.plan(feats), feats)
-
     def act(self, obs: Mapping[str, Any], info: Mapping[str, Any] | None = None) -> np.ndarray:
-        """One policy step on an env observation (``info`` is not read: the policy is not privileged)."""
-        return self.drive(self.preprocess(obs))
+        """One policy step of the episode begun by :meth:`reset`, on one env observation (``info``
+        is not read: the policy is not privileged): ``[steer, throttle, brake]``."""
+        if self._controller is None:
+            self._controller = self.start()
+        out = self.plan(self.preprocess(obs))
+        return self._controller.step(output_row(out, 0), float(np.asarray(obs["speed"])), np.asarray(obs["lidar_bev"]))
 
     # ------------------------------------------------------------------ description
     def num_parameters(self) -> int:

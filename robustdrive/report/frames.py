@@ -97,7 +97,7 @@ def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DE
 
     The sim is driven by the privileged expert for ``warmup_frames`` policy frames (10 Hz) along
     ``route`` of ``suite``, then the policy sees that frame clean and attacked
-    (``atk.perturb(policy, feats, privileged)``). ``attacks`` holds attack objects, names,
+    (through the rollout's frame pipeline, :func:`~robustdrive.bench.rollout.plan_frame`). ``attacks`` holds attack objects, names,
     ``(name, params)`` pairs or ``{"name", "params"}`` dicts. An attack that cannot be built or
     run gets an empty column saying why (also appended to ``notes``). Raises
     :class:`ExampleFramesUnavailable` when nothing can be shown: ``robustdrive.attacks`` missing,
@@ -109,8 +109,7 @@ def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DE
             import robustdrive.attacks  # noqa: F401
         except ImportError as exc:
             raise ExampleFramesUnavailable(f"robustdrive.attacks is not available ({exc})") from exc
-    import torch
-
+    from robustdrive.bench.rollout import Rollout, plan_frame
     from robustdrive.models import load_model
     from robustdrive.sim.env import TownEnv
     from robustdrive.sim.video import bev_panel
@@ -119,33 +118,27 @@ def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DE
         policy = load_model(model)
     except Exception as exc:  # missing or corrupt checkpoint, unknown model
         raise ExampleFramesUnavailable(f"model {model!r} could not be loaded ({type(exc).__name__}: {exc})") from exc
-    if getattr(policy, "privileged", False) or not hasattr(policy, "preprocess"):
+    if not policy.attackable:
         raise ExampleFramesUnavailable(f"model {model!r} is privileged (no camera input to attack)")
     policy.eval()
     env = TownEnv(config={"suite": suite, "route": route, "sensors": policy.sensors.to_dict()})
-    obs, info = env.reset(seed=seed)
-    for _ in range(warmup_frames):
-        obs, _r, terminated, truncated, info = env.step(env.expert.control(env.expert_plan))
-        if terminated or truncated:
-            break
-    priv = info["privileged"]
+    warmup = Rollout(load_model("expert"), 1)
+    slot = warmup.start(0, env, seed=seed)
+    while warmup.live and warmup.frame < warmup_frames:
+        warmup.step()
+    obs, priv = slot.obs, slot.info["privileged"]
     expert_wp = np.asarray(priv["expert_waypoints"], float)
-    feats = policy.preprocess(obs)
-    with torch.no_grad():
-        clean_wp = policy(feats, aux=False)["waypoints"][0].cpu().numpy()
+    clean_wp = plan_frame(policy, [obs]).out["waypoints"][0].cpu().numpy()
     panels = [_Panel("clean", obs["rgb"], obs["lidar_bev"], priv.get("seg_bev"), clean_wp)]
     for spec in attacks:
         label = spec if isinstance(spec, str) else spec.get("name") if isinstance(spec, dict) else getattr(spec, "__class__", type(spec)).__name__
         try:
             atk = _resolve_attack(spec)
             label = _attack_title(atk)
-            if hasattr(atk, "reset"):
-                atk.reset(seed)  # an attack's own random stream (random starts, noise) starts per episode
-            adv = atk.perturb(policy, feats, priv)
-            adv = adv.detach() if isinstance(adv, torch.Tensor) else torch.as_tensor(np.asarray(adv))
-            with torch.no_grad():
-                wp = policy({**feats, "rgb": adv.to(feats["rgb"].device)}, aux=False)["waypoints"][0].cpu().numpy()
-            linf = float((adv.to(feats["rgb"].device) - feats["rgb"]).abs().max())
+            plan = plan_frame(policy, [obs], [priv], atk, [atk.new_state(seed)])  # the attack's stream as an episode's
+            adv = plan.attack.adv
+            wp = plan.out["waypoints"][0].cpu().numpy()
+            linf = float((adv - plan.feats["rgb"]).abs().max())
             rgb = (adv[0].clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
             panels.append(_Panel(label, rgb, obs["lidar_bev"], priv.get("seg_bev"), wp, f"L-inf {linf:.3f}"))
         except Exception as exc:

@@ -35,7 +35,8 @@ import numpy as np
 from tqdm import tqdm
 
 from robustdrive.bench.episode import worker_policy
-from robustdrive.bench.executors import Executor, make_executor
+from robustdrive.bench.executors import Each, Executor, make_executor
+from robustdrive.bench.rollout import Rollout
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, config_hash
 from robustdrive.models._zoo import file_sha256
 from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
@@ -230,13 +231,12 @@ def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
     from robustdrive.sim.env import TownEnv
 
     p = spec.params
-    learner = None if spec.model == "expert" else worker_policy(spec.model)
-    noise = float(p["noise"]) if learner is None else 0.0
+    learner = spec.model != "expert"
+    noise = float(p["noise"]) if not learner else 0.0
     env = TownEnv(config={"suite": spec.suite, "route": spec.route_id, "render_sensors": True, "sensors": p["sensors"],
                           "traffic": p["traffic"], "expert": {"steer_noise": noise}})
-    obs, info = env.reset(seed=spec.rng_seed)
-    if learner is not None:
-        learner.reset(env)
+    rollout = Rollout(worker_policy(spec.model), 1)
+    slot = rollout.start(0, env, spec.rng_seed)
     hold = env.config["physics_hz"] // env.config["policy_hz"]
     step = round(WAYPOINT_DT_S * env.config["policy_hz"])
     cap, every = int(p["cap"]), int(p["every"])
@@ -245,26 +245,28 @@ def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
     kept: dict[int, dict[str, np.ndarray]] = {}
     complete = False
     for k in count():
+        obs, info = slot.obs, slot.info
         poses.append(info["privileged"]["ego_pose"])
         if k % every == 0 and len(kept) < cap:
             kept[k] = _frame(obs, info)
-            if learner is not None:
+            if learner:
                 kept[k]["waypoints"] = kept[k]["expert_waypoints"].copy()
                 kept[k]["headings"] = np.array(info["privileged"]["expert_headings"], np.float32)
         if k >= last_needed:
             break
-        control = env.expert.control(env.expert_plan) if learner is None else learner.act(obs, info)
-        obs, _reward, terminated, truncated, info = env.step(control)
-        if terminated or truncated:
+        rollout.step()
+        if slot.error is not None:
+            raise RuntimeError(f"the collection episode crashed:\n{slot.error}")
+        if slot.done:
             complete = True
-            if info["frame"] == (k + 1) * hold:  # not when the episode ended inside a control hold (off the grid)
-                poses.append(info["privileged"]["ego_pose"])
+            if slot.info["frame"] == (k + 1) * hold:  # not when the episode ended inside a control hold (off the grid)
+                poses.append(slot.info["privileged"]["ego_pose"])
             break
     pose_arr = np.array(poses, np.float64)
     frames = []
     for k, fr in kept.items():
         if k + step * N_WAYPOINTS < len(pose_arr):
-            if learner is None:
+            if not learner:
                 fr["waypoints"], fr["headings"] = future_labels(pose_arr, k, step)
             frames.append(fr)
     if not frames:
@@ -396,7 +398,7 @@ def _collect(cfg: CollectConfig, root: Path, route_ids: list[str], identity: dic
                     break
                 if key not in skip and not _usable(known.get(key), need, cfg.shard_frames):
                     wave.append(EpisodeSpec(cfg.driver or "expert", "clean", cfg.suite, key[0], key[1], cfg.seed, chash, {**params, "cap": cap}))
-            for result in pool.map_unordered(collect_shard, wave):
+            for result in pool.map_unordered(Each(collect_shard), [(spec,) for spec in wave]):
                 key = (result.spec.route_id, result.spec.repetition)
                 if result.ok:
                     known[key] = read_meta(root / SHARD_DIR / shard_name(*key))

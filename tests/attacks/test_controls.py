@@ -13,7 +13,6 @@ from ._frames import real_frame
 def test_noise_moves_every_pixel_by_eps_or_hits_the_bounds():
     policy, feats, priv = real_frame()
     atk = create_attack("noise", eps=0.02)
-    atk.reset(0)
     x = feats["rgb"]
     d = (atk.perturb(policy, feats, priv) - x).abs()
     interior = (x > 0.02) & (x < 0.98)
@@ -24,10 +23,19 @@ def test_noise_moves_every_pixel_by_eps_or_hits_the_bounds():
 def test_noise_is_reproducible_per_episode_seed():
     policy, feats, priv = real_frame()
     atk = create_attack("noise")
-    atk.reset(5)
-    a = atk.perturb(policy, feats, priv)
-    atk.reset(5)
-    assert torch.equal(a, atk.perturb(policy, feats, priv))
+    a = atk.perturb(policy, feats, priv, [atk.new_state(5)])
+    assert torch.equal(a, atk.perturb(policy, feats, priv, [atk.new_state(5)]))
+    assert not torch.equal(a, atk.perturb(policy, feats, priv, [atk.new_state(6)]))
+
+
+def test_a_batch_row_draws_what_its_episode_draws_alone():
+    """Lockstep: row i of a batch attacked with state i equals the frame attacked alone with that state."""
+    policy, feats, priv = real_frame()
+    atk = create_attack("noise")
+    batch = {k: torch.cat([v, v, v]) for k, v in feats.items()}
+    rows = atk.perturb(policy, batch, None, [atk.new_state(s) for s in (1, 2, 3)])
+    alone = atk.perturb(policy, feats, priv, [atk.new_state(2)])
+    assert torch.equal(rows[1:2], alone) and not torch.equal(rows[0:1], alone)
 
 
 @pytest.mark.parametrize("name", ["gaussian_noise", "blur", "brightness", "contrast", "fog"])
@@ -36,7 +44,6 @@ def test_corruptions_get_stronger_with_severity_and_stay_in_range(name):
     dist = []
     for s in (1, 5):
         atk = create_attack(name, severity=s)
-        atk.reset(0)
         y = atk.perturb(policy, feats, priv)
         assert y.shape == feats["rgb"].shape and y.min() >= 0 and y.max() <= 1
         dist.append(float((y - feats["rgb"]).abs().mean()))

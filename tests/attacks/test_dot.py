@@ -95,9 +95,8 @@ def test_output_stays_in_unit_interval(preset, beta):
     rnd = create_attack("random_dots", preset=preset, optimize_beta=beta)
     g = torch.Generator().manual_seed(0)
     for seed in range(5):
-        rnd.reset(seed)
         for x in (torch.zeros(1, 3, H, W), torch.ones(1, 3, H, W), torch.rand(2, 3, H, W, generator=g)):
-            y = rnd.perturb(None, {"rgb": x})
+            y = rnd.perturb(None, {"rgb": x}, states=[rnd.new_state(seed) for _ in range(len(x))])
             assert y.shape == x.shape and float(y.min()) >= 0.0 and float(y.max()) <= 1.0
     y = create_attack("dot", preset=preset, optimize_beta=beta).apply(torch.ones(1, 3, H, W))
     assert float(y.min()) >= 0.0 and float(y.max()) <= 1.0
@@ -153,24 +152,20 @@ def test_random_dots_respect_bounds_and_are_reproducible_per_seed():
         rnd = create_attack("random_dots", preset=preset, optimize_beta=beta)
         b = dot_bounds(preset, H, beta)
         for seed in range(20):
-            rnd.reset(seed)
-            s = rnd.sample(H, W)
+            s = rnd.sample(H, W, rnd.new_state(seed))
             s.check(b)
         if preset == "li2019":
             assert torch.all(s.alpha == 0.9) and torch.all(s.radius_px == 10.0)
     rnd = RandomDots(RandomDots.Config())
     x = torch.rand(1, 3, H, W, generator=torch.Generator().manual_seed(0))
-    rnd.reset(7)
-    a1, s1 = rnd.perturb(None, {"rgb": x}), rnd.sticker.to_dict()
-    rnd.perturb(None, {"rgb": x})  # the same sticker for the whole episode
-    assert rnd.sticker.to_dict() == s1
-    rnd.reset(8)
-    assert rnd.sample(H, W).to_dict() != s1
-    rnd.reset(7)
-    assert torch.equal(rnd.perturb(None, {"rgb": x}), a1) and rnd.sticker.to_dict() == s1
+    episode = rnd.new_state(7)
+    a1 = rnd.perturb(None, {"rgb": x}, states=[episode])
+    s1 = rnd.sample(H, W, episode).to_dict()
+    assert torch.equal(rnd.perturb(None, {"rgb": x}, states=[episode]), a1)  # the same sticker for the whole episode
+    assert rnd.sample(H, W, rnd.new_state(8)).to_dict() != s1
+    assert rnd.sample(H, W, rnd.new_state(7)).to_dict() == s1
     other = create_attack(**rnd.to_spec())
-    other.reset(7)
-    assert torch.equal(other.perturb(None, {"rgb": x}), a1)
+    assert torch.equal(other.perturb(None, {"rgb": x}, states=[other.new_state(7)]), a1)
 
 
 # ---------------------------------------------------------------------- fitting on real frames

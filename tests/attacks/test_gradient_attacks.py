@@ -63,7 +63,6 @@ def test_deviation_has_zero_gradient_at_the_clean_image_and_rfgsm_moves_it():
     (grad,) = torch.autograd.grad(loss(policy({**feats, "rgb": x}), ctx).sum(), x)
     assert float(grad.abs().max()) == 0.0
     atk = create_attack("rfgsm", eps=0.02, loss="deviation")
-    atk.reset(0)
     adv = atk.perturb(policy, clone(feats), priv)
     assert 0 < float((adv - feats["rgb"]).abs().max()) <= 0.02 + 1e-6
     with torch.no_grad():
@@ -73,14 +72,14 @@ def test_deviation_has_zero_gradient_at_the_clean_image_and_rfgsm_moves_it():
 def test_pgd_stays_in_the_ball_and_beats_fgsm_and_its_start():
     policy, feats, priv = real_frame()
     pgd = create_attack("pgd", eps=0.01, steps=5)
-    pgd.reset(0)
-    adv = pgd.perturb(policy, clone(feats), priv)
+    res = pgd(policy, clone(feats), priv)
+    adv, before, after = res.adv, float(res.objective_before), float(res.objective_after)
     assert float((adv - feats["rgb"]).abs().max()) <= 0.01 + 1e-6
     assert adv.min() >= 0 and adv.max() <= 1
-    assert pgd.loss_after >= pgd.loss_before
-    assert pgd.loss_after == pytest.approx(expert_l1(policy, feats, priv, adv), rel=1e-5)
+    assert after >= before
+    assert after == pytest.approx(expert_l1(policy, feats, priv, adv), rel=1e-5)
     fgsm = create_attack("fgsm", eps=0.01).perturb(policy, clone(feats), priv)
-    assert pgd.loss_after >= expert_l1(policy, feats, priv, fgsm) - 1e-6
+    assert after >= expert_l1(policy, feats, priv, fgsm) - 1e-6
 
 
 def test_pgd_random_start_is_reproducible_per_seed():
@@ -88,8 +87,7 @@ def test_pgd_random_start_is_reproducible_per_seed():
     pgd = create_attack("pgd", eps=0.01, steps=2)
     runs = []
     for seed in (3, 3, 4):
-        pgd.reset(seed)
-        runs.append(pgd.perturb(policy, clone(feats), priv))
+        runs.append(pgd.perturb(policy, clone(feats), priv, [pgd.new_state(seed)]))
     assert torch.equal(runs[0], runs[1])
     assert not torch.equal(runs[0], runs[2])
 

@@ -6,7 +6,7 @@ import sys
 
 from _dummy import make_specs, run_ok
 
-from robustdrive.bench import ResultStore, SerialExecutor, run_specs
+from robustdrive.bench import Each, ResultStore, SerialExecutor, run_specs
 
 ROUTES = [f"r{i}" for i in range(10)]
 REPS = 3
@@ -20,4 +20,4 @@ def specs(sleep_s: float):
 if __name__ == "__main__":
     run_dir, sleep_s = sys.argv[1], float(sys.argv[2])
     with ResultStore(run_dir, HEADER) as store:
-        run_specs(specs(sleep_s), run_ok, store, SerialExecutor(), progress=False)
+        run_specs(specs(sleep_s), Each(run_ok), store, SerialExecutor(), progress=False)

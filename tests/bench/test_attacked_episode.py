@@ -78,24 +78,24 @@ def test_a_privileged_model_cannot_be_attacked(tmp_path):
 
 
 def test_the_meter_pays_a_clean_forward_only_every_tenth_frame_for_a_non_gradient_attack():
-    from robustdrive.bench.episode import AttackMeter
-    from tests.attacks._frames import real_frame
+    from robustdrive.bench.rollout import Rollout
+    from robustdrive.models import load_model
+    from robustdrive.sim.env import TownEnv
 
-    policy, feats, privileged = real_frame()
+    policy = load_model(MODEL)
+    attack = create_attack("noise", eps=0.02)
+    rollout = Rollout(policy, 2, attack)
+    rollout.start(1, TownEnv(config={"suite": "smoke", "route": 0, **rollout.env_config()}), seed=0, attack_seed=0)
     calls = []
     plan = policy.plan
     policy.plan = lambda f: calls.append(1) or plan(f)
     try:
-        attack = create_attack("noise", eps=0.02)
-        attack.reset(0)
-        meter = AttackMeter(reference_every=10)
         for _ in range(25):
-            adv = attack.perturb(policy, feats, privileged)
-            meter.add(policy, attack, feats, plan({**feats, "rgb": adv}), adv, privileged, 0.001)
+            rollout.step()
     finally:
         del policy.plan
-    st = meter.summary()
-    assert len(calls) == 3 and st["frames"] == 25 and st["reference_frames"] == 3
+    st = rollout.slots[1].meter.summary()
+    assert len(calls) == 25 + 3 and st["frames"] == 25 and st["reference_frames"] == 3  # 25 driving plans, 3 clean references
     assert st["linf_max"] == pytest.approx(0.02, abs=1e-6) and st["waypoint_deviation_m_mean"] > 0
 
 

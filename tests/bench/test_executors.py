@@ -6,6 +6,7 @@ import types
 import pytest
 
 from robustdrive.bench import (
+    Each,
     EXECUTORS,
     ProcessExecutor,
     RayExecutor,
@@ -30,7 +31,7 @@ def process_run(tmp_path_factory):
     executor = ProcessExecutor(2, initializer=_dummy.set_marker, initargs=("init-ok",))
     run_dir = tmp_path_factory.mktemp("process-run")
     with ResultStore(run_dir, {"test": "process"}) as store:
-        results = run_specs(SPECS, _dummy.run_exiting, store, executor, progress=False)
+        results = run_specs(SPECS, Each(_dummy.run_exiting), store, executor, progress=False)
     return results, run_dir
 
 
@@ -47,7 +48,7 @@ def test_process_run_completes_in_spec_order(process_run):
 
 def test_serial_and_process_give_identical_results(process_run):
     process = _by_id(process_run[0])
-    serial = _by_id(SerialExecutor().map_unordered(_dummy.run_raising, SERIAL_SAFE))
+    serial = _by_id(SerialExecutor().map_unordered(Each(_dummy.run_raising), [(s,) for s in SERIAL_SAFE]))
     assert serial.keys() == {s.episode_id for s in SERIAL_SAFE}
     for eid, result in serial.items():
         assert process[eid].status == result.status
@@ -85,33 +86,33 @@ def test_workers_are_initialised_single_threaded(process_run):
 
 
 def test_serial_catches_exceptions_and_bad_returns():
-    (raised,) = SerialExecutor().map_unordered(_dummy.run_raising, make_specs([RAISE_ROUTE], 1))
+    (raised,) = SerialExecutor().map_unordered(Each(_dummy.run_raising), [(s,) for s in make_specs([RAISE_ROUTE], 1)])
     assert not raised.ok and "boom" in raised.error
-    (bad,) = SerialExecutor().map_unordered(_dummy.run_bad_return, make_specs(["r0"], 1))
+    (bad,) = SerialExecutor().map_unordered(Each(_dummy.run_bad_return), [(s,) for s in make_specs(["r0"], 1)])
     assert not bad.ok and "returned int" in bad.error
 
 
 def test_serial_runs_initializer_once():
     calls = []
     executor = SerialExecutor(initializer=calls.append, initargs=("x",))
-    list(executor.map_unordered(_dummy.run_ok, make_specs(["r0", "r1"], 1)))
-    list(executor.map_unordered(_dummy.run_ok, make_specs(["r2"], 1)))
+    list(executor.map_unordered(Each(_dummy.run_ok), [(s,) for s in make_specs(["r0", "r1"], 1)]))
+    list(executor.map_unordered(Each(_dummy.run_ok), [(s,) for s in make_specs(["r2"], 1)]))
     assert calls == ["x"]
 
 
 def test_process_rejects_unpicklable_fn():
     with pytest.raises(TypeError, match="picklable module-level callable"):
-        next(ProcessExecutor(1).map_unordered(lambda spec: spec, make_specs(["r0"], 1)))
+        next(ProcessExecutor(1).map_unordered(Each(lambda spec: spec), [(s,) for s in make_specs(["r0"], 1)]))
 
 
 def test_process_initializer_failure_stops_the_run():
     executor = ProcessExecutor(1, initializer=_dummy.failing_initializer)
     with pytest.raises(WorkerInitError, match="cannot load the model"):
-        list(executor.map_unordered(_dummy.run_ok, make_specs(["r0"], 1)))
+        list(executor.map_unordered(Each(_dummy.run_ok), [(s,) for s in make_specs(["r0"], 1)]))
 
 
 def test_empty_spec_list_starts_nothing():
-    assert list(ProcessExecutor(2).map_unordered(_dummy.run_ok, [])) == []
+    assert list(ProcessExecutor(2).map_unordered(Each(_dummy.run_ok), [(s,) for s in []])) == []
 
 
 def test_make_executor():
@@ -131,7 +132,7 @@ def test_make_executor():
 def test_ray_missing_gives_install_hint(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` raise ImportError
     with pytest.raises(ImportError, match=r"pip install robustdrive\[ray\]"):
-        next(RayExecutor().map_unordered(_dummy.run_ok, make_specs(["r0"], 1)))
+        next(RayExecutor().map_unordered(Each(_dummy.run_ok), [(s,) for s in make_specs(["r0"], 1)]))
 
 
 def _fake_ray(crash_route: str):
@@ -158,7 +159,7 @@ def _fake_ray(crash_route: str):
 
     def get(ref):
         state["in_flight"] -= 1
-        if ref.args[1].route_id == crash_route:
+        if ref.args[1][0].route_id == crash_route:
             raise RuntimeError("WorkerCrashedError: the worker died unexpectedly")
         return ref.fn(*ref.args)
 
@@ -184,7 +185,7 @@ def test_ray_executor_with_a_stand_in(monkeypatch, request):
     request.addfinalizer(lambda: torch.set_num_threads(threads))
     specs = make_specs(["r0", "r1", RAISE_ROUTE, "r2"], 2)
     executor = RayExecutor(address="auto", initializer=_dummy.set_marker, initargs=("ray-init",))
-    results = _by_id(executor.map_unordered(_dummy.run_raising, specs))
+    results = _by_id(executor.map_unordered(Each(_dummy.run_raising), [(s,) for s in specs]))
     assert results.keys() == {s.episode_id for s in specs}
     assert state["init"] == {"address": "auto"}
     assert state["options"] == {"num_cpus": 1, "max_retries": 0}

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from robustdrive.bench import (
+    Each,
     EpisodeResult,
     ResultStore,
     RunConfigMismatch,
@@ -40,27 +41,27 @@ class _Counting:
 def test_resume_skips_done_episodes(tmp_path):
     specs = make_specs(["r0", "r1", "r2"], 2)
     with ResultStore(tmp_path, HEADER) as store:
-        first = run_specs(specs[:4], _dummy.run_ok, store, SerialExecutor(), progress=False)
+        first = run_specs(specs[:4], Each(_dummy.run_ok), store, SerialExecutor(), progress=False)
     counting = _Counting(_dummy.run_ok)
     with ResultStore(tmp_path, HEADER) as store:
-        results = run_specs(specs, counting, store, SerialExecutor(), progress=False)
+        results = run_specs(specs, Each(counting), store, SerialExecutor(), progress=False)
     assert counting.ran == [s.episode_id for s in specs[4:]]
     assert results[:4] == first
     assert [r.episode_id for r in results] == [s.episode_id for s in specs]
     counting.ran.clear()
     with ResultStore(tmp_path, HEADER) as store:
-        assert run_specs(specs, counting, store, SerialExecutor(), progress=False) == results
+        assert run_specs(specs, Each(counting), store, SerialExecutor(), progress=False) == results
     assert counting.ran == []
 
 
 def test_failed_episodes_are_retried_on_resume(tmp_path):
     specs = make_specs(["r0", RAISE_ROUTE], 1)
     with ResultStore(tmp_path, HEADER) as store:
-        first = run_specs(specs, _dummy.run_raising, store, SerialExecutor(), progress=False)
+        first = run_specs(specs, Each(_dummy.run_raising), store, SerialExecutor(), progress=False)
     assert [r.status for r in first] == ["ok", "failed"]
     counting = _Counting(_dummy.run_ok)
     with ResultStore(tmp_path, HEADER) as store:
-        second = run_specs(specs, counting, store, SerialExecutor(), progress=False)
+        second = run_specs(specs, Each(counting), store, SerialExecutor(), progress=False)
         assert store.done_ids() == {s.episode_id for s in specs}
     assert counting.ran == [specs[1].episode_id]
     assert [r.status for r in second] == ["ok", "ok"]
@@ -69,17 +70,17 @@ def test_failed_episodes_are_retried_on_resume(tmp_path):
 def test_resume_with_a_different_spec_is_refused(tmp_path):
     specs = make_specs(["r0"], 1)
     with ResultStore(tmp_path, HEADER) as store:
-        run_specs(specs, _dummy.run_ok, store, SerialExecutor(), progress=False)
+        run_specs(specs, Each(_dummy.run_ok), store, SerialExecutor(), progress=False)
     with ResultStore(tmp_path, HEADER) as store:
         with pytest.raises(RunConfigMismatch, match="different spec|--out"):
-            run_specs(make_specs(["r0"], 1, seed=5), _dummy.run_ok, store, SerialExecutor(), progress=False)
+            run_specs(make_specs(["r0"], 1, seed=5), Each(_dummy.run_ok), store, SerialExecutor(), progress=False)
 
 
 def test_duplicate_episode_ids_are_refused(tmp_path):
     specs = make_specs(["r0"], 1)
     with ResultStore(tmp_path, HEADER) as store:
         with pytest.raises(ValueError, match="duplicate episode id"):
-            run_specs(specs + specs, _dummy.run_ok, store, SerialExecutor(), progress=False)
+            run_specs(specs + specs, Each(_dummy.run_ok), store, SerialExecutor(), progress=False)
 
 
 def test_unserialisable_result_is_stored_as_failed(tmp_path):
@@ -87,7 +88,7 @@ def test_unserialisable_result_is_stored_as_failed(tmp_path):
         return EpisodeResult(spec, "ok", None, {"x": object()}, timings={"wall_s": 1.0})
 
     with ResultStore(tmp_path, HEADER) as store:
-        (result,) = run_specs(make_specs(["r0"], 1), unserialisable, store, SerialExecutor(), progress=False)
+        (result,) = run_specs(make_specs(["r0"], 1), Each(unserialisable), store, SerialExecutor(), progress=False)
     assert not result.ok and "could not be stored as JSON" in result.error
     assert result.timings == {"wall_s": 1.0}
     with ResultStore(tmp_path, HEADER) as store:

@@ -1,0 +1,117 @@
+"""Closed-loop throughput: frames/s of the long suite's routes driven one episode at a time
+(lockstep width 1, the per-episode path) against all of them in lockstep (width W), per model and
+attack, in one run, with a per-part profile of a frame (simulator, sensors, criteria, expert plan,
+policy, attack, controller). One torch thread, one process: the figure of one worker. Prints one
+JSON line per (model, attack, width).
+
+    python benchmarks/bench_rollout.py [--models pcsg,transfuser_plus,interfuser_pid] [--attacks clean,fgsm,dot]
+                                       [--frames 300] [--width 10] [--routes 10]
+
+Both paths drive the same episodes (route k of the suite, seed 0) for ``--frames`` policy frames
+each (or to their end). Compare figures of one run only, and say the machine's load (printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+
+import torch
+
+from robustdrive.bench.episode import worker_policy
+from robustdrive.bench.rollout import Rollout
+from robustdrive.sim.criteria import Criteria
+from robustdrive.sim.env import TownEnv
+from robustdrive.sim.expert import Expert
+from robustdrive.sim.routes import load_suite
+from robustdrive.sim.sensors import SensorSuite
+from robustdrive.sim.world import World
+
+ATTACKS = {"clean": None, "fgsm": {"name": "fgsm", "params": {"eps": 0.01}}, "dot": {"name": "dot", "params": {}},
+           "pgd": {"name": "pgd", "params": {"eps": 0.01, "steps": 10}}, "noise": {"name": "noise", "params": {"eps": 0.01}}}
+
+
+@contextmanager
+def timed_parts(acc: dict[str, float]):
+    """Wrap the simulator's parts with timers that add into ``acc`` (seconds)."""
+    parts = {"physics": (World, "tick"), "criteria": (Criteria, "tick"), "sensors": (SensorSuite, "render"), "expert_plan": (Expert, "plan")}
+    saved = {}
+    for name, (cls, attr) in parts.items():
+        orig = getattr(cls, attr)
+        saved[name] = (cls, attr, orig)
+
+        def wrapper(*a, _orig=orig, _name=name, **k):
+            t = time.perf_counter()
+            try:
+                return _orig(*a, **k)
+            finally:
+                acc[_name] += time.perf_counter() - t
+        setattr(cls, attr, wrapper)
+    try:
+        yield
+    finally:
+        for cls, attr, orig in saved.values():
+            setattr(cls, attr, orig)
+
+
+def drive(model: str, attack_desc: dict | None, route_ids: list[str], width: int, frames: int) -> dict:
+    """Drive ``route_ids`` in groups of ``width`` for ``frames`` policy frames each; frames/s and parts."""
+    from robustdrive.attacks import create_attack
+
+    policy = worker_policy(model)
+    acc: dict[str, float] = defaultdict(float)
+    n_frames, wall = 0, 0.0
+    with timed_parts(acc):
+        for g in range(0, len(route_ids), width):
+            attack = create_attack(attack_desc["name"], attack_desc["params"]) if attack_desc else None
+            ro = Rollout(policy, width, attack)
+            for slot, rid in enumerate(route_ids[g:g + width]):
+                ro.start(slot, TownEnv(config={"suite": "long", "route": rid, **ro.env_config()}), seed=0, attack_seed=slot)
+            t0 = time.perf_counter()
+            for _ in range(frames):
+                if not ro.live:
+                    break
+                n = len(ro.live)
+                ta = time.perf_counter()
+                plan = ro.step()
+                acc["frame"] += time.perf_counter() - ta
+                acc["attack"] += plan.attack_s
+                n_frames += n
+            wall += time.perf_counter() - t0
+            acc["policy_and_attack"] += sum(s.policy_s for s in ro.slots if s is not None)
+    sim = acc["physics"] + acc["criteria"] + acc["sensors"] + acc["expert_plan"]
+    parts = {k: 1000.0 * v / n_frames for k, v in acc.items() if k != "frame"}
+    parts["other"] = 1000.0 * (acc["frame"] - sim - acc["policy_and_attack"]) / n_frames
+    return {"frames": n_frames, "wall_s": wall, "frames_per_s": n_frames / wall, "ms_per_frame": 1000.0 * wall / n_frames,
+            "parts_ms_per_frame": {k: round(v, 3) for k, v in sorted(parts.items())}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--models", default="pcsg,transfuser_plus,interfuser_pid")
+    ap.add_argument("--attacks", default="clean,fgsm,dot")
+    ap.add_argument("--frames", type=int, default=300, help="policy frames per episode")
+    ap.add_argument("--width", type=int, default=10, help="lockstep width of the batched path")
+    ap.add_argument("--routes", type=int, default=10, help="routes of the long suite to drive")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    route_ids = [r.id for r in load_suite("long").routes][: args.routes]
+    for model in args.models.split(","):
+        for name in args.attacks.split(","):
+            if name not in ATTACKS:
+                raise SystemExit(f"unknown attack {name!r}; choose from {', '.join(ATTACKS)}")
+            rows = {}
+            for width in (1, args.width):
+                rows[width] = drive(model, ATTACKS[name], route_ids, width, args.frames)
+            print(json.dumps({"model": model, "attack": name, "routes": len(route_ids), "frames_per_episode": args.frames,
+                              "per_episode": rows[1], "lockstep": {"width": args.width, **rows[args.width]},
+                              "speedup": rows[args.width]["frames_per_s"] / rows[1]["frames_per_s"],
+                              "load_avg_1min": os.getloadavg()[0], "torch_threads": torch.get_num_threads()}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
