@@ -5,10 +5,10 @@ policy, attack, controller). One torch thread, one process: the figure of one wo
 JSON line per (model, attack, width).
 
     python benchmarks/bench_rollout.py [--models pcsg,transfuser_plus,interfuser_pid] [--attacks clean,fgsm,dot]
-                                       [--frames 300] [--width 10] [--routes 10]
+                                       [--frames 300] [--widths 1,5,10] [--routes 10]
 
-Both paths drive the same episodes (route k of the suite, seed 0) for ``--frames`` policy frames
-each (or to their end). Compare figures of one run only, and say the machine's load (printed).
+Every width drives the same episodes (route k of the suite, seed 0) for ``--frames`` policy frames
+each (or to their end); width 1 is the per-episode path, ``speedup`` is frames/s against it. Compare figures of one run only, and say the machine's load (printed).
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ def main() -> None:
     ap.add_argument("--models", default="pcsg,transfuser_plus,interfuser_pid")
     ap.add_argument("--attacks", default="clean,fgsm,dot")
     ap.add_argument("--frames", type=int, default=300, help="policy frames per episode")
-    ap.add_argument("--width", type=int, default=10, help="lockstep width of the batched path")
+    ap.add_argument("--widths", default="1,5,10", help="lockstep widths to compare (the first is the baseline)")
     ap.add_argument("--routes", type=int, default=10, help="routes of the long suite to drive")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -104,12 +104,11 @@ def main() -> None:
         for name in args.attacks.split(","):
             if name not in ATTACKS:
                 raise SystemExit(f"unknown attack {name!r}; choose from {', '.join(ATTACKS)}")
-            rows = {}
-            for width in (1, args.width):
-                rows[width] = drive(model, ATTACKS[name], route_ids, width, args.frames)
+            widths = [int(w) for w in args.widths.split(",")]
+            rows = {w: drive(model, ATTACKS[name], route_ids, w, args.frames) for w in widths}
+            base = rows[widths[0]]["frames_per_s"]
             print(json.dumps({"model": model, "attack": name, "routes": len(route_ids), "frames_per_episode": args.frames,
-                              "per_episode": rows[1], "lockstep": {"width": args.width, **rows[args.width]},
-                              "speedup": rows[args.width]["frames_per_s"] / rows[1]["frames_per_s"],
+                              "widths": {str(w): {**r, "speedup": r["frames_per_s"] / base} for w, r in rows.items()},
                               "load_avg_1min": os.getloadavg()[0], "torch_threads": torch.get_num_threads()}), flush=True)
 
 

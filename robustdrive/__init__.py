@@ -4,6 +4,7 @@ The small public API (re-exports only)::
 
     import robustdrive as rd
     env = rd.make_env(suite="long", route=3, seed=0)      # a gymnasium.Env ("robustdrive/Town-v0")
+    venv = rd.make_vec_env(suite="long", seeds=0)         # a gymnasium VectorEnv over the suite's routes
     rd.list_models()                                      # the model zoo
     policy = rd.load_model("expert")
     res = rd.evaluate("expert", suite="smoke", reps=1)    # DS/RC/IS table + run directory
@@ -17,10 +18,10 @@ from typing import Any
 
 from robustdrive.bench.evaluate import evaluate
 from robustdrive.models import list_models, load_model
-from robustdrive.sim.make import make_env
+from robustdrive.sim.make import make_env, make_vec_env
 
 __version__ = "0.1.0"
-__all__ = ["create_attack", "evaluate", "list_attacks", "list_models", "load_model", "make_env", "__version__"]
+__all__ = ["create_attack", "evaluate", "list_attacks", "list_models", "load_model", "make_env", "make_vec_env", "__version__"]
 
 
 def __getattr__(name: str) -> Any:

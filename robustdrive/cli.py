@@ -243,7 +243,7 @@ def _run_evaluation(args: argparse.Namespace, attack, out: str | None) -> int:
         ev = evaluate(args.model, args.suite, attack=attack, routes=routes, reps=args.reps, seed=args.seed,
                       executor=args.executor, workers=args.workers, address=args.address,
                       out=out,
-                      scoring=args.scoring, shard=args.shard, progress=not args.quiet)
+                      scoring=args.scoring, shard=args.shard, lockstep=args.lockstep, progress=not args.quiet)
     except (ValueError, ImportError, StoreLockedError) as exc:
         raise UsageError(str(exc)) from None
     print(ev)
@@ -447,6 +447,8 @@ def _add_run_flags(s: argparse.ArgumentParser) -> None:
     s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray), e.g. auto")
     s.add_argument("--scoring", default="lb1", help="leaderboard arithmetic: lb1 (default) or lb2")
     s.add_argument("--shard", type=_shard, default=None, help="run every N-th episode from the K-th (K/N, 0-based); join with merge")
+    s.add_argument("--lockstep", type=_positive_int, default=None,
+                   help="episodes driven together in one batch (default: the run's routes, at most 10); part of the run's identity")
     s.add_argument("--out", help="run directory (default runs/<model>-<attack>-<suite>-<hash>); rerunning resumes")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
 

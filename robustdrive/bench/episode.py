@@ -64,16 +64,17 @@ def _result(spec: EpisodeSpec, slot: Slot, width: int, index: int, attack: Any) 
 
 
 def run_group(specs: Sequence[EpisodeSpec]) -> Iterator[EpisodeResult]:
-    """Drive ``specs`` (one model, attack and width; distinct slots) in lockstep and yield each
-    episode's result when it ends. ``spec.params`` may hold ``env`` (TownEnv config overrides),
-    ``route_index`` (the route's position in the suite, for the leaderboard record), ``attack``
-    (``Attack.to_spec()``) and ``lockstep`` (``{"width", "slot"}``; default width 1).
+    """Drive ``specs`` (one model, attack and width) in lockstep and yield each episode's result when
+    it ends. Episodes of one slot are driven one after another in that slot: a slot whose episode
+    ended is refilled at the next frame that is a multiple of the meter's reference period (so every
+    episode sees the same frame phase as when driven alone). ``spec.params`` may hold ``env``
+    (TownEnv config overrides), ``route_index`` (the route's position in the suite, for the
+    leaderboard record), ``attack`` (``Attack.to_spec()``) and ``lockstep`` (``{"width", "slot"}``;
+    default width 1).
 
     An episode whose env cannot be built, or whose controller or env raises, is yielded as failed
     with its traceback while its companions drive on; an error in the batched policy or attack ends
     the group (the executor fails its unfinished episodes)."""
-    from robustdrive.sim.env import TownEnv
-
     if not specs:
         return
     first = specs[0]
@@ -81,29 +82,50 @@ def run_group(specs: Sequence[EpisodeSpec]) -> Iterator[EpisodeResult]:
     if len(widths) != 1 or len({(s.model, canonical_attack(s)) for s in specs}) != 1:
         raise ValueError("a lockstep group holds episodes of one model, attack and width")
     width = widths.pop()
-    policy = worker_policy(first.model)
     attack = make_attack(first)
-    rollout = Rollout(policy, width, attack)
-    by_slot: dict[int, EpisodeSpec] = {}
+    rollout = Rollout(worker_policy(first.model), width, attack)
+    queues: dict[int, list[EpisodeSpec]] = {}
     for spec in specs:
-        slot = lockstep_layout(spec)[1]
-        started = time.perf_counter()
-        try:
-            env = TownEnv(config={"suite": spec.suite, "route": spec.route_id, **rollout.env_config(), **spec.params.get("env", {})})
-            rollout.start(slot, env, spec.rng_seed, spec.attack_seed)
-            by_slot[slot] = spec
-        except Exception:
-            yield EpisodeResult.failed(spec, traceback.format_exc(), {"wall_s": time.perf_counter() - started})
-    while rollout.live:
+        queues.setdefault(lockstep_layout(spec)[1], []).append(spec)
+    driving: dict[int, EpisodeSpec] = {}
+    every = rollout.reference_every
+    while True:
+        if not driving:  # nothing live: skip ahead to the next aligned frame instead of stepping padding
+            rollout.frame = -(-rollout.frame // every) * every
+        if rollout.frame % every == 0:
+            for slot, queue in queues.items():
+                while queue and slot not in driving:
+                    spec = queue.pop(0)
+                    failed = _start(rollout, slot, spec)
+                    if failed is None:
+                        driving[slot] = spec
+                    else:
+                        yield failed
+        if not driving:
+            return
         rollout.step()
-        for i in list(by_slot):
-            s = rollout.slots[i]
+        for slot in list(driving):
+            s = rollout.slots[slot]
             if s.done:
-                spec = by_slot.pop(i)
+                spec = driving.pop(slot)
+                rollout.release(slot)
                 if s.error is not None:
                     yield EpisodeResult.failed(spec, s.error, {"wall_s": s.share_s, "frames": s.frames})
                 else:
-                    yield _result(spec, s, width, i, attack)
+                    yield _result(spec, s, width, slot, attack)
+
+
+def _start(rollout: Rollout, slot: int, spec: EpisodeSpec) -> EpisodeResult | None:
+    """Start ``spec`` in ``slot``; its failed result when its env cannot be built or reset."""
+    from robustdrive.sim.env import TownEnv
+
+    started = time.perf_counter()
+    try:
+        env = TownEnv(config={"suite": spec.suite, "route": spec.route_id, **rollout.env_config(), **spec.params.get("env", {})})
+        rollout.start(slot, env, spec.rng_seed, spec.attack_seed)
+    except Exception:
+        return EpisodeResult.failed(spec, traceback.format_exc(), {"wall_s": time.perf_counter() - started})
+    return None
 
 
 def canonical_attack(spec: EpisodeSpec) -> str:

@@ -19,7 +19,8 @@ from robustdrive.scoring import MODES, write_leaderboard_json
 
 RUN_FORMAT = 3  # 2: the repetition count left the run identity; 3: episodes drive in lockstep groups
 CLEAN = "clean"  # the attack label of unattacked episodes
-LOCKSTEP_WIDTH = 10  # most episodes batched together by default (a suite's routes; fewer when the run has fewer)
+LOCKSTEP_WIDTH = 5  # most episodes batched together by default (fewer when the run has fewer routes): most of
+# the batching gain (a policy's per-sample cost at 5 is within ~15 % of 10) with full batches on every worker
 TORCH_THREADS = 1  # every executor drives with one torch thread (part of an episode's numerics)
 
 

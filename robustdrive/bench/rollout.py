@@ -144,8 +144,9 @@ class Slot:
 class Rollout:
     """W episodes of one driver (and attack) stepping in lockstep at a fixed batch width.
 
-    ``start(slot, env, seed, attack_seed)`` resets an env into a slot; ``step()`` drives every live
-    slot one policy frame and returns the :class:`FramePlan` (row ``i`` is slot ``i``). An exception
+    ``start(slot, env, seed, attack_seed)`` resets an env into a free slot; ``step()`` drives every
+    live slot one policy frame and returns the :class:`FramePlan` (row ``i`` is slot ``i``);
+    ``release(slot)`` frees a finished slot for the next episode. An exception
     in one slot's controller or env ends that episode alone (``Slot.error``); its companions drive
     on. A slot that finished, crashed or was never started is padded.
     """
@@ -186,6 +187,12 @@ class Rollout:
         self.slots[slot] = s
         return s
 
+    def release(self, slot: int) -> None:
+        """Free a finished slot (padded until an episode is started in it)."""
+        if self.slots[slot] is not None and not self.slots[slot].done:
+            raise ValueError(f"slot {slot} is still driving")
+        self.slots[slot] = None
+
     @property
     def live(self) -> list[int]:
         return [i for i, s in enumerate(self.slots) if s is not None and not s.done]
@@ -219,9 +226,9 @@ class Rollout:
                                             np.asarray(s.obs["lidar_bev"]) if "lidar_bev" in s.obs else None)
                 s.obs, _reward, terminated, truncated, s.info = s.env.step(control)
                 s.done = bool(terminated or truncated)
+                s.frames += 1
             except Exception:
                 s.error, s.done = traceback.format_exc(), True
-            s.frames += 1
             s.policy_s += t_policy * share
             if stats is not None:
                 s.meter.add({k: v[i] for k, v in stats.items()} | {"attack_ms": 1000.0 * plan.attack_s * share})

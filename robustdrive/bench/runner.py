@@ -19,29 +19,40 @@ def lockstep_layout(spec: EpisodeSpec) -> tuple[int, int]:
 
 
 def pack_groups(specs: list[EpisodeSpec], workers: int = 1) -> list[Group]:
-    """The specs packed into lockstep groups: each group one width, each slot at most once, in spec
-    order (a whole run packs into its planned groups; a resumed one packs its missing episodes into
-    as few groups as their slots allow). While there are fewer groups than ``workers``, the largest
-    group is split in two (its halves keep their width and slots, so every record is unchanged: the
-    idle worker drives a padded batch rather than nothing)."""
-    open_groups: list[tuple[int, dict[int, EpisodeSpec]]] = []
+    """The specs packed into lockstep groups, one width each, ``workers`` of them where there is
+    work for that many. A group may hold several episodes of one slot: the rollout drives them one
+    after another in that slot (a slot is refilled when its episode ends), so a worker keeps its
+    batch full. Each slot's episodes (in spec order) are shared out over the groups in contiguous
+    runs, the longer runs on alternating groups; while there are fewer groups than ``workers``, the
+    largest is split by slots (its halves keep their width and slots: the idle worker drives a
+    padded batch rather than nothing). Every record is unchanged by the packing: it depends on an
+    episode's (width, slot) only."""
+    queues: dict[int, dict[int, list[EpisodeSpec]]] = {}
     for spec in specs:
         width, slot = lockstep_layout(spec)
         if not 0 <= slot < width:
             raise ValueError(f"episode {spec.episode_id} has slot {slot} outside its lockstep width {width}")
-        for w, slots in open_groups:
-            if w == width and slot not in slots and len(slots) < width:
-                slots[slot] = spec
-                break
-        else:
-            open_groups.append((width, {slot: spec}))
-    groups = [tuple(slots[k] for k in sorted(slots)) for _, slots in open_groups]
+        queues.setdefault(width, {}).setdefault(slot, []).append(spec)
+    groups: list[Group] = []
+    for by_slot in queues.values():
+        n = max(1, min(workers, max(len(q) for q in by_slot.values())))
+        parts: list[list[EpisodeSpec]] = [[] for _ in range(n)]
+        for k, slot in enumerate(sorted(by_slot)):
+            q = by_slot[slot]
+            size, extra = divmod(len(q), n)
+            at = 0
+            for j in range(n):
+                take = size + (1 if (j - k) % n < extra else 0)
+                parts[j] += q[at : at + take]
+                at += take
+        groups += [tuple(p) for p in parts if p]
     while 0 < len(groups) < workers:
-        largest = max(range(len(groups)), key=lambda i: len(groups[i]))
-        if len(groups[largest]) < 2:
+        largest = max(range(len(groups)), key=lambda i: len({lockstep_layout(s)[1] for s in groups[i]}))
+        slots = sorted({lockstep_layout(s)[1] for s in groups[largest]})
+        if len(slots) < 2:
             break
-        g = groups.pop(largest)
-        groups[largest:largest] = [g[: len(g) // 2 + len(g) % 2], g[len(g) // 2 + len(g) % 2 :]]
+        g, low = groups.pop(largest), set(slots[: (len(slots) + 1) // 2])
+        groups[largest:largest] = [tuple(s for s in g if lockstep_layout(s)[1] in low), tuple(s for s in g if lockstep_layout(s)[1] not in low)]
     return groups
 
 

@@ -78,3 +78,11 @@ def set_marker(value: str) -> None:
 def failing_initializer() -> None:
     """Worker initializer that raises."""
     raise RuntimeError("cannot load the model")
+
+
+def run_group_exiting(group: tuple[EpisodeSpec, ...]):
+    """A group function: yields the group's episodes in order, and the process exits on :data:`EXIT_ROUTE`."""
+    for spec in group:
+        if spec.route_id == EXIT_ROUTE:
+            os._exit(EXIT_CODE)
+        yield run_ok(spec)

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from robustdrive.models import create_model
+from robustdrive.models import create_model, load_model
+from robustdrive.models.driver import Driver
 from robustdrive.models.policy import FEATURE_KEYS
 from robustdrive.sim.env import TownEnv
 from robustdrive.sim.sensors import SensorConfig
@@ -44,7 +45,7 @@ def test_preprocess_turns_one_observation_into_the_feature_contract(env_frame):
 def test_policy_drives_the_env_through_the_harness_interface(name, env_frame):
     env, obs, info = env_frame
     policy = create_model(name)
-    assert policy.needs_sensors and not policy.privileged
+    assert isinstance(policy, Driver) and policy.attackable and policy.sensors == env.sensor_cfg
     policy.reset(env)
     assert not policy.training and policy.control_dt == pytest.approx(1.0 / env.config["policy_hz"])
     for _ in range(2):
@@ -53,7 +54,16 @@ def test_policy_drives_the_env_through_the_harness_interface(name, env_frame):
         assert -1 <= control[0] <= 1 and 0 <= control[1] <= 1 and 0 <= control[2] <= 1
     feats = policy.preprocess(obs)
     feats["rgb"] = (feats["rgb"] + 0.01).clamp(0, 1)  # what an attack hands back
-    assert policy.drive(feats).shape == (3,)
+    assert policy.plan(feats)["waypoints"].shape == (1, 4, 2)
+
+
+def test_the_expert_is_a_driver_that_cannot_be_attacked(env_frame):
+    env, obs, _info = env_frame
+    expert = load_model("expert")
+    assert isinstance(expert, Driver) and not expert.attackable and expert.sensors is None
+    controller = expert.start(env)
+    assert expert.plan(expert.preprocess(obs)) == {}
+    np.testing.assert_array_equal(controller.step({}, float(obs["speed"])), env.expert.control(env.expert_plan))
 
 
 def test_reset_refuses_an_env_rendering_other_sensors(env_frame):

@@ -99,7 +99,7 @@ def test_missing_checkpoint_says_how_to_train_it(tmp_path):
 
 def test_expert_loads_without_a_checkpoint(tmp_path):
     expert = load_model("expert", zoo_dir=tmp_path)
-    assert expert.name == "expert" and not expert.needs_sensors
+    assert expert.name == "expert" and expert.sensors is None and not expert.attackable
 
 
 def test_interfuser_pid_drives_the_interfuser_checkpoint_with_the_pid_controller(tmp_path):

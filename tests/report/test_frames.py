@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import io
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 import torch
 
+from robustdrive.attacks.base import Attack, AttackResult
 from robustdrive.report.frames import (
     ExampleFramesUnavailable,
     _bev_px,
@@ -18,25 +20,33 @@ from robustdrive.report.frames import (
 from robustdrive.sim.sensors import SensorConfig
 
 
-class SignNoise:
+@dataclass(frozen=True)
+class _Eps:
+    eps: float = 0.05
+
+
+class SignNoise(Attack):
     """Random-sign noise of size eps (the honest control of DESIGN §7), recording its calls."""
 
+    Config = _Eps
+
     def __init__(self, eps: float):
-        self.eps = eps
+        super().__init__(_Eps(eps))
         self.calls = []
 
-    def perturb(self, policy, feats, privileged):
+    @property
+    def tag(self) -> str:
+        return f"sign@{self.config.eps}"
+
+    def _perturb(self, policy, feats, privileged, states):
         self.calls.append((feats["rgb"].shape, sorted(privileged)))
         g = torch.Generator().manual_seed(0)
         sign = torch.randint(0, 2, feats["rgb"].shape, generator=g).float() * 2 - 1
-        return (feats["rgb"] + self.eps * sign).clamp(0, 1)
-
-    def __repr__(self):
-        return f"SignNoise(eps={self.eps})"
+        return AttackResult((feats["rgb"] + self.config.eps * sign).clamp(0, 1))
 
 
-class Broken:
-    def perturb(self, policy, feats, privileged):
+class Broken(SignNoise):
+    def _perturb(self, policy, feats, privileged, states):
         raise RuntimeError("sticker not fitted")
 
 
@@ -52,7 +62,7 @@ def _png_size(data: bytes) -> tuple[int, int]:
 def test_frames_run_each_attack_on_the_policy_input_and_explain_failures():
     noise = SignNoise(0.05)
     notes: list[str] = []
-    png = example_frames("pcsg", "smoke_00", [noise, Broken()], suite="smoke", warmup_frames=5, notes=notes)
+    png = example_frames("pcsg", "smoke_00", [noise, Broken(0.05)], suite="smoke", warmup_frames=5, notes=notes)
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     w, h = _png_size(png)
     assert w > 2 * h  # three columns side by side: clean, noise, broken
