@@ -263,8 +263,8 @@ class Traffic:
     def lane_buckets(self) -> dict[int, list[LaneOccupant]]:
         veh = self.vehicles
         buckets: dict[int, list[LaneOccupant]] = {}
-        for n in range(len(veh)):
-            buckets.setdefault(int(veh.lane[n]), []).append(LaneOccupant(float(veh.s[n]), n, float(veh.length[n]) / 2, float(veh.v[n])))
+        for n, (lane, s, length, v) in enumerate(zip(veh.lane.tolist(), veh.s.tolist(), veh.length.tolist(), veh.v.tolist())):
+            buckets.setdefault(lane, []).append(LaneOccupant(s, n, length / 2, v))
         for lane, occ in self._ego_occupants:
             buckets.setdefault(lane, []).append(occ)
         return buckets
@@ -305,14 +305,15 @@ class Traffic:
         """Tell the junction manager where every NPC is relative to the junctions ahead."""
         veh = self.vehicles
         jm = self.junctions
-        for n in range(len(veh)):
-            lane = self.town.lanes[int(veh.lane[n])]
+        lanes = self.town.lanes
+        for n, (lane_id, s, v, runner) in enumerate(zip(veh.lane.tolist(), veh.s.tolist(), veh.v.tolist(), veh.runner.tolist())):
+            lane = lanes[lane_id]
             if lane.kind == "connector":
                 jm.occupy(n, lane.id)
             elif lane.end_junction >= 0 and len(veh.path[n]) > 1:
-                d = lane.length - veh.s[n]
+                d = lane.length - s
                 if d < 50.0:
-                    jm.approach(Approach(n, veh.path[n][1], float(d), float(veh.v[n]), "none" if veh.runner[n] else lane.control))
+                    jm.approach(Approach(n, veh.path[n][1], d, v, "none" if runner else lane.control))
 
     def step_vehicles(self, dt: float, t: float, walkers: Walkers, occupied_cw: set[int], ego_xy: np.ndarray) -> None:
         """Advance every NPC by one tick."""
@@ -325,17 +326,18 @@ class Traffic:
         gap = np.full(len(veh), np.inf)
         lead_v = np.zeros(len(veh))
         half = veh.length / 2
-        for n in range(len(veh)):
+        lanes = self.town.lanes
+        # python floats for the per-vehicle loop: the same doubles, without numpy's scalar overhead
+        for n, (s, h, runner) in enumerate(zip(veh.s.tolist(), half.tolist(), veh.runner.tolist())):
             path = veh.path[n]
-            s = float(veh.s[n])
             d_lead, v_lead = self.gap_along(buckets, path, s, n)
-            g = d_lead - half[n]
+            g = d_lead - h
             lv = v_lead
-            d_cw = self.crosswalk_stop(path, s, occupied_cw) - half[n]
+            d_cw = self.crosswalk_stop(path, s, occupied_cw) - h
             if d_cw < g:
                 g, lv = d_cw, 0.0
-            lane = self.town.lanes[path[0]]
-            if lane.end_junction >= 0 and not veh.runner[n] and len(path) > 1:
+            lane = lanes[path[0]]
+            if lane.end_junction >= 0 and not runner and len(path) > 1:
                 d_line = lane.length - s - half[n]
                 if lane.control == "stop" and veh.stopped_at[n] != lane.id and d_line < 3.0 and veh.v[n] < 0.1:
                     veh.stopped_at[n] = lane.id
