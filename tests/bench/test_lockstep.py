@@ -5,6 +5,10 @@ only its group's unfinished episodes, and FGSM at eps 0 reproduces the clean loc
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 import torch
@@ -12,6 +16,7 @@ import torch
 from robustdrive.attacks import create_attack
 from robustdrive.bench import Each, ProcessExecutor, ResultStore, pack_groups, run_specs
 from robustdrive.bench.evaluate import evaluate
+from robustdrive.bench.spec import to_jsonable
 from robustdrive.sim.env import TownEnv
 
 from . import _dummy
@@ -65,6 +70,31 @@ def test_a_resumed_run_redrives_only_the_missing_episode_and_gets_the_same_recor
     same_drive(again["smoke_00"], res["smoke_00"])
     assert again["smoke_01"].host == res["smoke_01"].host  # read back, not re-driven
     assert again["smoke_01"].timings == res["smoke_01"].timings
+
+
+def test_a_sigkilled_lockstep_run_resumes_with_the_same_records(whole, tmp_path):
+    """Kill -9 the CLI while the group drives its second episode; the rerun drives only that one,
+    alone in its slot, and every record is the uninterrupted run's."""
+    _, res = whole
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "robustdrive.cli", "eval", "--model", MODEL, "--suite", "smoke", "--executor", "serial",
+           "--quiet", "--out", str(out)]
+    victim = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    path, deadline = out / "episodes.jsonl", time.monotonic() + 300
+    while not (path.exists() and path.read_bytes().count(b"\n") >= 2):  # the header and the first episode
+        assert victim.poll() is None, "the run finished before it could be killed"
+        assert time.monotonic() < deadline, "the run wrote no episode"
+        time.sleep(0.05)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    assert path.read_bytes().count(b"\n") == 2
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    lines = [json.loads(line) for line in path.read_text().splitlines()[1:]]
+    assert sorted(r["spec"]["route_id"] for r in lines) == ["smoke_00", "smoke_01"]
+    for r in lines:
+        ref = res[r["spec"]["route_id"]]
+        assert r["status"] == "ok" and r["scores"] == to_jsonable(ref.scores) and r["events"] == to_jsonable(ref.events)
+        assert r["timings"]["frames"] == ref.timings["frames"]
 
 
 def test_fgsm_at_eps_zero_reproduces_the_clean_lockstep_episodes(whole, tmp_path):
