@@ -448,7 +448,7 @@ def _add_run_flags(s: argparse.ArgumentParser) -> None:
     s.add_argument("--scoring", default="lb1", help="leaderboard arithmetic: lb1 (default) or lb2")
     s.add_argument("--shard", type=_shard, default=None, help="run every N-th episode from the K-th (K/N, 0-based); join with merge")
     s.add_argument("--lockstep", type=_positive_int, default=None,
-                   help="episodes driven together in one batch (default: the run's routes, at most 10); part of the run's identity")
+                   help="episodes driven together in one batch (default: half the run's routes, at most 5); part of the run's identity")
     s.add_argument("--out", help="run directory (default runs/<model>-<attack>-<suite>-<hash>); rerunning resumes")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
 

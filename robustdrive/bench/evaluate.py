@@ -19,15 +19,17 @@ from robustdrive.scoring import MODES, write_leaderboard_json
 
 RUN_FORMAT = 3  # 2: the repetition count left the run identity; 3: episodes drive in lockstep groups
 CLEAN = "clean"  # the attack label of unattacked episodes
-LOCKSTEP_WIDTH = 5  # most episodes batched together by default (fewer when the run has fewer routes): most of
-# the batching gain (a policy's per-sample cost at 5 is within ~15 % of 10) with full batches on every worker
+LOCKSTEP_WIDTH = 5  # most episodes batched together by default: most of the batching gain (a policy's
+# per-sample cost at 5 is within ~15 % of 10) while a suite's 10 routes still give two workers full batches
 TORCH_THREADS = 1  # every executor drives with one torch thread (part of an episode's numerics)
 
 
 def default_lockstep(route_ids: list[str]) -> int:
-    """The default batch width of a run: its number of routes, at most :data:`LOCKSTEP_WIDTH`
-    (a property of the run, not of the executor or the repetition count, so both can change on resume)."""
-    return max(1, min(LOCKSTEP_WIDTH, len(route_ids)))
+    """The default batch width of a run: half its routes (so a repetition fills two workers), at
+    least 1 and at most :data:`LOCKSTEP_WIDTH`. It depends on the run's routes only, not on the
+    executor or the repetition count, so both can change on resume; a two-route run (the smoke
+    suite) drives one episode per batch, as a single worker would."""
+    return max(1, min(LOCKSTEP_WIDTH, len(route_ids) // 2))
 
 
 @dataclass

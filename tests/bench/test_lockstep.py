@@ -15,7 +15,7 @@ import torch
 
 from robustdrive.attacks import create_attack
 from robustdrive.bench import Each, ProcessExecutor, ResultStore, pack_groups, run_specs
-from robustdrive.bench.evaluate import evaluate
+from robustdrive.bench.evaluate import default_lockstep, evaluate
 from robustdrive.bench.spec import to_jsonable
 from robustdrive.sim.env import TownEnv
 
@@ -26,7 +26,7 @@ MODEL = "latefusion"  # the cheapest shipped policy
 
 
 def drive(**kw):
-    return {r.spec.route_id: r for r in evaluate(MODEL, "smoke", progress=False, **kw).results}
+    return {r.spec.route_id: r for r in evaluate(MODEL, "smoke", progress=False, **{"lockstep": 2, **kw}).results}
 
 
 def same_drive(a, b) -> None:
@@ -43,6 +43,10 @@ def whole(tmp_path_factory):
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("whole")
     return out, drive(executor="serial", out=out)
+
+
+def test_the_default_width_is_half_the_runs_routes_at_most_five():
+    assert [default_lockstep([f"r{i}" for i in range(n)]) for n in (1, 2, 3, 4, 10, 20)] == [1, 1, 1, 2, 5, 5]
 
 
 def test_a_run_is_driven_in_one_group_of_its_routes(whole):
@@ -78,7 +82,7 @@ def test_a_sigkilled_lockstep_run_resumes_with_the_same_records(whole, tmp_path)
     _, res = whole
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "robustdrive.cli", "eval", "--model", MODEL, "--suite", "smoke", "--executor", "serial",
-           "--quiet", "--out", str(out)]
+           "--lockstep", "2", "--quiet", "--out", str(out)]
     victim = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     path, deadline = out / "episodes.jsonl", time.monotonic() + 300
     while not (path.exists() and path.read_bytes().count(b"\n") >= 2):  # the header and the first episode
@@ -116,7 +120,7 @@ def test_a_crashing_episode_fails_alone_and_its_companion_drives_on(whole, tmp_p
         return step(self, action)
 
     monkeypatch.setattr(TownEnv, "step", crashing)
-    ev = evaluate(MODEL, "smoke", executor="serial", out=tmp_path, progress=False)
+    ev = evaluate(MODEL, "smoke", executor="serial", lockstep=2, out=tmp_path, progress=False)
     by = {r.spec.route_id: r for r in ev.results}
     assert not by["smoke_01"].ok and "sensor failure on smoke_01" in by["smoke_01"].error
     assert by["smoke_01"].timings["frames"] == 100  # 200 physics ticks at 2 a frame
