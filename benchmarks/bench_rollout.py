@@ -33,6 +33,16 @@ from robustdrive.sim.world import World
 
 ATTACKS = {"clean": None, "fgsm": {"name": "fgsm", "params": {"eps": 0.01}}, "dot": {"name": "dot", "params": {}},
            "pgd": {"name": "pgd", "params": {"eps": 0.01, "steps": 10}}, "noise": {"name": "noise", "params": {"eps": 0.01}}}
+# "dot" is the model's committed sticker, as the paper grid's Dot cells use it
+
+
+def attack_of(model: str, name: str) -> dict | None:
+    from robustdrive.attacks.dot import sticker_path
+
+    desc = ATTACKS[name]
+    if name == "dot":
+        desc = {"name": "dot", "params": {"path": str(sticker_path(model))}}
+    return desc
 
 
 @contextmanager
@@ -105,7 +115,7 @@ def main() -> None:
             if name not in ATTACKS:
                 raise SystemExit(f"unknown attack {name!r}; choose from {', '.join(ATTACKS)}")
             widths = [int(w) for w in args.widths.split(",")]
-            rows = {w: drive(model, ATTACKS[name], route_ids, w, args.frames) for w in widths}
+            rows = {w: drive(model, attack_of(model, name), route_ids, w, args.frames) for w in widths}
             base = rows[widths[0]]["frames_per_s"]
             print(json.dumps({"model": model, "attack": name, "routes": len(route_ids), "frames_per_episode": args.frames,
                               "widths": {str(w): {**r, "speedup": r["frames_per_s"] / base} for w, r in rows.items()},

@@ -12,6 +12,7 @@ import traceback
 from collections.abc import Iterator, Sequence
 from typing import Any
 
+from robustdrive.bench.executors import Progress
 from robustdrive.bench.host import host_info
 from robustdrive.bench.rollout import Rollout, Slot
 from robustdrive.bench.runner import lockstep_layout
@@ -19,6 +20,7 @@ from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, canonical_json
 from robustdrive.scoring import score_route
 
 _POLICIES: dict[str, object] = {}
+PROGRESS_EVERY = 50  # rollout frames between the progress reports of a group
 
 
 def worker_policy(name: str):
@@ -63,9 +65,9 @@ def _result(spec: EpisodeSpec, slot: Slot, width: int, index: int, attack: Any) 
                          host=host_info())
 
 
-def run_group(specs: Sequence[EpisodeSpec]) -> Iterator[EpisodeResult]:
+def run_group(specs: Sequence[EpisodeSpec]) -> Iterator[EpisodeResult | Progress]:
     """Drive ``specs`` (one model, attack and width) in lockstep and yield each episode's result when
-    it ends. Episodes of one slot are driven one after another in that slot: a slot whose episode
+    it ends (and a :class:`Progress` every ``PROGRESS_EVERY`` frames). Episodes of one slot are driven one after another in that slot: a slot whose episode
     ended is refilled at the next frame that is a multiple of the meter's reference period (so every
     episode sees the same frame phase as when driven alone). ``spec.params`` may hold ``env``
     (TownEnv config overrides), ``route_index`` (the route's position in the suite, for the
@@ -89,6 +91,7 @@ def run_group(specs: Sequence[EpisodeSpec]) -> Iterator[EpisodeResult]:
         queues.setdefault(lockstep_layout(spec)[1], []).append(spec)
     driving: dict[int, EpisodeSpec] = {}
     every = rollout.reference_every
+    unreported = 0  # frames driven since the last Progress
     while True:
         if not driving:  # nothing live: skip ahead to the next aligned frame instead of stepping padding
             rollout.frame = -(-rollout.frame // every) * every
@@ -103,7 +106,11 @@ def run_group(specs: Sequence[EpisodeSpec]) -> Iterator[EpisodeResult]:
                         yield failed
         if not driving:
             return
+        unreported += len(driving)
         rollout.step()
+        if rollout.frame % PROGRESS_EVERY == 0:
+            yield Progress(unreported)
+            unreported = 0
         for slot in list(driving):
             s = rollout.slots[slot]
             if s.done:
@@ -136,4 +143,4 @@ def canonical_attack(spec: EpisodeSpec) -> str:
 def run_episode(spec: EpisodeSpec) -> EpisodeResult:
     """One episode, driven alone in its lockstep slot (padded to its width): the same record as in
     its group."""
-    return next(iter(run_group([spec])))
+    return next(r for r in run_group([spec]) if isinstance(r, EpisodeResult))

@@ -2,7 +2,8 @@
 
 The unit of work is a *group*: a tuple of episode specs driven together (the lockstep rollout drives
 a group's episodes in one batch). ``fn(group)`` yields one result per spec as each episode
-finishes; :class:`Each` turns a per-episode function into a group function. All three executors
+finishes, and may yield :class:`Progress` (frames driven) in between, which executors pass on as
+it comes; :class:`Each` turns a per-episode function into a group function. All three executors
 share one interface, :meth:`Executor.map_unordered`, which yields results as episodes finish. An
 exception inside ``fn`` is caught where the group ran and fails the group's unfinished episodes with
 its traceback, so one bad group never stops a run; a worker process that dies outright (segfault,
@@ -34,9 +35,16 @@ from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 
 EXECUTORS = ("serial", "process", "ray")
 
+@dataclass(frozen=True)
+class Progress:
+    """A group's report of policy frames driven since its last report (for progress bars)."""
+
+    frames: int
+
+
 RunFn = Callable[[EpisodeSpec], EpisodeResult]
 Group = tuple[EpisodeSpec, ...]
-GroupFn = Callable[[Group], Iterable[EpisodeResult]]
+GroupFn = Callable[[Group], Iterable["EpisodeResult | Progress"]]
 Initializer = Callable[..., Any]
 
 _THREAD_ENV_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
@@ -74,13 +82,17 @@ class Each:
             yield _safe_call(self.fn, spec)
 
 
-def _safe_run(fn: GroupFn, group: Group) -> Iterator[EpisodeResult]:
-    """Yield ``fn(group)``'s results; an exception, or a result for no unfinished spec of the group,
-    fails the group's unfinished episodes, and a spec ``fn`` left without a result is failed too."""
+def _safe_run(fn: GroupFn, group: Group) -> Iterator[EpisodeResult | Progress]:
+    """Yield ``fn(group)``'s results (and progress); an exception, or a result for no unfinished spec
+    of the group, fails the group's unfinished episodes, and a spec ``fn`` left without a result is
+    failed too."""
     start = time.perf_counter()
     pending = {spec.episode_id: spec for spec in group}
     try:
         for result in fn(group):
+            if isinstance(result, Progress):
+                yield result
+                continue
             if not isinstance(result, EpisodeResult) or pending.get(result.episode_id) != result.spec:
                 got = f"a result for {result.spec.episode_id}" if isinstance(result, EpisodeResult) else type(result).__name__
                 raise RuntimeError(f"{getattr(fn, '__qualname__', fn)!s} returned {got}, not a result for an unfinished "
@@ -146,8 +158,8 @@ class Executor(ABC):
     workers: int | None = 1  # groups run at once (None: as many as the cluster has CPUs)
 
     @abstractmethod
-    def map_unordered(self, fn: GroupFn, groups: Iterable[Group]) -> Iterator[EpisodeResult]:
-        """Yield one result per spec of every group, in completion order."""
+    def map_unordered(self, fn: GroupFn, groups: Iterable[Group]) -> Iterator[EpisodeResult | Progress]:
+        """Yield one result per spec of every group, in completion order (and the groups' progress)."""
 
 
 class SerialExecutor(Executor):
@@ -202,7 +214,7 @@ def _worker_main(
                 conn.send(("result", result))
             except (BrokenPipeError, EOFError, ConnectionError):
                 return
-            except Exception:  # the result itself could not be pickled
+            except Exception:  # the result itself could not be pickled (Progress always can)
                 reason = f"the episode result could not be sent to the parent process:\n{traceback.format_exc()}"
                 try:
                     conn.send(("result", EpisodeResult.failed(result.spec, reason, result.timings)))
@@ -333,7 +345,8 @@ class ProcessExecutor(Executor):
                     elif kind == "init_error":
                         raise WorkerInitError(f"the worker initializer failed:\n{payload}")
                     elif kind == "result" and w.group is not None:
-                        w.group.pop(payload.episode_id, None)
+                        if not isinstance(payload, Progress):
+                            w.group.pop(payload.episode_id, None)
                         yield payload
                     elif kind == "done":
                         w.group = None

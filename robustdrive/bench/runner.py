@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import time
 import traceback
 from collections.abc import Iterable
 
 from tqdm import tqdm
 
-from robustdrive.bench.executors import Executor, Group, GroupFn
+from robustdrive.bench.executors import Executor, Group, GroupFn, Progress
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.bench.store import ResultStore, RunConfigMismatch
 
@@ -104,15 +105,21 @@ def run_specs(
 
     n_failed = 0
     groups = pack_groups(todo, executor.workers or 1)
+    frames, started = 0, time.perf_counter()
     with tqdm(total=len(specs), initial=len(results), disable=not progress, unit="ep", desc="episodes") as bar:
         for result in executor.map_unordered(run_fn, groups):
+            if isinstance(result, Progress):  # frames move the bar's postfix between episodes
+                frames += result.frames
+                bar.set_postfix(frames=frames, fps=f"{frames / max(time.perf_counter() - started, 1e-9):.0f}",
+                                **({"failed": n_failed} if n_failed else {}))
+                continue
             eid = result.episode_id
             if eid not in by_id or eid in results:
                 raise RuntimeError(f"{executor!r} returned an unexpected or repeated result for {eid}")
             results[eid] = _store(store, result)
             if not results[eid].ok:
                 n_failed += 1
-                bar.set_postfix(failed=n_failed)
+                bar.set_postfix(frames=frames, failed=n_failed)
             bar.update()
 
     missing = [spec.episode_id for spec in specs if spec.episode_id not in results]

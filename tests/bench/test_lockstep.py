@@ -178,3 +178,16 @@ def test_a_refilled_slot_drives_the_same_episode_as_a_fresh_one(whole, tmp_path)
         alone = drive(executor="serial", lockstep=1, routes=[rid], out=tmp_path / rid)[rid]
         assert (queued[rid].scores, queued[rid].events, queued[rid].timings["frames"]) == \
             (alone.scores, alone.events, alone.timings["frames"])
+
+
+def test_a_group_reports_its_frames_as_it_drives(whole):
+    from robustdrive.bench import Progress, run_group
+
+    _, res = whole
+    spec = res["smoke_01"].spec
+    items = list(run_group([spec]))
+    (result,) = [r for r in items if not isinstance(r, Progress)]
+    frames = result.timings["frames"]
+    reports = [r.frames for r in items if isinstance(r, Progress)]
+    assert reports and set(reports) == {50} and sum(reports) == frames // 50 * 50
+    same_drive(result, res["smoke_01"])
