@@ -11,6 +11,7 @@ together, lights and stop signs gate the entry, and a vehicle that cannot or wil
 
 from __future__ import annotations
 
+from bisect import bisect_right
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -260,29 +261,31 @@ class Traffic:
         """Lanes the ego occupies this tick, as (lane, occupant) pairs: followers keep a gap to it."""
         self._ego_occupants = occupants
 
-    def lane_buckets(self) -> dict[int, list[LaneOccupant]]:
+    def lane_buckets(self) -> dict[int, tuple[list[float], list[LaneOccupant]]]:
+        """Per lane, its occupants (NPCs, then the ego) sorted by arc position (ties in that order),
+        with their positions: the nearest occupant ahead is a bisection away."""
         veh = self.vehicles
         buckets: dict[int, list[LaneOccupant]] = {}
         for n, (lane, s, length, v) in enumerate(zip(veh.lane.tolist(), veh.s.tolist(), veh.length.tolist(), veh.v.tolist())):
             buckets.setdefault(lane, []).append(LaneOccupant(s, n, length / 2, v))
         for lane, occ in self._ego_occupants:
             buckets.setdefault(lane, []).append(occ)
-        return buckets
+        out = {}
+        for lane, occ in buckets.items():
+            occ.sort(key=lambda o: o.s)  # stable: equal positions keep their order
+            out[lane] = ([o.s for o in occ], occ)
+        return out
 
     def gap_along(self, buckets, path: list[int], s: float, agent: int, horizon_m: float = 60.0) -> tuple[float, float]:
-        """(distance, speed) of the nearest occupant ahead along a lane sequence, centre to centre."""
+        """(distance, speed) of the nearest occupant ahead along a lane sequence, centre to centre:
+        on the first lane the first one beyond ``s``, on the next lanes the first one (never ``agent``)."""
         offset = -s
         for k, lane in enumerate(path):
-            best = None
-            for occ in buckets.get(lane, ()):
-                if occ.agent == agent:
-                    continue
-                if k == 0 and occ.s <= s:
-                    continue
-                if best is None or occ.s < best.s:
-                    best = occ
-            if best is not None:
-                return offset + best.s - best.half_length, best.speed
+            positions, occ = buckets.get(lane, ((), ()))
+            for i in range(bisect_right(positions, s) if k == 0 else 0, len(occ)):
+                if occ[i].agent != agent:
+                    best = occ[i]
+                    return offset + best.s - best.half_length, best.speed
             offset += self._lane_len[lane]
             if offset > horizon_m:
                 break
@@ -408,9 +411,9 @@ class Traffic:
     def step_walkers(self, walkers: Walkers, dt: float, movers_xy: np.ndarray, movers_v: np.ndarray) -> None:
         """Advance pedestrians: walk segments, wait at kerbs for a gap, take a random next edge."""
         town = self.town
-        for n in np.where(~walkers.moving & ~walkers.scripted)[0]:
-            if self._crossing_clear(town.walk_edges[walkers.edge[n]], movers_xy, movers_v):
-                walkers.moving[n] = True
+        waiting = np.flatnonzero(~walkers.moving & ~walkers.scripted)
+        if len(waiting):
+            walkers.moving[waiting[self._crossing_clear([town.walk_edges[e] for e in walkers.edge[waiting]], movers_xy, movers_v)]] = True
         walkers.s = walkers.s + np.where(walkers.moving, walkers.speed * dt, 0.0)
         done = walkers.moving & (walkers.s >= walkers.seg_length)
         for n in np.where(done)[0]:
@@ -422,15 +425,16 @@ class Traffic:
             walkers.enter_edge(int(n), town.walk_edges[options[int(self.rng.integers(len(options)))]], node)
         walkers.update_poses()
 
-    def _crossing_clear(self, edge, movers_xy: np.ndarray, movers_v: np.ndarray) -> bool:
-        """A crosswalk may be entered when no vehicle reaches it within the gap time."""
+    def _crossing_clear(self, edges, movers_xy: np.ndarray, movers_v: np.ndarray) -> np.ndarray:
+        """Per walk edge, whether it may be entered: no vehicle reaches its middle within the gap
+        time, none is within 4 m, and none is pulling away at the kerb."""
         if not len(movers_xy):
-            return True
-        mid = edge.points.mean(axis=0)
-        d = np.hypot(movers_xy[:, 0] - mid[0], movers_xy[:, 1] - mid[1])
+            return np.ones(len(edges), bool)
+        mid = np.array([e.points.mean(axis=0) for e in edges]).reshape(-1, 2)
+        d = np.hypot(movers_xy[None, :, 0] - mid[:, 0, None], movers_xy[None, :, 1] - mid[:, 1, None])
         time_to = np.where(movers_v > 0.5, (d - 6.0) / np.maximum(movers_v, 0.5), np.inf)
         starting = (d < 9.0) & (movers_v > 0.05)  # a car pulling away at the kerb
-        return bool(np.all((time_to > self.cfg.crossing_gap_s) | (d > 40.0)) and np.all(d > 4.0) and not starting.any())
+        return ((time_to > self.cfg.crossing_gap_s) | (d > 40.0)).all(axis=1) & (d > 4.0).all(axis=1) & ~starting.any(axis=1)
 
     def render_boxes(self) -> Boxes:
         veh = self.vehicles
