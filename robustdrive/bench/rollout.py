@@ -59,14 +59,15 @@ class FramePlan:
         return self.attack.adv if self.attack is not None else self.feats.get("rgb")
 
 
-def plan_frame(driver: Driver, obs: Sequence[Mapping[str, Any] | None], privileged: Sequence[Mapping[str, Any] | None] | None = None,
+def plan_frame(driver: Driver, obs: Sequence[Mapping[str, Any] | None], privileged: Mapping[str, np.ndarray] | None = None,
                attack: Any = None, states: Sequence[Any] | None = None) -> FramePlan:
-    """Preprocess the slots' observations as one batch, attack it (when ``attack``), plan on it."""
+    """Preprocess the slots' observations as one batch, attack it (when ``attack``; ``privileged``
+    is the slots' ground truth stacked by :func:`stack_rows`), plan on it."""
     feats = driver.preprocess(stack_rows(obs))
     if attack is None:
         return FramePlan(feats, driver.plan(feats))
     t0 = time.perf_counter()
-    result = attack(driver, feats, stack_rows(privileged) if privileged is not None else None, states)
+    result = attack(driver, feats, privileged, states)
     out = driver.plan({**feats, "rgb": result.adv})
     return FramePlan(feats, out, result, time.perf_counter() - t0)
 
@@ -207,7 +208,7 @@ class Rollout:
         obs = [s.obs if s is not None else None for s in rows]
         privileged = states = None
         if self.attack is not None:
-            privileged = [s.info["privileged"] if s is not None else None for s in rows]
+            privileged = stack_rows([s.info["privileged"] if s is not None else None for s in rows])
             states = [s.attack_state if s is not None else self._pad_state for s in rows]
         plan = plan_frame(self.driver, obs, privileged, self.attack, states)
         stats = None
@@ -215,7 +216,7 @@ class Rollout:
             clean = None
             if plan.attack.clean_out is None and self.frame % self.reference_every == 0:
                 clean = self.driver.plan(plan.feats)
-            stats = attack_statistics(self.driver, plan, stack_rows(privileged), clean)
+            stats = attack_statistics(self.driver, plan, privileged, clean)
         t_policy = time.perf_counter() - t0
         outs = {k: v.detach().cpu().numpy() for k, v in plan.out.items() if hasattr(v, "dim") and v.dim() > 0}
         share = 1.0 / len(live)

@@ -109,7 +109,7 @@ def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DE
             import robustdrive.attacks  # noqa: F401
         except ImportError as exc:
             raise ExampleFramesUnavailable(f"robustdrive.attacks is not available ({exc})") from exc
-    from robustdrive.bench.rollout import Rollout, plan_frame
+    from robustdrive.bench.rollout import Rollout, plan_frame, stack_rows
     from robustdrive.models import load_model
     from robustdrive.sim.env import TownEnv
     from robustdrive.sim.video import bev_panel
@@ -135,7 +135,7 @@ def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DE
         try:
             atk = _resolve_attack(spec)
             label = _attack_title(atk)
-            plan = plan_frame(policy, [obs], [priv], atk, [atk.new_state(seed)])  # the attack's stream as an episode's
+            plan = plan_frame(policy, [obs], stack_rows([priv]), atk, [atk.new_state(seed)])  # the attack's stream as an episode's
             adv = plan.attack.adv
             wp = plan.out["waypoints"][0].cpu().numpy()
             linf = float((adv - plan.feats["rgb"]).abs().max())
