@@ -17,7 +17,8 @@ from robustdrive.bench.executors import (
 )
 from robustdrive.bench.rollout import FramePlan, Rollout, plan_frame
 from robustdrive.bench.runner import pack_groups, run_specs
-from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, canonical_json, config_hash
+from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
+from robustdrive.config import canonical_json, config_hash
 from robustdrive.bench.store import (
     ResultStore,
     RunConfigMismatch,

@@ -16,7 +16,8 @@ from robustdrive.bench.executors import Progress
 from robustdrive.bench.host import host_info
 from robustdrive.bench.rollout import Rollout, Slot
 from robustdrive.bench.runner import lockstep_layout
-from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, canonical_json
+from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
+from robustdrive.config import canonical_json
 from robustdrive.scoring import score_route
 
 _POLICIES: dict[str, object] = {}

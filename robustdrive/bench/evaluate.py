@@ -13,8 +13,9 @@ from robustdrive.bench.aggregate import format_table, route_records, summarize
 from robustdrive.bench.episode import run_group
 from robustdrive.bench.executors import make_executor
 from robustdrive.bench.runner import run_specs
-from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, config_hash
+from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.bench.store import ResultStore, read_run
+from robustdrive.config import config_hash
 from robustdrive.scoring import MODES, write_leaderboard_json
 
 RUN_FORMAT = 3  # 2: the repetition count left the run identity; 3: episodes drive in lockstep groups

@@ -1,4 +1,4 @@
-"""Episode specs, episode results and the config hash (DESIGN §2, §8).
+"""Episode specs and episode results (DESIGN §2, §8); their hashes come from :mod:`robustdrive.config`.
 
 An episode is a pure function of its :class:`EpisodeSpec`; the spec carries everything that decides
 its outcome, including the seed its random streams derive from, so the same spec gives the same
@@ -8,60 +8,16 @@ its outcome, including the seed its random streams derive from, so the same spec
 from __future__ import annotations
 
 import dataclasses
-import enum
 import hashlib
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import PurePath
 from typing import Any
 
 import numpy as np
 
+from robustdrive.config import to_jsonable
+
 EPISODE_STATUSES = ("ok", "failed")
-
-
-def json_default(obj: Any) -> Any:
-    """Map the non-JSON types that configs and results commonly hold onto JSON ones."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return dataclasses.asdict(obj)
-    if isinstance(obj, enum.Enum):
-        return obj.value
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, PurePath):
-        return str(obj)
-    if isinstance(obj, (set, frozenset)):
-        return sorted(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable: {obj!r}")
-
-
-def canonical_json(obj: Any) -> str:
-    """Canonical JSON text of ``obj``: sorted keys, compact separators, finite floats only.
-
-    Dataclasses are expanded with :func:`dataclasses.asdict`; enums, numpy scalars/arrays, paths and
-    sets are mapped to their JSON equivalents. NaN or infinity raise ``ValueError``: they have no
-    canonical JSON form, and a config that contains one is almost certainly a bug.
-    """
-    return json.dumps(
-        obj, sort_keys=True, separators=(",", ":"), allow_nan=False, ensure_ascii=True, default=json_default
-    )
-
-
-def config_hash(obj: Any) -> str:
-    """First 12 hex digits of the sha256 of :func:`canonical_json` of ``obj``.
-
-    Stable across processes, machines and Python sessions (no ``hash()``), so it can name a run
-    directory and decide whether a rerun may resume it.
-    """
-    return hashlib.sha256(canonical_json(obj).encode("ascii")).hexdigest()[:12]
-
-
-def to_jsonable(obj: Any) -> Any:
-    """A plain JSON value equal to ``obj`` after a JSON round trip (non-finite floats are kept)."""
-    return json.loads(json.dumps(obj, default=json_default))
 
 
 def _route_digest(route_id: str) -> int:

@@ -19,7 +19,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from robustdrive.bench.spec import EpisodeResult, config_hash, json_default, to_jsonable
+from robustdrive.bench.spec import EpisodeResult
+from robustdrive.config import config_hash, json_default, to_jsonable
 
 try:
     import fcntl

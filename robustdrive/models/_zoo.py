@@ -108,7 +108,7 @@ def model_identity(card: dict[str, Any]) -> dict[str, str]:
     """What a learned model drives by, for run headers: the SHA-256 of its weights and the hash of
     the build its card records (preset, sensors, config). Both count: the same weights under a
     changed controller threshold drive differently, and must not resume the old runs."""
-    from robustdrive.bench.spec import config_hash
+    from robustdrive.config import config_hash
 
     return {"weights_sha256": card["sha256"], "config_hash": config_hash({k: card[k] for k in ("preset", "sensors", "config")})}
 

@@ -37,7 +37,8 @@ from tqdm import tqdm
 from robustdrive.bench.episode import worker_policy
 from robustdrive.bench.executors import Each, Executor, make_executor
 from robustdrive.bench.rollout import Rollout
-from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, config_hash
+from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
+from robustdrive.config import config_hash
 from robustdrive.models._zoo import file_sha256
 from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
 from robustdrive.sim.sensors import SensorConfig

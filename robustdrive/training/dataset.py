@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from robustdrive.bench.spec import config_hash
+from robustdrive.config import config_hash
 from robustdrive.training.shards import FRAME_KEYS, DataDirError, frame_shapes, read_manifest, read_shard
 
 INPUT_KEYS = ("rgb", "lidar_bev", "speed", "target_point", "command", "prev_control")

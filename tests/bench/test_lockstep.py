@@ -16,7 +16,7 @@ import torch
 from robustdrive.attacks import create_attack
 from robustdrive.bench import Each, ProcessExecutor, ResultStore, pack_groups, run_specs
 from robustdrive.bench.evaluate import default_lockstep, evaluate
-from robustdrive.bench.spec import to_jsonable
+from robustdrive.config import to_jsonable
 from robustdrive.sim.env import TownEnv
 
 from . import _dummy

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robustdrive.bench import EpisodeResult, EpisodeSpec, canonical_json, config_hash
+from robustdrive.bench import EpisodeResult, EpisodeSpec
+from robustdrive.config import canonical_json, config_hash
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from robustdrive.bench.evaluate import evaluate
-from robustdrive.bench.spec import EpisodeResult, EpisodeSpec, config_hash
+from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
+from robustdrive.config import config_hash
 from robustdrive.bench.store import ResultStore, read_run
 from robustdrive.scoring import Event, EventType, RouteRecord, score_route
 
