@@ -2,13 +2,14 @@
 (lockstep width 1, the per-episode path) against all of them in lockstep (width W), per model and
 attack, in one run, with a per-part profile of a frame (simulator, sensors, criteria, expert plan,
 policy, attack, controller). One torch thread, one process: the figure of one worker. Prints one
-JSON line per (model, attack, width).
+JSON line per (model, attack) with every width.
 
     python benchmarks/bench_rollout.py [--models pcsg,transfuser_plus,interfuser_pid] [--attacks clean,fgsm,dot]
                                        [--frames 300] [--widths 1,5,10] [--routes 10]
 
 Every width drives the same episodes (route k of the suite, seed 0) for ``--frames`` policy frames
-each (or to their end); width 1 is the per-episode path, ``speedup`` is frames/s against it. Compare figures of one run only, and say the machine's load (printed).
+each (or to their end); width 1 is the per-episode path, ``speedup`` is frames/s against it.
+Compare figures of one run only, and say the machine's load (printed).
 """
 
 from __future__ import annotations

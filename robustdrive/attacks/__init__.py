@@ -13,4 +13,5 @@ from robustdrive.attacks._registry import attack_class, attack_params, create_at
 from robustdrive.attacks.base import Attack, AttackResult, AttackState
 from robustdrive.attacks.losses import LOSSES, WaypointLoss
 
-__all__ = ["LOSSES", "Attack", "AttackResult", "AttackState", "WaypointLoss", "attack_class", "attack_params", "create_attack", "list_attacks", "register_attack"]
+__all__ = ["LOSSES", "Attack", "AttackResult", "AttackState", "WaypointLoss", "attack_class", "attack_params", "create_attack",
+           "list_attacks", "register_attack"]

@@ -58,11 +58,6 @@ class AttackResult:
     objective: WaypointLoss | None = None  # the objective a gradient attack ascended
     ctx: LossContext | None = None  # its reference for these frames
 
-    def row(self, i: int) -> dict[str, Any]:
-        """Sample ``i``'s scalars (objective before / after), for per-episode statistics."""
-        pick = (lambda t: None if t is None else float(t[i]))
-        return {"objective_before": pick(self.objective_before), "objective_after": pick(self.objective_after)}
-
 
 def rand_rows(kind: str, shape: Sequence[int], states: Sequence[AttackState], device: torch.device | str = "cpu") -> Tensor:
     """A (B, ...) draw of ``torch.rand``/``randn``/``randint(0, 2)`` (``kind``) where row ``i`` comes

@@ -18,7 +18,6 @@ from robustdrive.bench.executors import (
 from robustdrive.bench.rollout import FramePlan, Rollout, plan_frame
 from robustdrive.bench.runner import pack_groups, run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
-from robustdrive.config import canonical_json, config_hash
 from robustdrive.bench.store import (
     ResultStore,
     RunConfigMismatch,
@@ -27,6 +26,7 @@ from robustdrive.bench.store import (
     StoreLockedError,
     read_run,
 )
+from robustdrive.config import canonical_json, config_hash
 
 __all__ = [
     "EXECUTORS",

@@ -68,9 +68,10 @@ def _result(spec: EpisodeSpec, slot: Slot, width: int, index: int, attack: Any) 
 
 def run_group(specs: Sequence[EpisodeSpec]) -> Iterator[EpisodeResult | Progress]:
     """Drive ``specs`` (one model, attack and width) in lockstep and yield each episode's result when
-    it ends (and a :class:`Progress` every ``PROGRESS_EVERY`` frames). Episodes of one slot are driven one after another in that slot: a slot whose episode
-    ended is refilled at the next frame that is a multiple of the meter's reference period (so every
-    episode sees the same frame phase as when driven alone). ``spec.params`` may hold ``env``
+    it ends, and a :class:`Progress` every ``PROGRESS_EVERY`` frames. Episodes of one slot are
+    driven one after another in that slot: a slot whose episode ended is refilled at the next frame
+    that is a multiple of the meter's reference period (so every episode sees the same frame phase
+    as when driven alone). ``spec.params`` may hold ``env``
     (TownEnv config overrides), ``route_index`` (the route's position in the suite, for the
     leaderboard record), ``attack`` (``Attack.to_spec()``) and ``lockstep`` (``{"width", "slot"}``;
     default width 1).

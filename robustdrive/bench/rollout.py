@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 import traceback
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -139,7 +139,6 @@ class Slot:
     policy_s: float = 0.0  # its share of the driver's (and attack's) time
     done: bool = False
     error: str | None = None  # the traceback that ended it, when it crashed
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 class Rollout:

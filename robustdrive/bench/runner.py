@@ -20,20 +20,20 @@ def lockstep_layout(spec: EpisodeSpec) -> tuple[int, int]:
 
 
 def pack_groups(specs: list[EpisodeSpec], workers: int = 1) -> list[Group]:
-    """The specs packed into lockstep groups, one width each, ``workers`` of them where there is
-    work for that many. A group may hold several episodes of one slot: the rollout drives them one
+    """The specs packed into lockstep groups, each of one run (config hash) and width, ``workers``
+    of them where there is work for that many. A group may hold several episodes of one slot: the rollout drives them one
     after another in that slot (a slot is refilled when its episode ends), so a worker keeps its
     batch full. Each slot's episodes (in spec order) are shared out over the groups in contiguous
     runs, the longer runs on alternating groups; while there are fewer groups than ``workers``, the
     largest is split by slots (its halves keep their width and slots: the idle worker drives a
     padded batch rather than nothing). Every record is unchanged by the packing: it depends on an
     episode's (width, slot) only."""
-    queues: dict[int, dict[int, list[EpisodeSpec]]] = {}
+    queues: dict[tuple[str, int], dict[int, list[EpisodeSpec]]] = {}
     for spec in specs:
         width, slot = lockstep_layout(spec)
         if not 0 <= slot < width:
             raise ValueError(f"episode {spec.episode_id} has slot {slot} outside its lockstep width {width}")
-        queues.setdefault(width, {}).setdefault(slot, []).append(spec)
+        queues.setdefault((spec.config_hash, width), {}).setdefault(slot, []).append(spec)
     groups: list[Group] = []
     for by_slot in queues.values():
         n = max(1, min(workers, max(len(q) for q in by_slot.values())))

@@ -6,8 +6,8 @@ import types
 import pytest
 
 from robustdrive.bench import (
-    Each,
     EXECUTORS,
+    Each,
     ProcessExecutor,
     RayExecutor,
     ResultStore,

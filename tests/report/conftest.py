@@ -15,8 +15,8 @@ import pytest
 
 from robustdrive.bench.evaluate import evaluate
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
-from robustdrive.config import config_hash
 from robustdrive.bench.store import ResultStore, read_run
+from robustdrive.config import config_hash
 from robustdrive.scoring import Event, EventType, RouteRecord, score_route
 
 ROUTE = "smoke_00"
