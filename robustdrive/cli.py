@@ -12,6 +12,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from robustdrive import __version__
 from robustdrive.bench import grids
 
 EXIT_OK, EXIT_FAILED_EPISODES, EXIT_USAGE = 0, 1, 2
@@ -445,7 +446,7 @@ def _add_run_flags(s: argparse.ArgumentParser) -> None:
     s.add_argument("--executor", default="process", help="serial, process (default) or ray")
     s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
     s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray), e.g. auto")
-    s.add_argument("--scoring", default="lb1", help="leaderboard arithmetic: lb1 (default) or lb2")
+    s.add_argument("--scoring", default="lb1", help="leaderboard arithmetic: lb1 (default), lb2 or lb21")
     s.add_argument("--shard", type=_shard, default=None, help="run every N-th episode from the K-th (K/N, 0-based); join with merge")
     s.add_argument("--lockstep", type=_positive_int, default=None,
                    help="episodes driven together in one batch (default: half the run's routes, at most 5); part of the run's identity")
@@ -455,6 +456,7 @@ def _add_run_flags(s: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="robustdrive", description="Adversarial-robustness benchmarking of end-to-end driving policies.")
+    p.add_argument("--version", action="version", version=f"robustdrive {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     s = sub.add_parser("suites", help="list the route suites and their statistics")

@@ -729,6 +729,9 @@ def write_leaderboard_json(
             f.write(content)
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; the results file is as readable as the rest of the run
         os.replace(tmp, target)
     except BaseException:
         os.unlink(tmp)

@@ -193,3 +193,10 @@ def test_render_bad_input(capsys, tmp_path, args, message):
     lines = error_lines(err)
     assert len(lines) == 1 and message in lines[0]
     assert "Traceback" not in err
+
+
+def test_version(capsys):
+    import robustdrive
+
+    code, out, _ = cli(capsys, "--version")
+    assert code == 0 and out.strip() == f"robustdrive {robustdrive.__version__}"

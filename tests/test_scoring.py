@@ -466,3 +466,12 @@ def test_route_length():
     assert route_length([[1.0, 1.0]]) == 0.0
     with pytest.raises(ValueError):
         route_length([1.0, 2.0, 3.0])
+
+
+def test_the_results_file_is_as_readable_as_any_file_the_user_writes(tmp_path):
+    import os
+    import stat
+
+    path = write_leaderboard_json(tmp_path / "simulation_results.json", [RouteRecord("r0", 0, 100.0, [])])
+    (tmp_path / "plain.txt").write_text("x")
+    assert stat.S_IMODE(os.stat(path).st_mode) == stat.S_IMODE(os.stat(tmp_path / "plain.txt").st_mode)
