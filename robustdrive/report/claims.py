@@ -28,6 +28,8 @@ from robustdrive.report.data import GroupKey, paired_difference
 
 REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_MEASURED = "reproduced", "not reproduced", "partly reproduced", "not measured"
 WITHIN_NOISE = "within noise"  # every comparison of the claim is within noise: neither shown nor refuted
+MIN_PAIRS = 10  # paired episodes (a long suite's routes) below which a gap is not tested: a bootstrap over a
+# handful of pairs (two smoke routes give the interval [+20, +20]) is no evidence either way
 REFERENCE = "pcsg"
 NOT_COMPETITORS = ("expert",)  # the privileged calibration row competes with nobody
 ALPHA = 0.05  # significance level of the infraction-rate comparisons (claim 2)
@@ -73,8 +75,8 @@ def verdict(directions: list[int]) -> str:
 def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a: str, b: str, attack: str = CLEAN,
                 metric: str = "DS") -> tuple[int | None, str]:
     """The paired ``metric`` (DS or IS) gap a - b on ``suite`` under ``attack``: its direction (+1
-    above zero beyond noise, -1 below, 0 within noise; None when some episode of the smaller run
-    has no finished partner in the other) and the evidence text ("; a - b: DS x, 95% CI [lo, hi]
+    above zero beyond noise, -1 below, 0 within noise or over fewer than :data:`MIN_PAIRS` pairs;
+    None when some episode of the smaller run has no finished partner in the other) and the evidence text ("; a - b: DS x, 95% CI [lo, hi]
     over n paired episodes (beyond noise)")."""
     if groups is None or (a, attack, suite) not in groups or (b, attack, suite) not in groups:
         return None, ""
@@ -83,10 +85,13 @@ def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, 
     mean, lo, hi = paired_difference(ga, gb, score)
     if math.isnan(mean):
         return None, ""
+    n = min(len(ga), len(gb))
+    if n < MIN_PAIRS:
+        return 0, f"; {a} - {b}: {metric} {mean:{fmt}} over {n} paired episodes (too few to test: fewer than {MIN_PAIRS})"
     direction = 1 if lo > 0 else -1 if hi < 0 else 0
     noise = "within noise" if direction == 0 else "beyond noise"
     return direction, (f"; {a} - {b}: {metric} {mean:{fmt}}, 95% CI [{lo:{fmt}}, {hi:{fmt}}] over "
-                       f"{min(len(ga), len(gb))} paired episodes ({noise})")
+                       f"{n} paired episodes ({noise})")
 
 
 def _direction(paired: int | None, ordering_holds: bool) -> int:

@@ -222,14 +222,15 @@ def test_paper_section_states_each_claim_with_numbers(report):
     assert set(claims) == {"1", "2", "3", "4", "5"}
     assert claims["1"][4] == WITHIN_NOISE and "pcsg 80.00" in claims["1"][3]  # ahead, but 2 pairs: CI [+0, +70]
     assert "pcsg_no_penalty" not in claims["1"][3], "an ablation is Table 3's row (claim 4), not a Table 1 rival"
-    assert re.search(r"pcsg - transfuser: DS \+\d+\.\d\d, 95% CI \[[-+]\d+\.\d\d, \+\d+\.\d\d\] over 2 paired episodes", claims["1"][3])
+    too_few = "over 2 paired episodes (too few to test: fewer than 10)"  # smoke has two routes
+    assert re.search(r"pcsg - transfuser: DS \+\d+\.\d\d " + re.escape(too_few), claims["1"][3])
     assert claims["2"][4] == WITHIN_NOISE and "red light 0.000 vs" in claims["2"][3]  # 0 vs 2 red, 0 vs 1 stop
-    assert claims["3"][4] == PARTLY and "dot not measured" in claims["3"][3]
-    assert "pcsg - transfuser: IS +0.155, 95% CI [+0.110, +0.200] over 2 paired episodes (beyond noise)" in claims["3"][3]
-    assert re.search(r"fgsm@0.01 on smoke: .*; pcsg - transfuser: DS [-+]\d+\.\d\d, 95% CI .* over 2 paired episodes", claims["3"][3])
+    assert claims["3"][4] == WITHIN_NOISE and "dot not measured" in claims["3"][3]
+    assert f"pcsg - transfuser: IS +0.155 {too_few}" in claims["3"][3]  # a bootstrap CI of [+0.110, +0.200] over 2 pairs
+    assert re.search(r"fgsm@0.01 on smoke: .*; pcsg - transfuser: DS [-+]\d+\.\d\d " + re.escape(too_few), claims["3"][3])
     assert "59.10" in claims["1"][2]  # the paper's Town05 Long P-CSG DS
     assert claims["5"][4] == NOT_MEASURED and "lambda1 = 0.3 56.80" in claims["5"][2]
-    assert claims["4"][4] == PARTLY and "pcsg - pcsg_no_penalty: DS +" in claims["4"][3] and "pcsg_no_csg not measured" in claims["4"][3]
+    assert claims["4"][4] == WITHIN_NOISE and "pcsg - pcsg_no_penalty: DS +" in claims["4"][3] and "pcsg_no_csg not measured" in claims["4"][3]
     assert "CARLA (paper)" in md and "this simulator" in md
     assert "FGSM attack (eps = 0.01): `fgsm@0.01` on suite `smoke`" in md
 

@@ -106,21 +106,23 @@ def _groups(**ds: list[float]) -> dict:
 
 def test_the_clean_ranking_is_decided_by_the_paired_interval():
     table = _clean({"pcsg": 50.0, "transfuser_plus": 40.0})
-    steady = claim_best_clean_ds(table, _groups(pcsg=[52, 48, 51, 49, 50], transfuser_plus=[41, 39, 42, 38, 40]))
+    steady = claim_best_clean_ds(table, _groups(pcsg=[52, 48, 51, 49, 50] * 2, transfuser_plus=[41, 39, 42, 38, 40] * 2))
     assert steady.verdict == REPRODUCED and "pcsg - transfuser_plus: DS +10.00, 95% CI [+" in steady.evidence
     assert "(beyond noise)" in steady.evidence
-    noisy = claim_best_clean_ds(table, _groups(pcsg=[90, 10, 90, 10, 50], transfuser_plus=[10, 90, 10, 90, 0]))
+    noisy = claim_best_clean_ds(table, _groups(pcsg=[90, 10, 90, 10, 50] * 2, transfuser_plus=[10, 90, 10, 90, 0] * 2))
     assert noisy.verdict == WITHIN_NOISE and "(within noise)" in noisy.evidence
     assert claim_best_clean_ds(table).verdict == REPRODUCED, "without episodes: the ordering of the means"
-    behind = claim_best_clean_ds(table.assign(DS=[40.0, 50.0]), _groups(pcsg=[41, 39, 42, 38, 40], transfuser_plus=[52, 48, 51, 49, 50]))
+    behind = claim_best_clean_ds(table.assign(DS=[40.0, 50.0]), _groups(pcsg=[41, 39, 42, 38, 40] * 2, transfuser_plus=[52, 48, 51, 49, 50] * 2))
     assert behind.verdict == NOT_REPRODUCED and "transfuser_plus is best" in behind.evidence
+    few = claim_best_clean_ds(table, _groups(pcsg=[70, 70], transfuser_plus=[50, 50]))  # two smoke routes: CI [+20, +20]
+    assert few.verdict == WITHIN_NOISE and "over 2 paired episodes (too few to test: fewer than 10)" in few.evidence
 
 
 def test_the_attack_claim_compares_ds_and_is_each_with_its_best_rival():
     table = pd.DataFrame({"model": ["pcsg", "interfuser"], "attack_name": "dot", "attack": "dot[pcsg]", "suite": "long",
                           "DS": [45.0, 40.0], "IS": [0.50, 0.60], "DS_std": math.nan, "IS_std": math.nan, "reps": 1})
-    groups = {("pcsg", "dot[pcsg]", "long"): _episodes("pcsg", [46, 44, 45, 46, 44], "dot[pcsg]", [0.5] * 5),
-              ("interfuser", "dot[pcsg]", "long"): _episodes("interfuser", [41, 39, 40, 41, 39], "dot[pcsg]", [0.6] * 5)}
+    groups = {("pcsg", "dot[pcsg]", "long"): _episodes("pcsg", [46, 44, 45, 46, 44] * 2, "dot[pcsg]", [0.5] * 10),
+              ("interfuser", "dot[pcsg]", "long"): _episodes("interfuser", [41, 39, 40, 41, 39] * 2, "dot[pcsg]", [0.6] * 10)}
     claim = claim_attacks(table, groups)
     assert claim.verdict == PARTLY, "highest DS beyond noise, lower IS beyond noise"
     assert "highest DS, not highest IS" in claim.evidence and "pcsg - interfuser: IS -0.100" in claim.evidence
