@@ -18,7 +18,7 @@ import torch
 from robustdrive.bench.aggregate import summarize
 from robustdrive.bench.store import read_run
 from robustdrive.report import write_report
-from robustdrive.report.claims import NOT_MEASURED, PARTLY, WITHIN_NOISE
+from robustdrive.report.claims import NOT_MEASURED, WITHIN_NOISE
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
