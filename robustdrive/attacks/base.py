@@ -150,22 +150,25 @@ class GradientAttack(Attack):
 @contextlib.contextmanager
 def frozen(policy: nn.Module | None) -> Iterator[nn.Module | None]:
     """The policy in eval mode with ``requires_grad`` off on every weight, restored afterwards:
-    gradients flow to the input image only. ``None`` (an attack that reads no model: a sticker,
-    noise) passes through."""
+    gradients flow to the input image only. Only what differs is changed (a driving policy that is
+    already frozen costs a scan of its weights, not a module walk). ``None`` (an attack that reads no
+    model: a sticker, noise) passes through."""
     if policy is None:
         yield None
         return
     was_training = policy.training
-    flags = [(p, p.requires_grad) for p in policy.parameters()]
-    policy.eval()
-    for p, _ in flags:
+    thawed = [p for p in policy.parameters() if p.requires_grad]
+    if was_training:
+        policy.eval()
+    for p in thawed:
         p.requires_grad_(False)
     try:
         yield policy
     finally:
-        for p, flag in flags:
-            p.requires_grad_(flag)
-        policy.train(was_training)
+        for p in thawed:
+            p.requires_grad_(True)
+        if was_training:
+            policy.train(True)
 
 
 def detached(out: Mapping[str, Tensor]) -> dict[str, Tensor]:

@@ -25,11 +25,17 @@ PROGRESS_EVERY = 50  # rollout frames between the progress reports of a group
 
 
 def worker_policy(name: str):
-    """The policy of this process (loaded once per worker, as DESIGN §8 asks)."""
+    """The policy of this process (loaded once per worker, as DESIGN §8 asks), frozen for driving:
+    eval mode, no weight needs a gradient (an attack's per-frame freeze then has nothing to do)."""
     if name not in _POLICIES:
         from robustdrive.models import load_model
 
-        _POLICIES[name] = load_model(name)
+        policy = load_model(name)
+        if hasattr(policy, "parameters"):
+            policy.eval()
+            for p in policy.parameters():
+                p.requires_grad_(False)
+        _POLICIES[name] = policy
     return _POLICIES[name]
 
 
