@@ -294,6 +294,8 @@ class Traffic:
     def crosswalk_stop(self, path: list[int], s: float, occupied_cw: set[int], horizon_m: float = 30.0) -> float:
         """Distance to the first occupied crosswalk along a lane sequence (the front stops 2.5 m
         before its centre line)."""
+        if not occupied_cw:
+            return np.inf
         offset = -s
         for k, lane in enumerate(path):
             for cw, s_cw in self.town.lanes[lane].crosswalks:
