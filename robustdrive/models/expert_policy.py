@@ -42,12 +42,6 @@ class ExpertPolicy:
     def plan(self, feats: Mapping[str, Any]) -> dict[str, Any]:
         return {}
 
-    def reset(self, env: Any) -> None:
-        self._controller = self.start(env)
-
-    def act(self, obs: Mapping[str, Any], info: Mapping[str, Any] | None = None) -> np.ndarray:
-        return self._controller.step({}, float(np.asarray(obs["speed"])))
-
 
 @register_model
 def expert() -> ExpertPolicy:
