@@ -1,10 +1,23 @@
 """The gymnasium environment ``robustdrive/Town-v0``.
 
-Configured like highway-env, with a config dict (:meth:`TownEnv.default_config`). One ``step`` is
-one policy frame: the action ``[steer, throttle, brake]`` is held for ``physics_hz / policy_hz``
-physics ticks, every criterion runs on every tick, and the observation follows DESIGN §3.
-``info["privileged"]`` carries the ground truth for labels, attacks and reports;
-``info["events"]`` the leaderboard events of the frame.
+Configured like highway-env, with a config dict (:meth:`TownEnv.default_config`) or the same keys
+as keyword arguments: ``gymnasium.make("robustdrive/Town-v0", suite="long", route=3)`` once
+``robustdrive`` is imported, or ``gymnasium.make("robustdrive:robustdrive/Town-v0", ...)`` from a
+script that has not imported it (gymnasium 1.x imports the module named before the colon; it has no
+plugin entry points any more). One ``step`` is one policy frame: the action ``[steer, throttle,
+brake]`` is held for ``physics_hz / policy_hz`` physics ticks, every criterion runs on every tick,
+and the observation follows DESIGN §3. ``info["privileged"]`` carries the ground truth for labels,
+attacks and reports; ``info["events"]`` the leaderboard events of the frame.
+
+Reward: the route completion gained this step, in percentage points of the route (the leaderboard's
+RC; an episode that completes its route sums to 100). Infractions do not enter the reward; they are
+in ``info["events"]`` and in :meth:`TownEnv.route_record`, which scores DS/RC/IS.
+
+Episode end, as the leaderboard ends a route: ``terminated`` when the route is completed, the ego
+deviates from it (30 m) or is blocked (180 s below 0.1 m/s); ``truncated`` at the route timeout,
+``int(0.8 s/m * route length + 5 s)`` of simulated time. The env truncates itself, so the
+registered spec has no ``max_episode_steps`` (gymnasium adds no TimeLimit); the step at which the
+timeout falls is :attr:`TownEnv.max_episode_steps` after ``reset``.
 """
 
 from __future__ import annotations
@@ -12,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -53,9 +67,11 @@ class TownEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, config: dict | None = None, render_mode: str | None = None):
+    def __init__(self, config: dict | None = None, render_mode: str | None = None, **keys):
+        """``config`` and ``keys`` are env config keys (:meth:`default_config`), ``keys`` winning,
+        so ``gymnasium.make(ID, suite="long", route=3)`` works as ``config={...}`` does."""
         self.config = self.default_config()
-        self.configure(config or {})
+        self.configure({**(config or {}), **keys})
         self.render_mode = render_mode
         self.world: World | None = None
         self.define_spaces()
@@ -149,6 +165,19 @@ class TownEnv(gym.Env):
         truncated = self.criteria.timed_out
         obs, info = self._observe(new)
         return obs, reward, terminated, truncated, info
+
+    @property
+    def max_episode_steps(self) -> int | None:
+        """The step at which this episode's route timeout truncates it (None before ``reset``):
+        physics ticks advance ``world.time`` by ``world.dt`` until it reaches the criteria's
+        ``timeout_s``, ``physics_hz / policy_hz`` ticks a step."""
+        if self.world is None:
+            return None
+        t, ticks, dt = 0.0, 0, self.world.dt
+        while t < self.criteria.timeout_s:  # the world's own float accumulation, tick by tick
+            t += dt
+            ticks += 1
+        return math.ceil(ticks / (self.config["physics_hz"] // self.config["policy_hz"]))
 
     def route_record(self, index: int = 0, duration_system_s: float = 0.0, route_id: str | None = None) -> RouteRecord:
         """The leaderboard record of the episode so far (call after termination)."""

@@ -4,6 +4,9 @@ completing a route through it."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -265,3 +268,50 @@ def test_expert_completes_smoke_route_through_the_env():
     score = score_route(record)
     assert score.driving_score == 100.0 and score.route_completion == 100.0 and score.infraction_penalty == 1.0
     assert score.status == "Completed"
+
+
+def test_a_fresh_interpreter_makes_the_env_by_module_prefixed_id_with_keyword_config():
+    """gymnasium 1.x has no plugin entry points: ``"robustdrive:<id>"`` imports robustdrive itself."""
+    code = ("import sys, gymnasium; assert 'robustdrive' not in sys.modules; "
+            "env = gymnasium.make('robustdrive:robustdrive/Town-v0', suite='long', route=3, render_sensors=False); "
+            "c = env.unwrapped.config; print(c['suite'], c['route'], env.spec.max_episode_steps)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd="/")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["long", "3", "None"]
+
+
+def test_keyword_config_keys_override_the_config_dict():
+    env = gym.make(ENV_ID, config={"suite": "long", "route": 1}, route=3, render_sensors=False).unwrapped
+    assert (env.config["suite"], env.config["route"], env.config["render_sensors"]) == ("long", 3, False)
+
+
+def test_an_unknown_keyword_is_a_value_error_naming_the_valid_keys():
+    with pytest.raises(ValueError, match=r"unknown env config keys \['rout'\]; valid keys: suite, route, seed"):
+        gym.make(ENV_ID, rout=3)
+
+
+def test_the_route_timeout_truncates_at_max_episode_steps():
+    """A car that never moves is truncated (not terminated) exactly at max_episode_steps; the
+    reward is the RC gained, zero here."""
+    env = gym.make(ENV_ID, suite="smoke", route=0, render_sensors=False, expert_labels=False,
+                   traffic={"n_vehicles": 0, "n_walkers": 0}).unwrapped
+    assert env.max_episode_steps is None
+    env.reset(seed=0)
+    limit = env.max_episode_steps
+    assert limit == pytest.approx(env.criteria.timeout_s * env.config["policy_hz"], abs=1)
+    rewards, steps = [], 0
+    while True:
+        _, reward, terminated, truncated, _ = env.step([0.0, 0.0, 1.0])
+        rewards.append(reward)
+        steps += 1
+        if terminated or truncated:
+            break
+    assert (steps, terminated, truncated, env.criteria.timed_out) == (limit, False, True, True)
+    assert sum(rewards) == pytest.approx(env.criteria.route_completion_percent())
+
+
+def test_rewards_sum_to_the_route_completion():
+    env = gym.make(ENV_ID, render_sensors=False).unwrapped
+    env.reset(seed=0)
+    total = sum(env.step(expert_action(env))[1] for _ in range(60))
+    assert total > 0 and total == pytest.approx(env.criteria.route_completion_percent())
