@@ -53,7 +53,7 @@ def idm_acceleration(v, v0, gap, dv, cfg: TrafficConfig):
     return np.clip(cfg.acc_max_mps2 * (free - inter), -cfg.brake_max_mps2, cfg.acc_max_mps2)
 
 
-@dataclass
+@dataclass(slots=True)
 class Approach:
     """A vehicle heading for a junction connector: its distance to the stop line and speed."""
 
@@ -127,7 +127,7 @@ class JunctionManager:
         return self.conflict_free(agent, connector)
 
 
-@dataclass
+@dataclass(slots=True)
 class LaneOccupant:
     """Something on a lane that followers must keep a gap to."""
 
@@ -332,27 +332,29 @@ class Traffic:
         lead_v = np.zeros(len(veh))
         half = veh.length / 2
         lanes = self.town.lanes
+        stopped_at = veh.stopped_at.tolist()
         # python floats for the per-vehicle loop: the same doubles, without numpy's scalar overhead
-        for n, (s, h, runner) in enumerate(zip(veh.s.tolist(), half.tolist(), veh.runner.tolist())):
+        for n, (s, h, v, runner) in enumerate(zip(veh.s.tolist(), half.tolist(), veh.v.tolist(), veh.runner.tolist())):
             path = veh.path[n]
-            d_lead, v_lead = self.gap_along(buckets, path, s, n)
-            g = d_lead - h
-            lv = v_lead
-            d_cw = self.crosswalk_stop(path, s, occupied_cw) - h
-            if d_cw < g:
-                g, lv = d_cw, 0.0
+            g, lv = self.gap_along(buckets, path, s, n)
+            g -= h
+            if occupied_cw:
+                d_cw = self.crosswalk_stop(path, s, occupied_cw) - h
+                if d_cw < g:
+                    g, lv = d_cw, 0.0
             lane = lanes[path[0]]
             if lane.end_junction >= 0 and not runner and len(path) > 1:
-                d_line = lane.length - s - half[n]
-                if lane.control == "stop" and veh.stopped_at[n] != lane.id and d_line < 3.0 and veh.v[n] < 0.1:
-                    veh.stopped_at[n] = lane.id
+                d_line = lane.length - s - h
+                if lane.control == "stop" and stopped_at[n] != lane.id and d_line < 3.0 and v < 0.1:
+                    stopped_at[n] = lane.id
                 if n not in jm.reserved and d_line < 40.0:
-                    ok = jm.may_enter(n, lane.id, path[1], d_line, float(veh.v[n]), t, veh.stopped_at[n] == lane.id)
-                    if ok and d_line < veh.v[n] ** 2 / (2 * 3.0) + 4.0:
+                    ok = jm.may_enter(n, lane.id, path[1], d_line, v, t, stopped_at[n] == lane.id)
+                    if ok and d_line < v ** 2 / (2 * 3.0) + 4.0:
                         jm.reserve(n, path[1])
                     elif not ok and d_line + cfg.min_gap_m - 0.5 < g:
                         g, lv = d_line + cfg.min_gap_m - 0.5, 0.0  # IDM settles min_gap before it: 0.5 m before the line
             gap[n], lead_v[n] = g, lv
+        veh.stopped_at = np.array(stopped_at, dtype=np.int64)
         # Pedestrians in a corridor straight ahead, for every (vehicle, walker) pair at once.
         if len(walkers.xy):
             dx = walkers.xy[None, :, 0] - veh.xy[:, None, 0]
@@ -370,7 +372,7 @@ class Traffic:
         acc = np.where(braking, -6.0, acc)
         veh.v = np.maximum(veh.v + acc * dt, 0.0)
         veh.s = veh.s + veh.v * dt
-        for n in range(len(veh)):
+        for n in np.flatnonzero(veh.s > self._lane_len[veh.lane]).tolist():
             while veh.s[n] > self._lane_len[veh.lane[n]]:
                 veh.s[n] -= self._lane_len[veh.lane[n]]
                 left = self.town.lanes[veh.path[n].pop(0)]
