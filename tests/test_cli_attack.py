@@ -110,7 +110,7 @@ def test_dot_uses_the_committed_sticker_of_the_model(capsys, tmp_path):
 
     code, out, _err = cli(capsys, "attack", "--method", "dot", "--model", "latefusion", "--routes", "smoke_00",
                           "--executor", "serial", "--out", str(tmp_path / "dot"), "--quiet")
-    assert code == 0 and any(" dot[pcsg] " in ln for ln in out.splitlines() if ln.startswith("latefusion"))
+    assert code == 0 and any(" dot,preset=pcsg " in ln for ln in out.splitlines() if ln.startswith("latefusion"))
     header = json.loads((tmp_path / "dot" / "episodes.jsonl").read_text().splitlines()[0])
     shipped = read_sticker_json(DOTS_DIR / "latefusion.json")
     assert header["config"]["attack_spec"]["params"]["sticker"]["color"] == shipped["sticker"]["color"]

@@ -88,7 +88,10 @@ class Attack(ABC):
     @property
     @abstractmethod
     def tag(self) -> str:
-        """A short label of the attack and its budget for tables, e.g. ``fgsm@0.01``."""
+        """A short, shell-safe label of the attack for tables and run directories:
+        ``name[@budget][,key=value|,flag]...``, e.g. ``fgsm@0.01``, ``pgd10@0.01,loss=deviation``,
+        ``dot,preset=pcsg`` (runs made before the labels were shell-safe wrote options in brackets, ``dot[pcsg]``;
+        they keep that name, robustdrive.bench.evaluate.legacy_label)."""
 
     def to_spec(self) -> dict[str, Any]:
         """``{"name", "params"}``: what ``create_attack(**)`` needs to rebuild this attack."""
@@ -143,7 +146,7 @@ class GradientAttack(Attack):
 
     @property
     def tag(self) -> str:
-        suffix = "" if self.config.loss == "expert_l1" else f"[{self.config.loss}]"
+        suffix = "" if self.config.loss == "expert_l1" else f",loss={self.config.loss}"
         return f"{self.tag_prefix}@{self.config.eps:g}{suffix}"
 
 

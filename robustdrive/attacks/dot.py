@@ -553,7 +553,7 @@ class Dot(Attack):
 
     @property
     def tag(self) -> str:
-        return f"dot[{self.config.preset}{',beta' if self.config.optimize_beta else ''}]"
+        return f"dot,preset={self.config.preset}{',beta' if self.config.optimize_beta else ''}"
 
     @property
     def params(self) -> dict[str, Any]:
@@ -732,7 +732,7 @@ class RandomDots(Attack):
 
     @property
     def tag(self) -> str:
-        return f"random_dots[{self.config.preset}{',beta' if self.config.optimize_beta else ''}]"
+        return f"random_dots,preset={self.config.preset}{',beta' if self.config.optimize_beta else ''}"
 
     def bounds(self, height: int) -> Bounds:
         return dot_bounds(self.config.preset, height, self.config.optimize_beta)

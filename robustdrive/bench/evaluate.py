@@ -14,7 +14,7 @@ from robustdrive.bench.episode import run_group
 from robustdrive.bench.executors import make_executor
 from robustdrive.bench.runner import run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
-from robustdrive.bench.store import ResultStore, read_run
+from robustdrive.bench.store import EPISODES_FILE, ResultStore, read_header, read_run
 from robustdrive.config import config_hash
 from robustdrive.scoring import MODES, write_leaderboard_json
 
@@ -74,14 +74,39 @@ def run_config(model: str, suite: str, route_ids: list[str], seed: int, scoring:
     return config
 
 
-def default_run_dir(config: Mapping[str, Any]) -> Path:
-    """``runs/<model>-<attack>-<suite>-<hash8>`` (a checkpoint path's model is its file stem)."""
+def default_run_dir(config: Mapping[str, Any], root: str | Path = "runs") -> Path:
+    """``<root>/<model>-<attack>-<suite>-<hash8>`` (a checkpoint path's model is its file stem)."""
     from robustdrive.models._registry import is_checkpoint_path
 
     model = str(config["model"])
     if is_checkpoint_path(model):
         model = Path(model).stem
-    return Path("runs") / f"{model}-{config['attack']}-{config['suite']}-{config_hash(config)[:8]}"
+    return Path(root) / f"{model}-{config['attack']}-{config['suite']}-{config_hash(config)[:8]}"
+
+
+def legacy_label(label: str) -> str:
+    """The attack label ``label`` had before labels were shell-safe: options in brackets
+    (``dot,preset=pcsg`` was ``dot[pcsg]``, ``pgd10@0.01,loss=deviation`` was ``pgd10@0.01[deviation]``)."""
+    head, *options = label.split(",")
+    return f"{head}[{','.join(o.split('=', 1)[-1] for o in options)}]" if options else label
+
+
+def locate_run(config: dict[str, Any], out: str | Path | None = None, root: str | Path = "runs") -> tuple[Path, dict[str, Any]]:
+    """The run directory of ``config`` and the header it is opened with: ``out``, else
+    :func:`default_run_dir` under ``root``. A run of the same config made under the attack's
+    bracketed label (:func:`legacy_label`: ``runs/pcsg-dot[pcsg]-long-a2710843``) is that run: its
+    directory is found there (or read from ``out``'s header) and resumed under its own header, so its
+    name, hash and records stay as they are."""
+    old = {**config, "attack": legacy_label(config["attack"])}
+    candidates = [config] if old["attack"] == config["attack"] else [config, old]
+    if out is not None:
+        header = read_header(out)
+        stored = header["config_hash"] if header else None
+        return Path(out), next((c for c in candidates if config_hash(c) == stored), config)
+    for c in candidates:
+        if (default_run_dir(c, root) / EPISODES_FILE).is_file():
+            return default_run_dir(c, root), c
+    return default_run_dir(config, root), config
 
 
 def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: list[str] | None = None, reps: int = 1,
@@ -126,10 +151,9 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
     if lockstep is not None and (isinstance(lockstep, bool) or not isinstance(lockstep, int) or lockstep < 1):
         raise ValueError(f"lockstep must be a positive integer (episodes batched together), got {lockstep!r}")
     identity = getattr(policy, "identity", None)
-    config = run_config(model, s.name, route_ids, seed, scoring, attack, identity, lockstep)
+    run_dir, config = locate_run(run_config(model, s.name, route_ids, seed, scoring, attack, identity, lockstep), out)
     width = config["lockstep"]
     run_hash = config_hash(config)
-    run_dir = Path(out) if out else default_run_dir(config)
     index = {r.id: i for i, r in enumerate(s.routes)}
     params: dict[str, Any] = {"env": {"scoring": scoring}}
     if attack is not None:

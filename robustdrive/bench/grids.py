@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from robustdrive.bench.evaluate import Evaluation, default_run_dir, evaluate, run_config
+from robustdrive.bench.evaluate import Evaluation, evaluate, locate_run, run_config
 
 ZOO = ("pcsg", "transfuser", "transfuser_plus", "interfuser", "latefusion", "pcsg_no_csg", "pcsg_no_penalty")
 LAMBDA_ROWS = ("pcsg_lambda1_0.3", "pcsg_lambda1_0.7", "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7")
@@ -166,7 +166,7 @@ def _cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
     routes = every[:max_routes] if max_routes else None
     card = read_card(cell.model)
     config = run_config(cell.model, cell.suite, routes or every, seed, "lb1", attack, model_identity(card) if card else None)
-    return attack, routes, out / default_run_dir(config).name
+    return attack, routes, locate_run(config, root=out)[0]
 
 
 def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max_routes: int | None = None,

@@ -122,6 +122,18 @@ def _mismatch_message(run_dir: Path, stored: dict[str, Any], config: dict[str, A
     )
 
 
+def read_header(run_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The header record of a run directory (its first line), or None when it has no complete
+    header yet; read without locking, and without reading the episodes."""
+    path = Path(run_dir) / EPISODES_FILE
+    try:
+        with open(path, "rb") as f:
+            line = f.readline()
+    except FileNotFoundError:
+        return None
+    return _parse_header(line, path) if line.endswith(b"\n") else None
+
+
 def read_run(run_dir: str | os.PathLike[str]) -> RunContents:
     """Read a run directory without modifying or locking it (for reports and aggregation).
 

@@ -69,8 +69,8 @@ def attack_info(r: EpisodeResult) -> tuple[str, dict[str, Any]]:
     """(attack name, its params) of an episode; ("clean", {}) for a clean one.
 
     Read from ``spec.params["attack"]`` (``{"name": ..., "params": {...}}``) where the harness put
-    it, else parsed from the short label (``"fgsm@0.01"`` -> fgsm, eps 0.01; ``"dot[pcsg]"`` ->
-    dot, preset pcsg).
+    it, else parsed from the short label (``"fgsm@0.01"`` -> fgsm, eps 0.01; ``"dot,preset=pcsg"``
+    or an older run's ``"dot[pcsg]"`` -> dot, preset pcsg).
     """
     spec = r.spec
     info = spec.params.get("attack") if isinstance(spec.params, dict) else None
@@ -80,14 +80,19 @@ def attack_info(r: EpisodeResult) -> tuple[str, dict[str, Any]]:
 
 
 def parse_label(label: str) -> tuple[str, dict[str, Any]]:
-    """Best-effort parse of a short attack label into (name, params)."""
+    """Best-effort parse of a short attack label into (name, params): ``name[@eps][,key=value|,flag]...``
+    (``"dot,preset=pcsg"``), or the bracketed form of older runs (``"dot[pcsg]"``: preset pcsg)."""
     if label in ("", "clean", "none"):
         return "clean", {}
     params: dict[str, Any] = {}
-    name = label
-    if "[" in name and name.endswith("]"):
-        name, preset = name[:-1].split("[", 1)
+    name, *options = label.split(",")
+    if "[" in label and label.endswith("]"):  # runs made before labels were shell-safe
+        name, preset = label[:-1].split("[", 1)
         params["preset"] = preset
+    else:
+        for option in options:
+            key, _, value = option.partition("=")
+            params[key] = value or True
     if "@" in name:
         name, eps = name.split("@", 1)
         try:

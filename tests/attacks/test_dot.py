@@ -40,8 +40,9 @@ def one_dot(center, color, alpha, radius, beta=2.0, size=(H, W)) -> dict:
 # ---------------------------------------------------------------------- the blend
 def test_registered():
     assert {"dot", "random_dots"} <= set(list_attacks())
-    assert create_attack("dot").tag == "dot[pcsg]"
-    assert create_attack("random_dots", preset="li2019").tag == "random_dots[li2019]"
+    assert create_attack("dot").tag == "dot,preset=pcsg"  # the preset, not the model: shell-safe, no glob brackets
+    assert create_attack("dot", optimize_beta=True).tag == "dot,preset=pcsg,beta"
+    assert create_attack("random_dots", preset="li2019").tag == "random_dots,preset=li2019"
 
 
 def test_single_dot_hand_computed_pixels():

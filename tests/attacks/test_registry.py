@@ -40,4 +40,4 @@ def test_repr_tag_and_spec_round_trip():
     again = create_attack(**atk.to_spec())
     assert repr(again) == repr(atk)
     assert attack_params("pgd") == ["eps", "steps", "alpha", "random_start", "restarts", "loss", "target"]
-    assert create_attack("fgsm", loss="pcsg_ref").tag == "fgsm@0.01[pcsg_ref]"
+    assert create_attack("fgsm", loss="pcsg_ref").tag == "fgsm@0.01,loss=pcsg_ref"
