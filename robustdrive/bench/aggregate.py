@@ -58,20 +58,42 @@ def _std(values: list[float]) -> float:
     return float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
 
 
+INFRACTION_HEADERS = {"collisions_pedestrian": "ped", "collisions_vehicle": "veh", "collisions_layout": "static", "red_light": "red",
+                      "stop_infraction": "stop", "outside_route_lanes": "offlane", "route_dev": "dev", "route_timeout": "timeout",
+                      "vehicle_blocked": "blocked"}  # summary column -> the infraction table's short header
+INFRACTION_LEGEND = ("ped/veh/static: collisions with pedestrians/vehicles/layout; red/stop: red lights/stop signs run;\n"
+                     "offlane: outside route lanes; dev: route deviations; timeout: route timeouts; blocked: ego blocked")
+
+
+def aligned_columns(head: list[str], rows: list[list[str]], numeric: list[bool]) -> list[str]:
+    """``head``, a dash rule under each column and ``rows`` as text lines: columns two spaces apart,
+    text left-aligned and numbers right-aligned under their headers."""
+    widths = [max(len(c) for c in col) for col in zip(head, *rows)]
+
+    def line(cells: list[str]) -> str:
+        return "  ".join(c.rjust(w) if num else c.ljust(w) for c, w, num in zip(cells, widths, numeric)).rstrip()
+
+    return [line(head), "  ".join("-" * w for w in widths), *(line(r) for r in rows)]
+
+
 def format_table(df: pd.DataFrame) -> str:
-    """The DS/RC/IS table as aligned text (mean +- std over repetitions) with infraction counts."""
-    short = {"collisions_pedestrian": "ped", "collisions_vehicle": "veh", "collisions_layout": "static", "red_light": "red",
-             "stop_infraction": "stop", "outside_route_lanes": "offlane", "route_dev": "dev", "route_timeout": "timeout", "vehicle_blocked": "blocked"}
+    """The DS/RC/IS table as aligned text (mean ± std over repetitions; a ``dDS`` column, where
+    present, as ΔDS), then the infraction counts (over all episodes) in a second table, so each
+    fits a 100-column terminal."""
 
-    def pm(m, s):
-        return f"{m:6.1f} ± {s:4.1f}" if not math.isnan(s) else f"{m:6.1f}       "
+    def pm(mean: float, std: float, digits: int) -> str:
+        return f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if not math.isnan(std) else "")
 
-    head = f"{'model':<16} {'attack':<14} {'suite':<7} {'reps':>4} {'DS':>13} {'RC':>13} {'IS':>13}  " + " ".join(f"{v:>7}" for v in short.values())
-    lines = [head, "-" * len(head)]
+    delta = "dDS" in df.columns and bool(df["dDS"].notna().any())
+    head = ["model", "attack", "suite", "reps", "DS", "RC", "IS"] + (["ΔDS"] if delta else [])
+    rows, failed = [], []
     for _, r in df.iterrows():
-        is_cell = f"{r.IS:6.3f} ± {r.IS_std:5.3f}" if not math.isnan(r.IS_std) else f"{r.IS:6.3f}        "
-        lines.append(f"{r.model:<16} {r.attack:<14} {r.suite:<7} {r.reps:>4} {pm(r.DS, r.DS_std):>13} {pm(r.RC, r.RC_std):>13} {is_cell:>13}  "
-                     + " ".join(f"{int(r[k]):>7}" for k in short))
+        rows.append([str(r.model), str(r.attack), str(r.suite), str(int(r.reps)), pm(r.DS, r.DS_std, 1), pm(r.RC, r.RC_std, 1),
+                     pm(r.IS, r.IS_std, 3)] + ([f"{r.dDS:+.1f}" if not math.isnan(r.dDS) else ""] if delta else []))
         if r.failed:
-            lines.append(f"  ({int(r.failed)} of {int(r.episodes)} episodes failed; see episodes.jsonl)")
-    return "\n".join(lines)
+            failed.append(f"({int(r.failed)} of {int(r.episodes)} episodes of {r.model} {r.attack} failed; see episodes.jsonl)")
+    lines = aligned_columns(head, rows, [False] * 3 + [True] * (len(head) - 3)) + failed
+    counts = [[str(r.model), str(r.attack)] + [str(int(r[k])) for k in INFRACTION_HEADERS] for _, r in df.iterrows()]
+    lines += ["", "infractions (count over all episodes):"]
+    lines += aligned_columns(["model", "attack", *INFRACTION_HEADERS.values()], counts, [False] * 2 + [True] * len(INFRACTION_HEADERS))
+    return "\n".join([*lines, INFRACTION_LEGEND])

@@ -48,11 +48,11 @@ class Evaluation:
         return [r for r in self.results if not r.ok]
 
     def __str__(self) -> str:
+        """The result table; an attacked run's row under its clean row, with ΔDS against it."""
         if self.clean is None or self.clean.empty:
             return format_table(self.table)
-        text = format_table(pd.concat([self.clean, self.table], ignore_index=True))
-        ds0, ds1 = float(self.clean.iloc[0].DS), float(self.table.iloc[0].DS)
-        return f"{text}\nDS {ds1 - ds0:+.1f} against clean ({self.clean_dir})"
+        delta = self.table.assign(dDS=self.table.DS - float(self.clean.iloc[0].DS))
+        return f"{format_table(pd.concat([self.clean, delta], ignore_index=True))}\nΔDS: against the clean run {self.clean_dir}"
 
 
 def run_config(model: str, suite: str, route_ids: list[str], seed: int, scoring: str,

@@ -14,15 +14,13 @@ from collections.abc import Iterable
 
 import pandas as pd
 
+from robustdrive.bench.aggregate import INFRACTION_HEADERS
 from robustdrive.report import paper
 from robustdrive.report.data import INFRACTION_KEYS, INFRACTION_LABELS, METRICS
 from robustdrive.report.document import Table
 
 DIGITS = {"DS": 2, "RC": 2, "IS": 3}
 NOT_BEST = ("expert",)
-SHORT = {"collisions_pedestrian": "ped", "collisions_vehicle": "veh", "collisions_layout": "static", "red_light": "red",
-         "stop_infraction": "stop", "outside_route_lanes": "offlane", "route_dev": "dev", "route_timeout": "timeout",
-         "vehicle_blocked": "blocked"}
 
 
 def fmt(v: float, digits: int) -> str:
@@ -249,7 +247,7 @@ def latex_tables(table: pd.DataFrame, command: str | None = None) -> str:
                       f"\\label{{{_label(suite, 'attacks')}}}", r"\end{table}"]
         keys = list(INFRACTION_KEYS)
         lines += ["", r"\begin{table}[t]", r"\centering", r"\begin{tabular}{l l c " + " ".join("c" for _ in keys) + "}", r"\hline",
-                  "Model & Attack & km & " + " & ".join(tex_escape(SHORT[k]) for k in keys) + r" \\", r"\hline"]
+                  "Model & Attack & km & " + " & ".join(tex_escape(INFRACTION_HEADERS[k]) for k in keys) + r" \\", r"\hline"]
         for r in t.itertuples():
             row = r._asdict()
             lines.append(f"{tex_escape(r.model)} & {tex_escape(r.attack)} & {r.km_driven:.2f} & "

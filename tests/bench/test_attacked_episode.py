@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from cli_runner import read_tables
 
 from robustdrive.attacks import create_attack
 from robustdrive.bench.evaluate import evaluate
@@ -65,11 +66,11 @@ def test_attacked_run_prints_the_clean_row_beside_it(runs):
     clean = clean_table(clean_dir, n_routes=1, mode="lb1", reps=1)
     assert clean.equals(runs["clean"].table)
     atk = runs["fgsm"]
-    lines = str(Evaluation(atk.table, atk.results, atk.run_dir, clean, clean_dir)).splitlines()
-    rows = [ln.split()[1] for ln in lines if ln.startswith(MODEL)]
-    assert rows == ["clean", "fgsm@0.02"]
-    delta = float(atk.table.iloc[0].DS - clean.iloc[0].DS)
-    assert lines[-1] == f"DS {delta:+.1f} against clean ({clean_dir})"
+    text = str(Evaluation(atk.table, atk.results, atk.run_dir, clean, clean_dir))
+    scores, counts = read_tables(text)
+    assert [r["attack"] for r in scores] == [r["attack"] for r in counts] == ["clean", "fgsm@0.02"]
+    assert [r["ΔDS"] for r in scores] == ["", f"{float(atk.table.iloc[0].DS - clean.iloc[0].DS):+.1f}"]
+    assert text.splitlines()[-1] == f"ΔDS: against the clean run {clean_dir}"
 
 
 def test_a_privileged_model_cannot_be_attacked(tmp_path):
