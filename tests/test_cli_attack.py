@@ -1,5 +1,6 @@
 """``robustdrive attack``, ``merge``, ``bench`` and ``report`` from the command line: bad input
-exits 2 with one line naming the valid choices, an attacked run writes its outputs."""
+exits 2 with one line naming the valid choices, an attacked run writes its outputs and drives (or
+reuses) its clean baseline, printed above it with ΔDS."""
 
 from __future__ import annotations
 
@@ -7,8 +8,9 @@ import json
 import shutil
 from pathlib import Path
 
+import pandas as pd
 import pytest
-from cli_runner import cli, video_frames
+from cli_runner import cli, read_tables, video_frames
 
 
 def error_lines(err: str) -> list[str]:
@@ -22,16 +24,17 @@ def error_lines(err: str) -> list[str]:
     (["--method", "fgsm", "--eps", "-0.01"], "eps must be in [0, 1]"),
     (["--method", "fgsm", "--eps", "1.5"], "eps must be in [0, 1]"),
     (["--method", "fgsm", "--steps", "5"], "its parameters: eps, loss, target"),
-    (["--method", "pgd", "--loss", "ce"], "valid losses: expert_l1, deviation, directional, pcsg_ref"),
+    (["--method", "pgd", "--loss", "ce"], "valid losses: expert_l1, deviation, directional, authors_ref"),
     (["--method", "fgsm", "--model", "expert"], "privileged"),
 ])
-def test_bad_attack_input_is_one_clear_line_and_exit_2(capsys, tmp_path, args, names):
+def test_bad_attack_input_is_one_clear_line_and_exit_2(capsys, tmp_path, monkeypatch, args, names):
+    monkeypatch.chdir(tmp_path)  # where the clean baseline's runs/ would go
     code, out, err = cli(capsys, "attack", *args, "--out", str(tmp_path / "run"), "--quiet")
     assert code == 2
     lines = error_lines(err)
     assert len(lines) == 1 and names in lines[0]
     assert "Traceback" not in err
-    assert not (tmp_path / "run" / "episodes.jsonl").exists()
+    assert list(tmp_path.iterdir()) == [], "a refused attack drives and writes nothing, clean baseline included"
 
 
 def test_a_corrupt_checkpoint_path_is_refused_with_exit_2(capsys, tmp_path):
@@ -50,13 +53,34 @@ def test_a_corrupt_checkpoint_path_is_refused_with_exit_2(capsys, tmp_path):
     assert code == 2 and "corrupt checkpoint" in error_lines(err)[0]
 
 
-def test_attack_writes_the_run_and_report_reads_it(capsys, tmp_path):
+def test_attack_drives_its_clean_baseline_prints_it_with_delta_ds_and_a_rerun_reuses_both(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     run = tmp_path / "noise"
-    code, out, _err = cli(capsys, "attack", "--method", "noise", "--eps", "0.02", "--model", "latefusion", "--routes", "smoke_00",
-                          "--executor", "serial", "--out", str(run), "--quiet")
+    argv = ["attack", "--method", "noise", "--eps", "0.02", "--model", "latefusion", "--routes", "smoke_00", "--reps", "2",
+            "--executor", "serial", "--out", str(run), "--quiet"]
+    code, out, _err = cli(capsys, *argv)
     assert code == 0
     assert "attack: Noise(eps=0.02)" in out
-    assert any(ln.startswith("latefusion") and " noise@0.02 " in ln for ln in out.splitlines())
+    (clean_dir,) = (tmp_path / "runs").iterdir()
+    assert clean_dir.name.startswith("latefusion-clean-smoke-")
+    clean = pd.read_csv(clean_dir / "summary.csv").iloc[0]
+    attacked = pd.read_csv(run / "summary.csv").iloc[0]
+    assert (clean.episodes, clean.reps, attacked.episodes) == (2, 2, 2)
+    header = json.loads((clean_dir / "episodes.jsonl").read_text().splitlines()[0])["config"]
+    assert (header["routes"], header["seed"], header["scoring"], header["lockstep"]) == (["smoke_00"], 0, "lb1", 1)
+    scores, counts = read_tables(out)
+    assert [(r["model"], r["attack"], r["reps"]) for r in scores] == [("latefusion", "clean", "2"), ("latefusion", "noise@0.02", "2")]
+    assert scores[0]["DS"] == f"{clean.DS:.1f} ± {clean.DS_std:.1f}" and scores[1]["DS"] == f"{attacked.DS:.1f} ± {attacked.DS_std:.1f}"
+    assert scores[0]["ΔDS"] == "" and scores[1]["ΔDS"] == f"{attacked.DS - clean.DS:+.1f}"
+    assert [r["offlane"] for r in counts] == [str(clean.outside_route_lanes), str(attacked.outside_route_lanes)]
+    assert f"ΔDS: against the clean run {Path('runs') / clean_dir.name}" in out
+    assert max(map(len, out.splitlines()[:-1])) <= 100, "the table fits a 100-column terminal"  # the last line is the run's paths
+
+    files = {d: (d / "episodes.jsonl").read_bytes() for d in (run, clean_dir)}
+    code, again, _err = cli(capsys, *argv)
+    assert code == 0 and read_tables(again) == [scores, counts]
+    assert {d: (d / "episodes.jsonl").read_bytes() for d in files} == files, "the rerun drives nothing: both runs are reused"
+
     lb = json.loads((run / "simulation_results.json").read_text())
     assert lb["_checkpoint"]["global_record"]["scores"]["score_composed"] >= 0
     code, out, _err = cli(capsys, "report", str(run), "--out", str(tmp_path / "rep"), "--no-frames")
@@ -105,11 +129,13 @@ def test_render_draws_the_attacked_camera(capsys, tmp_path):
     assert code == 2 and "privileged" in error_lines(err)[0]
 
 
-def test_dot_uses_the_committed_sticker_of_the_model(capsys, tmp_path):
+def test_dot_uses_the_committed_sticker_of_the_model(capsys, tmp_path, monkeypatch):
     from robustdrive.attacks.dot import DOTS_DIR, read_sticker_json
 
+    monkeypatch.chdir(tmp_path)
     code, out, _err = cli(capsys, "attack", "--method", "dot", "--model", "latefusion", "--routes", "smoke_00",
-                          "--executor", "serial", "--out", str(tmp_path / "dot"), "--quiet")
+                          "--executor", "serial", "--out", str(tmp_path / "dot"), "--quiet", "--no-clean")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dot"], "--no-clean drives no clean baseline"
     assert code == 0 and any(" dot,preset=pcsg " in ln for ln in out.splitlines() if ln.startswith("latefusion"))
     header = json.loads((tmp_path / "dot" / "episodes.jsonl").read_text().splitlines()[0])
     shipped = read_sticker_json(DOTS_DIR / "latefusion.json")

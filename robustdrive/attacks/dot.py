@@ -57,6 +57,7 @@ from torch import Tensor, nn
 from robustdrive.attacks._registry import register_attack
 from robustdrive.attacks.base import Attack, AttackResult, AttackState, frozen
 from robustdrive.attacks.losses import LossContext, WaypointLoss
+from robustdrive.models.contract import FEATURE_KEYS
 
 PRESETS = ("pcsg", "li2019")
 REFERENCE_ROWS = 160  # image rows the P-CSG authors' 25 px radius is given at
@@ -77,7 +78,6 @@ EOT_BRIGHTNESS = 0.1  # EOT: colour scale 1 +- this
 FORMAT = 1  # layout of the sticker JSON
 DOTS_DIR = Path(__file__).resolve().parent / "dots"  # the committed stickers of the zoo models
 LABEL = "waypoints"  # the label the policies imitate (actual future ego positions, training/collect.py)
-FEATURE_KEYS = ("rgb", "lidar_bev", "speed", "target_point", "command", "prev_control")
 PARAM_NAMES = ("center", "color", "alpha", "radius_px", "beta")
 
 

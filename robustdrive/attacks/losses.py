@@ -9,8 +9,12 @@ evaluated on the outputs of perturbed images.
   perturbation is exactly zero, so attacks refuse it without a random start.
 * ``directional``: push the aim point (the mean of the first two waypoints, where the PID steers)
   ``left`` or ``right``, or the desired speed (|w0 - w1| / 0.5 s) up (``fast``) or down (``stop``).
-* ``pcsg_ref``: the P-CSG authors' fixed reference trajectory [[-k, -2k]] (their frame: x right,
-  forward -y), which is (2k, k) in the ego frame (x forward, y left) — for replication only.
+* ``authors_ref``: the P-CSG authors' FGSM objective (``p_csg_fgsm_attack_001.py`` and their
+  TransFuser+ and InterFuser agents): mean |w - w_ref| from the fixed trajectory [[-k, -2k]],
+  k = 1..T, read — as the authors ran it — in the waypoint frame of the implementation the model
+  reproduces (``policy.original_frame``): (2k, k) in the ego frame for P-CSG, TransFuser,
+  LateFusion and InterFuser (x right, forward -y), (-k, 2k) for TransFuser+ (CARLA's vehicle
+  frame). It needs no label; the paper grid's Table 4 FGSM uses it.
 """
 
 from __future__ import annotations
@@ -23,9 +27,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-LOSSES = ("expert_l1", "deviation", "directional", "pcsg_ref")
+from robustdrive.models.contract import N_WAYPOINTS, ORIGINAL_FRAMES, WAYPOINT_DT_S
+
+LOSSES = ("expert_l1", "deviation", "directional", "authors_ref")
 TARGETS = ("left", "right", "fast", "stop")  # directional targets
-WAYPOINT_DT_S = 0.5  # spacing of the predicted waypoints, s
 
 
 @dataclass
@@ -33,6 +38,15 @@ class LossContext:
     """What a loss compares against in one frame."""
 
     reference: Tensor | None  # (B, T, 2) waypoints to move away from, or None (directional)
+
+
+def authors_reference(frame: str, n: int) -> Tensor:
+    """The authors' reference trajectory [[-k, -2k]], k = 1..n, of a model whose original works in
+    ``frame`` (an ORIGINAL_FRAMES key), in the ego frame: (n, 2)."""
+    if frame not in ORIGINAL_FRAMES:
+        raise ValueError(f"unknown original waypoint frame {frame!r}; valid frames: {', '.join(ORIGINAL_FRAMES)}")
+    k = torch.arange(1, n + 1, dtype=torch.float32)
+    return torch.stack([-k, -2 * k], dim=-1) @ torch.tensor(ORIGINAL_FRAMES[frame]).T
 
 
 def _waypoints(out: Mapping[str, Tensor]) -> Tensor:
@@ -72,9 +86,8 @@ class WaypointLoss:
                 with torch.no_grad():
                     clean_out = policy(feats, aux=False)
             return LossContext(_waypoints(clean_out).detach())
-        if self.name == "pcsg_ref":
-            k = torch.arange(1, 5, dtype=torch.float32, device=dev)
-            return LossContext(torch.stack([2 * k, k], dim=-1)[None].expand(b, -1, -1))
+        if self.name == "authors_ref":
+            return LossContext(authors_reference(policy.original_frame, N_WAYPOINTS).to(dev)[None].expand(b, -1, -1))
         return LossContext(None)
 
     def __call__(self, out: Mapping[str, Tensor], ctx: LossContext) -> Tensor:

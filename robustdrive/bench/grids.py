@@ -4,8 +4,10 @@ run through :func:`~robustdrive.bench.evaluate.evaluate`, one resumable run dire
 * ``paper``: the analogues of the paper's four tables — T1 every zoo model clean on ``long``;
   T2 the same on ``dense``; T3 the ``pcsg`` ablations (No CSG, No Penalty, the six lambda rows)
   on ``long``; T4 ``pcsg``, ``transfuser_plus``, ``interfuser_pid`` (the paper's "Interfuser*":
-  InterFuser's network with P-CSG's PID controller) clean, under FGSM eps 0.01 and under the Dot
-  sticker on ``long``.
+  InterFuser's network with P-CSG's PID controller) clean, under FGSM eps 0.01 with the authors'
+  objective (``loss=authors_ref``: away from their fixed reference trajectory, no label), under
+  FGSM eps 0.01 as an informed attacker (``expert_l1``: away from the privileged expert's plan,
+  its own row) and under the Dot sticker on ``long``.
 * ``curve``: ``pcsg`` under FGSM, PGD-10 and random-sign noise at eps 0, 0.002 .. 0.05 on ``long``.
 * ``attacks``: every zoo model under every attack and control on ``long``.
 * ``ablation``: table 3 alone.
@@ -31,9 +33,10 @@ ABLATION = ("pcsg", "pcsg_no_csg", "pcsg_no_penalty", *LAMBDA_ROWS)
 TABLE4_MODELS = ("pcsg", "transfuser_plus", "interfuser_pid")  # the paper's Interfuser* drives with P-CSG's PID
 CURVE_EPS = (0.0, 0.002, 0.005, 0.01, 0.02, 0.05)
 REPS = 3  # repetitions per route, as the paper's tables (mean ± std over 3 runs)
-FGSM = {"name": "fgsm", "params": {"eps": 0.01}}
+FGSM = {"name": "fgsm", "params": {"eps": 0.01, "loss": "authors_ref"}}  # the authors' FGSM (the paper's Table 4)
+FGSM_INFORMED = {"name": "fgsm", "params": {"eps": 0.01, "loss": "expert_l1"}}  # reads the expert's plan every frame
 DOT = {"name": "dot", "params": {}}  # the model's committed (or freshly fitted) sticker, resolved per model
-ATTACKS = (FGSM, {"name": "pgd", "params": {"eps": 0.01, "steps": 10}}, {"name": "rfgsm", "params": {"eps": 0.01}}, DOT,
+ATTACKS = (FGSM, FGSM_INFORMED, {"name": "pgd", "params": {"eps": 0.01, "steps": 10}}, {"name": "rfgsm", "params": {"eps": 0.01}}, DOT,
            {"name": "noise", "params": {"eps": 0.01}}, {"name": "random_dots", "params": {}},
            *({"name": c, "params": {"severity": 3}} for c in ("gaussian_noise", "blur", "brightness", "contrast", "fog")))
 
@@ -56,7 +59,7 @@ class Cell:
 def _paper() -> list[Cell]:
     cells = [Cell("T1", m, "long") for m in ZOO] + [Cell("T2", m, "dense") for m in ZOO]
     cells += [Cell("T3", m, "long") for m in ABLATION]
-    cells += [Cell("T4", m, "long", a) for m in TABLE4_MODELS for a in (None, FGSM, DOT)]
+    cells += [Cell("T4", m, "long", a) for m in TABLE4_MODELS for a in (None, FGSM, FGSM_INFORMED, DOT)]
     return cells
 
 

@@ -56,14 +56,12 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from robustdrive.models.contract import FEATURE_KEYS, N_COMMANDS
 from robustdrive.models.controllers import Controller
 from robustdrive.sim.sensors import SensorConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)  # RGB mean of ImageNet, on [0, 1] pixels
 IMAGENET_STD = (0.229, 0.224, 0.225)  # RGB std of ImageNet
-N_COMMANDS = 4  # follow, left, right, straight
-FEATURE_KEYS = ("rgb", "lidar_bev", "speed", "target_point", "command", "prev_control")
-MAX_BOXES = 16  # rows of the ``boxes`` label
 _SENSOR_FLAGS = ("render_camera", "render_lidar", "render_seg_bev")  # SensorConfig fields that do not change the observation
 
 
@@ -81,6 +79,7 @@ class DrivingPolicy(nn.Module, ABC):
 
     family: str = ""
     attackable = True  # it sees only ``obs`` (never ``info["privileged"]``): the camera can be attacked
+    original_frame = "tf21"  # ORIGINAL_FRAMES key: where the original's waypoints live (the authors' FGSM reads it)
 
     def __init__(self, name: str, sensors: SensorConfig, preset: str, config: Any):
         super().__init__()

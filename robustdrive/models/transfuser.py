@@ -151,8 +151,9 @@ class TransFuser(DrivingPolicy):
 
     family = "transfuser"
 
-    def __init__(self, name: str, cfg: TransFuserConfig, sensors: SensorConfig, preset: str):
+    def __init__(self, name: str, cfg: TransFuserConfig, sensors: SensorConfig, preset: str, original_frame: str = "tf21"):
         super().__init__(name, sensors, preset, cfg)
+        self.original_frame = original_frame
         self.image = make_encoder(cfg.image_encoder, 3, cfg.lite_widths)
         self.lidar = make_encoder(cfg.lidar_encoder, 2, cfg.lite_widths)
         if self.image.channels != self.lidar.channels:
@@ -259,9 +260,9 @@ def centernet_targets(boxes: Tensor, mask: Tensor, grid: tuple[int, int], sensor
 
 
 def _build(name: str, preset: str, sensors: SensorConfig | Mapping[str, Any] | None, base: dict[str, Any], paper: dict[str, Any],
-           paper_sensors: SensorConfig, overrides: dict[str, Any]) -> TransFuser:
+           paper_sensors: SensorConfig, overrides: dict[str, Any], original_frame: str) -> TransFuser:
     cfg, sensors = preset_config(apply_overrides(TransFuserConfig(), base), preset, paper, overrides, sensors, paper_sensors)
-    return TransFuser(name, cfg, sensors, preset)
+    return TransFuser(name, cfg, sensors, preset, original_frame)
 
 
 @register_model
@@ -270,7 +271,7 @@ def transfuser(preset: str = "cpu", sensors: SensorConfig | Mapping[str, Any] | 
     trained with speed dropout 0.5 and the pull-away frames repeated 4x (its velocity embedding
     otherwise teaches it to stay at standstill: inertia)."""
     base = {"speed_dropout": 0.5, "pullaway_repeat": 4}
-    return _build("transfuser", preset, sensors, base, PAPER_TF, PAPER_SENSORS_TF, overrides)
+    return _build("transfuser", preset, sensors, base, PAPER_TF, PAPER_SENSORS_TF, overrides, "tf21")
 
 
 @register_model
@@ -278,4 +279,4 @@ def transfuser_plus(preset: str = "cpu", sensors: SensorConfig | Mapping[str, An
     """TransFuser+ (2022): TransFuser with depth, semantics, BEV and detection heads, no velocity
     input, GRU on concat(x, target), TransFuser+'s PID and creep."""
     base = {"aux": True, "use_velocity": False, "goal": "concat", "controller": PIDConfig.transfuser_plus()}
-    return _build("transfuser_plus", preset, sensors, base, PAPER_TF_PLUS, PAPER_SENSORS_TF_PLUS, overrides)
+    return _build("transfuser_plus", preset, sensors, base, PAPER_TF_PLUS, PAPER_SENSORS_TF_PLUS, overrides, "tf22")

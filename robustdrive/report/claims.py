@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import pandas as pd
 
 from robustdrive.bench.evaluate import CLEAN
-from robustdrive.bench.grids import LAMBDA_ROWS, TABLE4_MODELS  # Table 3's penalty-weight rows (claim 5), Table 4's models (claim 3)
+from robustdrive.bench.grids import FGSM, LAMBDA_ROWS, TABLE4_MODELS  # Table 4's FGSM and models (claim 3), Table 3's lambda rows (claim 5)
 from robustdrive.bench.spec import EpisodeResult
 from robustdrive.models._zoo import SHARED_WEIGHTS
 from robustdrive.report import paper
@@ -32,6 +32,7 @@ MIN_PAIRS = 10  # paired episodes (a long suite's routes) below which a gap is n
 # handful of pairs (two smoke routes give the interval [+20, +20]) is no evidence either way
 REFERENCE = "pcsg"
 NOT_COMPETITORS = ("expert",)  # the privileged calibration row competes with nobody
+AUTHORS_FGSM_LOSS = FGSM["params"]["loss"]  # the paper's FGSM objective
 ALPHA = 0.05  # significance level of the infraction-rate comparisons (claim 2)
 ABLATIONS = ("pcsg_no_csg", "pcsg_no_penalty")  # the component ablations of Table 3 (claim 4)
 
@@ -241,6 +242,13 @@ def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
         f"{max(v['DS'][0] for k, v in rows.items() if k != 'pcsg'):.2f} / IS {max(v['IS'][0] for k, v in rows.items() if k != 'pcsg'):.2f}"
         for name, rows in atk.items()) + " (FGSM eps = 0.01)"
     attacked = table[table.attack_name.isin(["fgsm", "dot"]) & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)]
+    # the paper's FGSM is the authors' objective; where it ran, another FGSM (the informed attacker) is an aside
+    authors = attacked.attack.str.contains(f"loss={AUTHORS_FGSM_LOSS}", regex=False)
+    with_authors = set(attacked[authors].suite)
+    informed = (attacked.attack_name == "fgsm") & ~authors & attacked.suite.isin(with_authors)
+    asides = [f"{label} on {suite} is not the authors' FGSM, so not counted"
+              for (suite, label), _ in attacked[informed].groupby(["suite", "attack"], sort=True)]
+    attacked = attacked[~informed]
     parts, directions, names = [], [], set()
     for (suite, label), rows in attacked.groupby(["suite", "attack"], sort=True):
         if REFERENCE not in set(rows.model) or len(rows) < 2:
@@ -268,7 +276,7 @@ def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
     v = verdict(directions)
     if missing and v == REPRODUCED:
         v = PARTLY
-    evidence = "; ".join(parts) + (f"; {' and '.join(missing)} not measured" if missing else "")
+    evidence = "; ".join(parts + asides) + (f"; {' and '.join(missing)} not measured" if missing else "")
     return Claim(3, text, paper_txt, v, evidence)
 
 

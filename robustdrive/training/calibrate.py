@@ -40,14 +40,14 @@ class OperatingPoint:
 def density_operating_points(model: Any, loader: DataLoader,
                              thresholds: tuple[tuple[float, float], ...] = THRESHOLDS) -> list[OperatingPoint]:
     """One :class:`OperatingPoint` per ``(peak_p, local_p)`` over the frames of ``loader``."""
-    from robustdrive.training.dataset import INPUT_KEYS
+    from robustdrive.models.contract import FEATURE_KEYS
 
     hit, found, true = np.zeros(len(thresholds)), np.zeros(len(thresholds)), 0.0
     frames = 0
     model.eval()
     with torch.no_grad():
         for batch in loader:
-            density = model({k: batch[k] for k in INPUT_KEYS}, aux=False)["density"]
+            density = model({k: batch[k] for k in FEATURE_KEYS}, aux=False)["density"]
             frames += density.shape[0]
             target = model.labelled_cells(batch)
             for i, (peak, local) in enumerate(thresholds):

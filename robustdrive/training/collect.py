@@ -40,6 +40,7 @@ from robustdrive.bench.rollout import Rollout
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.config import config_hash
 from robustdrive.models._zoo import file_sha256
+from robustdrive.models.contract import N_WAYPOINTS, WAYPOINT_DT_S
 from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
 from robustdrive.sim.sensors import SensorConfig
 from robustdrive.training.shards import (
@@ -63,8 +64,6 @@ try:
 except ImportError:  # Windows: no advisory locks
     fcntl = None
 
-WAYPOINT_DT_S = 0.5  # spacing of the waypoint and heading labels (DESIGN §2)
-N_WAYPOINTS = 4  # future positions per label
 
 
 class CollectConfigMismatch(ValueError):

@@ -22,13 +22,12 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from robustdrive.config import config_hash
+from robustdrive.models.contract import N_COMMANDS
 from robustdrive.training.shards import FRAME_KEYS, DataDirError, frame_shapes, read_manifest, read_shard
 
-INPUT_KEYS = ("rgb", "lidar_bev", "speed", "target_point", "command", "prev_control")
 LABEL_KEYS = ("waypoints", "expert_waypoints", "seg_front", "seg_bev", "depth_front", "light_state", "stop_line_x",
               "stop_sign", "headings", "boxes", "boxes_mask")
 SPLITS = ("train", "val", "all")
-N_COMMANDS = 4
 PULLAWAY_MAX_SPEED = 0.5  # m/s: a pull-away frame starts (nearly) at standstill ...
 PULLAWAY_MIN_AHEAD_M = 1.0  # ... and the expert's last waypoint (2 s ahead) is more than this far forward, m
 

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-MAX_BOXES = 16  # box rows kept per frame, nearest first
+from robustdrive.models.contract import MAX_BOXES
+
 NO_STOP_LINE = 1000.0  # stop_line_x when no light governs the ego's lane, m
 MANIFEST = "manifest.json"
 SHARD_DIR = "shards"

@@ -51,7 +51,8 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from robustdrive.models._zoo import file_sha256, require_own_checkpoint, save_checkpoint
-from robustdrive.training.dataset import INPUT_KEYS, PULLAWAY_MAX_SPEED, PULLAWAY_MIN_AHEAD_M, DrivingDataset, ShardGroupedSampler, is_pullaway
+from robustdrive.models.contract import FEATURE_KEYS
+from robustdrive.training.dataset import PULLAWAY_MAX_SPEED, PULLAWAY_MIN_AHEAD_M, DrivingDataset, ShardGroupedSampler, is_pullaway
 from robustdrive.training.shards import MANIFEST
 
 CHECKPOINT_FORMAT = 1
@@ -225,7 +226,7 @@ def evaluate_policy(model: nn.Module, loader: DataLoader) -> dict[str, float]:
     family_counts = getattr(model, "validation_counts", None)
     with torch.no_grad():
         for batch in loader:
-            out = model({k: batch[k] for k in INPUT_KEYS})
+            out = model({k: batch[k] for k in FEATURE_KEYS})
             m.update(out, batch, model.loss(out, batch))
             for key, (value, count) in (family_counts(out, batch) if family_counts else {}).items():
                 m.add(key, value, count)
@@ -349,7 +350,7 @@ def _train(cfg: TrainConfig, train_ds: DrivingDataset, val_ds: DrivingDataset | 
         t0 = time.perf_counter()
         with tqdm(train_loader, disable=not progress, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", leave=False) as bar:
             for batch in bar:
-                feats = {k: batch[k] for k in INPUT_KEYS}
+                feats = {k: batch[k] for k in FEATURE_KEYS}
                 feats["speed"] = drop_speed(feats["speed"], recipe["speed_dropout"])
                 losses = model.loss(model(feats), batch)
                 optimizer.zero_grad(set_to_none=True)

@@ -103,8 +103,28 @@ def test_directional_loss_pushes_the_aim_point(target, sign):
     assert sign * float(aim1 - aim0) > 0
 
 
-def test_pcsg_reference_is_the_authors_trajectory_in_the_ego_frame():
-    policy, feats, priv = real_frame()
-    ctx = WaypointLoss("pcsg_ref").prepare(policy, feats, priv)
-    # P-CSG frame (x right, forward -y) [[-k, -2k]] -> ego frame (x forward, y left) (2k, k)
-    assert ctx.reference[0].tolist() == [[2.0, 1.0], [4.0, 2.0], [6.0, 3.0], [8.0, 4.0]]
+@pytest.mark.parametrize("model,reference", [
+    # P-CSG's frame (x right, forward -y): [[-k, -2k]] is k to the left, 2k ahead
+    ("pcsg", [[2.0, 1.0], [4.0, 2.0], [6.0, 3.0], [8.0, 4.0]]),
+    ("interfuser_pid", [[2.0, 1.0], [4.0, 2.0], [6.0, 3.0], [8.0, 4.0]]),
+    # TransFuser+'s (CARLA's vehicle frame, x forward, y right): k behind, 2k to the left
+    ("transfuser_plus", [[-1.0, 2.0], [-2.0, 4.0], [-3.0, 6.0], [-4.0, 8.0]]),
+])
+def test_authors_reference_is_their_trajectory_in_each_models_own_frame(model, reference):
+    policy, feats, priv = real_frame(model)
+    loss = WaypointLoss("authors_ref")
+    ctx = loss.prepare(policy, feats, {})  # no label read
+    assert ctx.reference[0].tolist() == reference
+    w = torch.tensor([[[1.0, 0.0], [2.0, 0.5], [3.0, 1.0], [4.0, 1.5]]])
+    expected = sum(abs(w[0, i, j].item() - reference[i][j]) for i in range(4) for j in range(2)) / 8
+    assert float(loss({"waypoints": w}, ctx)[0]) == pytest.approx(expected)
+
+
+def test_fgsm_with_the_authors_objective_moves_the_plan_away_from_their_reference():
+    policy, feats, _ = real_frame("transfuser_plus")
+    loss = WaypointLoss("authors_ref")
+    ctx = loss.prepare(policy, feats, None)
+    result = create_attack("fgsm", eps=0.01, loss="authors_ref")(policy, clone(feats), None)
+    with torch.no_grad():
+        after = float(loss(policy({**feats, "rgb": result.adv}), ctx)[0])
+    assert after > float(result.objective_before[0])

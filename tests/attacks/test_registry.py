@@ -29,7 +29,7 @@ def test_eps_out_of_range_is_refused(eps):
 
 
 def test_unknown_loss_names_the_valid_ones():
-    with pytest.raises(ValueError, match="expert_l1, deviation, directional, pcsg_ref"):
+    with pytest.raises(ValueError, match="expert_l1, deviation, directional, authors_ref"):
         create_attack("pgd", loss="cross_entropy")
 
 
@@ -40,4 +40,4 @@ def test_repr_tag_and_spec_round_trip():
     again = create_attack(**atk.to_spec())
     assert repr(again) == repr(atk)
     assert attack_params("pgd") == ["eps", "steps", "alpha", "random_start", "restarts", "loss", "target"]
-    assert create_attack("fgsm", loss="pcsg_ref").tag == "fgsm@0.01,loss=pcsg_ref"
+    assert create_attack("fgsm", loss="authors_ref").tag == "fgsm@0.01,loss=authors_ref"

@@ -15,9 +15,11 @@ def test_paper_grid_has_the_four_tables():
     assert [c.model for c in by_table["T2"]] == list(ZOO) and {c.suite for c in by_table["T2"]} == {"dense"}
     # T3 shares pcsg, No CSG and No Penalty with T1 (run once); the lambda rows are its own
     assert [c.model for c in by_table["T3"]] == [m for m in ABLATION if m not in ZOO]
-    t4 = {(c.model, c.attack_name) for c in by_table["T4"]}
-    # the clean cells of pcsg and transfuser_plus are Table 1's; Interfuser* (interfuser_pid) is Table 4's own
-    assert t4 == {(m, a) for m in TABLE4_MODELS for a in ("fgsm", "dot")} | {("interfuser_pid", "clean")}
+    t4 = {(c.model, c.attack_name, (c.attack or {}).get("params", {}).get("loss")) for c in by_table["T4"]}
+    # the clean cells of pcsg and transfuser_plus are Table 1's; Interfuser* (interfuser_pid) is Table 4's own;
+    # FGSM twice: the authors' objective (the paper's) and the informed attacker (the expert's plan), each its own row
+    assert t4 == {(m, a, loss) for m in TABLE4_MODELS for a, loss in (("fgsm", "authors_ref"), ("fgsm", "expert_l1"), ("dot", None))} \
+        | {("interfuser_pid", "clean", None)}
     assert len(cells) == len({(c.model, c.suite, str(c.attack)) for c in cells})
 
 
@@ -83,14 +85,15 @@ def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path, monkeypat
 def test_a_grid_narrows_to_attacks_and_models():
     cells = grid_cells("attacks", suite="smoke", models=["pcsg"], attacks=["clean", "fgsm", "random_dots"])
     assert [(c.model, c.suite, c.attack_name) for c in cells] == [
-        ("pcsg", "smoke", "clean"), ("pcsg", "smoke", "fgsm"), ("pcsg", "smoke", "random_dots")]
+        ("pcsg", "smoke", "clean"), ("pcsg", "smoke", "fgsm"), ("pcsg", "smoke", "fgsm"), ("pcsg", "smoke", "random_dots")]
+    assert [c.attack["params"]["loss"] for c in cells if c.attack_name == "fgsm"] == ["authors_ref", "expert_l1"]
 
 
 def test_a_table_runs_with_the_cells_it_shares():
     t4 = grid_cells("paper", tables=["T4"])
     # pcsg and transfuser_plus clean are Table 1's cells in the whole grid, but Table 4 alone needs them
     assert [(c.table, c.model, c.attack_name) for c in t4] == [
-        ("T4", m, a) for m in TABLE4_MODELS for a in ("clean", "fgsm", "dot")]
+        ("T4", m, a) for m in TABLE4_MODELS for a in ("clean", "fgsm", "fgsm", "dot")]
     assert {c.model for c in grid_cells("paper", tables=["T1", "T3"])} == set(ABLATION) | set(ZOO)
 
 

@@ -10,7 +10,8 @@ from robustdrive.bench.grids import TABLE4_MODELS, ZOO
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.report.data import Pool, episode_cpus, paper_grid_cost
 
-FGSM = {"name": "fgsm", "params": {"eps": 0.01}}
+FGSM = {"name": "fgsm", "params": {"eps": 0.01, "loss": "authors_ref", "target": "left"}}  # as the run records it
+FGSM_INFORMED = {"name": "fgsm", "params": {"eps": 0.01, "loss": "expert_l1", "target": "left"}}
 DOT = {"name": "dot", "params": {"path": "robustdrive/attacks/dots/pcsg.safetensors"}}
 
 
@@ -26,20 +27,21 @@ def _pool(results: list[EpisodeResult]) -> Pool:
 
 
 def test_paper_grid_cost_sums_each_table_and_projects_the_whole_one():
-    part = [_episode("pcsg", "clean", None, i, 60.0) for i in range(2)] + [_episode("pcsg", "fgsm@0.01", FGSM, 0, 120.0)]
+    part = [_episode("pcsg", "clean", None, i, 60.0) for i in range(2)] + [_episode("pcsg", "fgsm@0.01,loss=authors_ref", FGSM, 0, 120.0)]
     part.append(_episode("pcsg", "fgsm@0.03", {"name": "fgsm", "params": {"eps": 0.03}}, 0, 999.0))  # no cell's
     cost = {t.table: t for t in paper_grid_cost(_pool(part))}
     assert set(cost) == {"T1", "T2", "T3", "T4"}
     t4 = cost["T4"]
-    assert (t4.cells, t4.cells_run, t4.episodes, t4.planned) == (9, 2, 3, 270)
-    assert t4.seconds == 240.0 and math.isnan(t4.projected_s), "eps 0.03 is not Table 4's FGSM; 7 cells not run"
+    assert (t4.cells, t4.cells_run, t4.episodes, t4.planned) == (12, 2, 3, 360)
+    assert t4.seconds == 240.0 and math.isnan(t4.projected_s), "eps 0.03 is not Table 4's FGSM; 10 cells not run"
     assert (cost["T1"].cells, cost["T1"].cells_run, cost["T1"].seconds) == (7, 1, 120.0), "the clean pcsg cell is T1's too"
     assert cost["T2"].cells_run == 0 and cost["T2"].seconds == 0.0
 
     every = [_episode(m, label, atk, 0, 10.0 * (k + 1)) for m in TABLE4_MODELS
-             for k, (label, atk) in enumerate((("clean", None), ("fgsm@0.01", FGSM), ("dot[pcsg]", DOT)))]
+             for k, (label, atk) in enumerate((("clean", None), ("fgsm@0.01,loss=authors_ref", FGSM),
+                                               ("fgsm@0.01", FGSM_INFORMED), ("dot[pcsg]", DOT)))]
     t4 = {t.table: t for t in paper_grid_cost(_pool(every))}["T4"]
-    assert t4.cells_run == 9 and t4.projected_s == pytest.approx(3 * (10 + 20 + 30) * 30), "mean episode x 30 planned, per cell"
+    assert t4.cells_run == 12 and t4.projected_s == pytest.approx(3 * (10 + 20 + 30 + 40) * 30), "mean episode x 30 planned, per cell"
 
 
 def test_episode_cpus_lists_each_simd_level_once_and_marks_older_records():
