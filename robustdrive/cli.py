@@ -52,6 +52,8 @@ def cmd_suites(args: argparse.Namespace) -> int:
     from robustdrive.sim.routes import list_suites, suite_statistics
 
     names = [args.suite] if args.suite else list_suites()
+    if args.xml:
+        return _write_route_xml(names, Path(args.xml))
     for name in names:
         suite = _suite(name)
         st = suite_statistics(suite)
@@ -66,6 +68,21 @@ def cmd_suites(args: argparse.Namespace) -> int:
             for r in suite.routes:
                 kinds = ", ".join(sc.type for sc in r.scenarios) or "-"
                 print(f"    {r.id}  ({len(r.lanes)} lanes; scenarios: {kinds})")
+    return EXIT_OK
+
+
+def _write_route_xml(names: list[str], out: Path) -> int:
+    """``<out>/<suite>.xml``: each suite as a CARLA route file (robustdrive.sim.routes.route_xml)."""
+    from robustdrive.sim.routes import route_xml
+
+    for suite in [_suite(name) for name in names]:
+        path = out / f"{suite.name}.xml"
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            path.write_text(route_xml(suite))
+        except OSError as exc:
+            raise UsageError(f"--xml {out}: cannot write {path} ({exc.strerror})") from None
+        print(f"wrote {path}")
     return EXIT_OK
 
 
@@ -462,6 +479,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("suites", help="list the route suites and their statistics")
     s.add_argument("suite", nargs="?", help="one suite only")
     s.add_argument("--routes", action="store_true", help="also list every route")
+    s.add_argument("--xml", metavar="DIR", help="write each suite as a CARLA route file DIR/<suite>.xml (route ids = "
+                                                "the RouteScenario_<n> of simulation_results.json) instead of listing")
     s.set_defaults(fn=cmd_suites)
 
     s = sub.add_parser("zoo", help="list the models with their cards (params, training, clean DS)")

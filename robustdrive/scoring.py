@@ -41,6 +41,8 @@ __all__ = [
     "GlobalScore",
     "RouteRecord",
     "RouteScore",
+    "leaderboard_route_id",
+    "read_leaderboard_records",
     "route_length",
     "score_global",
     "score_route",
@@ -626,14 +628,38 @@ def _route_json(r: RouteScore) -> dict[str, Any]:
     }
 
 
+def leaderboard_route_id(index: int) -> str:
+    """The leaderboard 1.0 id of the route at ``index`` of its route file: ``RouteScenario_<index>``,
+    the same for every repetition (the parsers count repetitions themselves) and matching the
+    ``<route id="<index>">`` of the suite's route XML (robustdrive.sim.routes.route_xml)."""
+    return f"RouteScenario_{int(index)}"
+
+
+def read_leaderboard_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """The route records of a ``simulation_results.json``, each with ``robustdrive.route_id`` and
+    ``robustdrive.repetition``: as written since the ids took the leaderboard's form, or parsed
+    from the ``<route>_rep<k>`` ids of older files."""
+    records = []
+    for rec in json.loads(Path(path).read_text())["_checkpoint"]["records"]:
+        ours = rec.get("robustdrive")
+        if ours is None:
+            route, _, rep = str(rec["route_id"]).rpartition("_rep")
+            ours = {"route_id": route, "repetition": int(rep)}
+        records.append({**rec, "robustdrive": ours})
+    return records
+
+
 def to_leaderboard_json(
     recs: Iterable[RouteRecord],
     total_routes: int | None = None,
     mode: str = "lb1",
     entry_status: str | None = None,
     sensors: Sequence[str] = (),
+    extra: Sequence[Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """The leaderboard's ``simulation_results.json`` content for these routes.
+    """The leaderboard's ``simulation_results.json`` content for these routes; ``extra`` holds keys
+    added to each route's record, in the order of ``recs`` (e.g. ``timestamp``, which carla_garage's
+    parser reads).
 
     lb1 keeps leaderboard 1.0's layout: global ``scores``, std devs as the string ``'NaN'`` when
     N == 1, ``meta.exceptions`` only when some route failed, ``values`` as '{:.3f}' strings.
@@ -642,6 +668,9 @@ def to_leaderboard_json(
     leaderboard would derive from the routes (e.g. missing routes, agent errors).
     """
     g = score_global(recs, total_routes, mode)
+    extra = [{}] * len(g.routes) if extra is None else list(extra)
+    if len(extra) != len(g.routes):
+        raise ValueError(f"extra has {len(extra)} entries for {len(g.routes)} route records; give one per record")
     status, eligible = _entry_status(g, entry_status)
     scores = {
         "score_route": g.route_completion,
@@ -696,7 +725,7 @@ def to_leaderboard_json(
         "_checkpoint": {
             "global_record": global_record,
             "progress": [g.n_routes, g.total_routes],
-            "records": [_route_json(r) for r in g.routes],
+            "records": [{**_route_json(r), **x} for r, x in zip(g.routes, extra)],
         },
         "entry_status": status,
         "eligible": eligible,
@@ -713,13 +742,14 @@ def write_leaderboard_json(
     mode: str = "lb1",
     entry_status: str | None = None,
     sensors: Sequence[str] = (),
+    extra: Sequence[Mapping[str, Any]] | None = None,
 ) -> Path:
     """Write :func:`to_leaderboard_json` to ``path`` atomically (temp file + ``os.replace``).
 
     A reader never sees a half-written file, even if the run is killed while writing.
     """
     content = json.dumps(
-        to_leaderboard_json(recs, total_routes, mode, entry_status, sensors), indent=4, allow_nan=False
+        to_leaderboard_json(recs, total_routes, mode, entry_status, sensors, extra), indent=4, allow_nan=False
     )
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)

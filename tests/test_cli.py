@@ -4,7 +4,9 @@ eval (outputs, resume, bad input, serial/process determinism) and render."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
+from xml.etree import ElementTree
 
 import pandas as pd
 import pytest
@@ -101,7 +103,9 @@ def test_eval_writes_leaderboard_json(serial_run):
     assert cp["global_record"]["scores"]["score_route"] == 100.0
     assert cp["global_record"]["scores"]["score_penalty"] == 1.0
     assert cp["progress"] == [2, 2]
-    assert [r["route_id"] for r in cp["records"]] == ["smoke_00_rep0", "smoke_01_rep0"]
+    assert [r["route_id"] for r in cp["records"]] == ["RouteScenario_0", "RouteScenario_1"]  # the leaderboard's, as in `suites --xml`
+    assert [r["robustdrive"] for r in cp["records"]] == [{"route_id": f"smoke_0{k}", "repetition": 0, "suite": "smoke"} for k in (0, 1)]
+    assert all(re.fullmatch(rf"smoke_route{k}_rep0(_\d\d){{5}}", r["timestamp"]) for k, r in enumerate(cp["records"]))
     assert [r["index"] for r in cp["records"]] == [0, 1]
     for r in cp["records"]:
         assert r["status"] == "Completed"
@@ -200,3 +204,10 @@ def test_version(capsys):
 
     code, out, _ = cli(capsys, "--version")
     assert code == 0 and out.strip() == f"robustdrive {robustdrive.__version__}"
+
+
+def test_suites_xml_writes_each_suite_as_a_carla_route_file(capsys, tmp_path):
+    code, out, _err = cli(capsys, "suites", "smoke", "--xml", str(tmp_path / "xml"))
+    assert code == 0 and out.strip() == f"wrote {tmp_path / 'xml' / 'smoke.xml'}"
+    routes = ElementTree.parse(tmp_path / "xml" / "smoke.xml").getroot().findall("route")
+    assert [(r.get("id"), r.get("town")) for r in routes] == [("0", "eval"), ("1", "eval")]

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -17,6 +19,8 @@ from robustdrive.scoring import (
     GlobalScore,
     RouteRecord,
     RouteScore,
+    leaderboard_route_id,
+    read_leaderboard_records,
     route_length,
     score_global,
     score_route,
@@ -475,3 +479,29 @@ def test_the_results_file_is_as_readable_as_any_file_the_user_writes(tmp_path):
     path = write_leaderboard_json(tmp_path / "simulation_results.json", [RouteRecord("r0", 0, 100.0, [])])
     (tmp_path / "plain.txt").write_text("x")
     assert stat.S_IMODE(os.stat(path).st_mode) == stat.S_IMODE(os.stat(tmp_path / "plain.txt").st_mode)
+
+
+# ---------------------------------------------------------------------- the results file, read back
+def test_extra_keys_join_each_record_and_must_be_one_per_record(tmp_path):
+    path = write_leaderboard_json(tmp_path / "r.json", two_routes(), extra=[{"timestamp": "a"}, {"timestamp": "b"}])
+    assert [r["timestamp"] for r in json.loads(path.read_text())["_checkpoint"]["records"]] == ["a", "b"]
+    with pytest.raises(ValueError, match="extra has 1 entries for 2 route records"):
+        to_leaderboard_json(two_routes(), extra=[{}])
+
+
+def test_our_reader_reads_the_leaderboard_ids_and_the_older_rep_suffixed_ones(tmp_path):
+    new = [replace(r, route_id=leaderboard_route_id(r.index)) for r in two_routes()]
+    ours = [{"robustdrive": {"route_id": f"long_0{k}", "repetition": 1}} for k in range(2)]
+    write_leaderboard_json(tmp_path / "new.json", new, extra=ours)
+    write_leaderboard_json(tmp_path / "old.json", [replace(r, route_id=f"long_0{k}_rep1") for k, r in enumerate(two_routes())])
+    for name in ("new.json", "old.json"):
+        recs = read_leaderboard_records(tmp_path / name)
+        assert [(r["robustdrive"]["route_id"], r["robustdrive"]["repetition"]) for r in recs] == [("long_00", 1), ("long_01", 1)]
+    assert [r["route_id"] for r in read_leaderboard_records(tmp_path / "new.json")] == ["RouteScenario_0", "RouteScenario_1"]
+
+
+def test_a_committed_results_file_of_the_older_layout_still_reads():
+    old = Path(__file__).resolve().parents[1] / "reports" / "paper_t4" / "runs" / "pcsg-clean-long-1088a3bc" / "simulation_results.json"
+    recs = read_leaderboard_records(old)
+    assert len(recs) == 10 and recs[3]["route_id"] == "long_03_rep0"
+    assert recs[3]["robustdrive"] == {"route_id": "long_03", "repetition": 0}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 import traceback
 from collections.abc import Iterator, Sequence
+from datetime import datetime, timezone
 from typing import Any
 
 from robustdrive.bench.executors import Progress
@@ -66,7 +67,8 @@ def _result(spec: EpisodeSpec, slot: Slot, width: int, index: int, attack: Any) 
     frames = slot.frames
     timings = {"duration_game_s": env.world.time, "duration_system_s": slot.share_s, "frames": frames, "policy_s": slot.policy_s,
                "ms_per_frame": 1000.0 * slot.share_s / max(frames, 1), "policy_ms_per_frame": 1000.0 * slot.policy_s / max(frames, 1),
-               "lockstep_width": width, "lockstep_slot": index}
+               "lockstep_width": width, "lockstep_slot": index,
+               "finished_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")}
     attack_stats = {"attack": repr(attack), **slot.meter.summary()} if attack is not None else {}
     return EpisodeResult(spec, "ok", record.to_dict(), scores, [e.to_dict() for e in record.events], attack_stats, timings,
                          host=host_info())

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +17,7 @@ from robustdrive.bench.runner import run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.bench.store import EPISODES_FILE, ResultStore, read_header, read_run
 from robustdrive.config import config_hash
-from robustdrive.scoring import MODES, write_leaderboard_json
+from robustdrive.scoring import MODES, RouteRecord, leaderboard_route_id, write_leaderboard_json
 
 RUN_FORMAT = 3  # 2: the repetition count left the run identity; 3: episodes drive in lockstep groups
 CLEAN = "clean"  # the attack label of unattacked episodes
@@ -178,10 +179,31 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
     return Evaluation(table, results, run_dir, clean, clean_dir if clean is not None else None)
 
 
+def leaderboard_rows(results: list[EpisodeResult]) -> tuple[list[RouteRecord], list[dict[str, Any]]]:
+    """The route records of the finished episodes under their leaderboard ids
+    (:func:`~robustdrive.scoring.leaderboard_route_id`: ``RouteScenario_<suite index>``, what
+    transfuser's and carla_garage's ``result_parser.py`` match against the route XML), and beside
+    each the keys the leaderboard tools and our own readers add: ``timestamp`` (carla_garage's
+    ``<suite>_route<index>_rep<k>_<MM>_<DD>_<hh>_<mm>_<ss>``, the finishing time in UTC; episodes
+    recorded before it was kept have none in theirs) and ``robustdrive`` (our route id, repetition
+    and suite)."""
+    done = [r for r in results if r.ok and r.record]
+    recs = [replace(rec, route_id=leaderboard_route_id(rec.index)) for rec in route_records(done)]
+    extra = []
+    for r, rec in zip(done, recs):
+        finished = r.timings.get("finished_utc")
+        when = datetime.fromisoformat(finished).strftime("_%m_%d_%H_%M_%S") if finished else ""
+        extra.append({"timestamp": f"{r.spec.suite}_route{rec.index}_rep{r.spec.repetition}{when}",
+                      "robustdrive": {"route_id": r.spec.route_id, "repetition": r.spec.repetition, "suite": r.spec.suite}})
+    return recs, extra
+
+
 def write_run_outputs(run_dir: Path, results: list[EpisodeResult], n_routes: int, mode: str) -> pd.DataFrame:
-    """``simulation_results.json`` and ``summary.csv`` of a run's results; returns the summary."""
+    """``simulation_results.json`` (:func:`leaderboard_rows`) and ``summary.csv`` of a run's
+    results; returns the summary."""
     table = summarize(results, n_routes=n_routes, mode=mode)
-    write_leaderboard_json(run_dir / "simulation_results.json", route_records(results), total_routes=len(results), mode=mode)
+    recs, extra = leaderboard_rows(results)
+    write_leaderboard_json(run_dir / "simulation_results.json", recs, total_routes=len(results), mode=mode, extra=extra)
     table.to_csv(run_dir / "summary.csv", index=False)
     return table
 

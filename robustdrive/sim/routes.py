@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import json
+import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -159,6 +160,22 @@ def load_suite(name: str) -> Suite:
         raise ValueError(f"unknown suite {name!r}; valid suites: {', '.join(list_suites())}")
     d = json.loads(path.read_text())
     return Suite(d["name"], d["description"], d["traffic"], tuple(Route.from_dict(r) for r in d["routes"]))
+
+
+def route_xml(suite: Suite) -> str:
+    """The suite as a CARLA leaderboard 1.0 route file: ``<routes><route id="<index>" town=".."
+    name="<our id>"><waypoint x y z pitch roll yaw/>...</route></routes>``, one waypoint per metre of
+    each route (:class:`RoutePath`), in the world frame the infraction messages use (x right, y
+    down, as CARLA's; yaw in degrees, clockwise from x). The ids are the routes' positions, as in
+    the results file's ``RouteScenario_<index>`` (robustdrive.scoring.leaderboard_route_id)."""
+    root = ET.Element("routes")
+    for index, r in enumerate(suite.routes):
+        path = RoutePath(make_town(r.town), r)
+        node = ET.SubElement(root, "route", id=str(index), town=r.town, name=r.id)
+        for (x, y), yaw in zip(path.points, np.degrees(path.headings)):
+            ET.SubElement(node, "waypoint", x=f"{x:.3f}", y=f"{y:.3f}", z="0.0", pitch="0.0", roll="0.0", yaw=f"{yaw:.3f}")
+    ET.indent(root)
+    return ET.tostring(root, encoding="unicode", xml_declaration=True) + "\n"
 
 
 def suite_statistics(suite: Suite) -> dict:

@@ -4,11 +4,12 @@ route/suite lookup fails with messages that list the valid choices."""
 from __future__ import annotations
 
 import itertools
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
 
-from robustdrive.sim.routes import SCENARIO_TYPES, RoutePath, list_suites, load_suite
+from robustdrive.sim.routes import SCENARIO_TYPES, RoutePath, list_suites, load_suite, route_xml
 from robustdrive.sim.town import TOWNS, make_town
 
 TRAINING = {f"train{k:02d}" for k in range(8)}
@@ -134,3 +135,20 @@ def test_unknown_suite_lists_the_valid_ones():
 def test_suite_towns_are_named_towns():
     for name in list_suites():
         assert {r.town for r in load_suite(name).routes} <= set(TOWNS)
+
+
+@pytest.mark.parametrize("name", ["smoke", "long"])
+def test_the_route_xml_parses_back_to_the_suite_routes(name):
+    """CARLA's route-file layout: one <route id=index town> per route, its 1 m path as waypoints."""
+    suite = load_suite(name)
+    root = ET.fromstring(route_xml(suite))
+    assert root.tag == "routes"
+    routes = root.findall("route")
+    assert [(r.get("id"), r.get("town"), r.get("name")) for r in routes] == [(str(k), s.town, s.id) for k, s in enumerate(suite.routes)]
+    for node, route in zip(routes, suite.routes):
+        path = RoutePath(make_town(route.town), route)
+        got = np.array([[float(w.get(k)) for k in ("x", "y", "yaw")] for w in node.findall("waypoint")])
+        assert got.shape == (len(path.points), 3)
+        np.testing.assert_allclose(got[:, :2], path.points, atol=5e-4)
+        np.testing.assert_allclose(got[:, 2], np.degrees(path.headings), atol=5e-4)
+        assert {w.get("z") for w in node.findall("waypoint")} == {"0.0"}
