@@ -1,21 +1,25 @@
 """The ``robustdrive`` command line: parse, call the library, print.
 
 Exit status: 0 done; 1 the run finished but some episodes failed (they are in the results with
-their error); 2 bad usage or input, with one line that names the valid choices.
+their error); 2 bad usage or input, with one line that names the valid choices; 130 interrupted
+(Ctrl-C), with one line saying whether a rerun resumes.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
 import sys
+import tempfile
 from pathlib import Path
 
 from robustdrive import __version__
 from robustdrive.bench import grids
 
-EXIT_OK, EXIT_FAILED_EPISODES, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_FAILED_EPISODES, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+RESUMABLE = ("eval", "attack", "bench", "collect", "train")  # commands whose rerun picks up where an interrupt left them
 
 
 class UsageError(Exception):
@@ -24,8 +28,8 @@ class UsageError(Exception):
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:
-        self.print_usage(sys.stderr)
-        print(f"robustdrive: error: {message}", file=sys.stderr)
+        """One line, as every other error (argparse's default adds the usage lines before it)."""
+        print(f"robustdrive: error: {message} (see: {self.prog} --help)", file=sys.stderr)
         raise SystemExit(EXIT_USAGE)
 
 
@@ -89,6 +93,8 @@ def _write_route_xml(names: list[str], out: Path) -> int:
 def cmd_zoo(args: argparse.Namespace) -> int:
     from robustdrive.models.zoo_table import format_zoo, zoo_rows
 
+    if args.markdown:
+        _writable_file(args.markdown, "--markdown")
     rows = zoo_rows()
     print(format_zoo(rows))
     if args.markdown:
@@ -98,20 +104,47 @@ def cmd_zoo(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    return _run_evaluation(args, None, args.out)
+    ev = _evaluate(args, None, args.out)
+    print(ev)
+    if args.record:
+        from robustdrive.models.zoo_table import record_closed_loop
+
+        record_closed_loop(args.model, ev.table.iloc[0].to_dict(), " ".join(["robustdrive", *sys.argv[1:]]))
+        print(f"recorded the clean closed-loop result in the {args.model} model card")
+    _print_run_files(ev.run_dir)
+    return _exit_status(ev.failed)
 
 
 ATTACK_FLAGS = ("eps", "steps", "alpha", "restarts", "loss", "target", "severity", "n_dots")  # --flag -> attack parameter
 
 
 def cmd_attack(args: argparse.Namespace) -> int:
+    """Drive the attacked run, then (unless --no-clean) the clean baseline of the same model,
+    routes, reps, seed, scoring and lockstep width in its default run directory (reused when it
+    exists), and print the attacked row under the clean one with ΔDS."""
+    _check_run_out(args.out)  # before a Dot sticker may be fitted
+    if not args.no_clean:
+        _check_run_out(None)
     attack = _attack_from_args(args)
     print(f"attack: {attack!r}")
-    if args.with_clean:
-        code = _run_evaluation(args, None, None)
-        if code == EXIT_USAGE:
-            return code
-    return _run_evaluation(args, attack, args.out)
+    ev = _evaluate(args, attack, args.out)
+    failed = list(ev.failed)
+    if not args.no_clean:
+        from robustdrive.bench.store import StoreLockedError
+
+        print("clean baseline (the same model, routes, reps and seed; --no-clean skips it):")
+        try:
+            clean = _evaluate(args, None, None)
+        except UsageError as exc:
+            if not isinstance(exc.__cause__, StoreLockedError):
+                raise
+            print(f"no clean baseline: {exc}")
+        else:
+            ev = dataclasses.replace(ev, clean=clean.table, clean_dir=clean.run_dir)
+            failed += clean.failed
+    print(ev)
+    _print_run_files(ev.run_dir)
+    return _exit_status(failed)
 
 
 def _attack_from_args(args: argparse.Namespace):
@@ -156,6 +189,7 @@ def cmd_merge(args: argparse.Namespace) -> int:
     from robustdrive.bench.merge import merge_runs
     from robustdrive.bench.store import StoreLockedError
 
+    _writable_dir(args.out, f"--out {args.out}")
     try:
         ev = merge_runs(args.runs, args.out)
     except (ValueError, StoreLockedError) as exc:
@@ -173,7 +207,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     attacks = [a.strip() for a in args.attacks.split(",")] if args.attacks else None
     tables = [t.strip() for t in args.tables.split(",")] if args.tables else None
     if args.status:
+        if out.exists() and not out.is_dir():
+            raise UsageError(f"--out {out} is not a directory")
         return _print_grid_status(args, out, models, attacks, tables)
+    _writable_dir(out, f"--out {out}")
     try:
         res = grids.run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
                        models=models, attacks=attacks, tables=tables, executor=args.executor, workers=args.workers,
@@ -224,6 +261,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         else:
             raise UsageError(f"{d} is neither a run directory (episodes.jsonl) nor a directory of runs")
     out = Path(args.out) if args.out else (Path(args.runs[0]) / "report")
+    _writable_dir(out, f"--out {out}")
     files = _write_report(run_dirs, out, title=args.title, frames=not args.no_frames, notes=args.note)
     for note in files.notes:
         print(f"note: {note}")
@@ -242,12 +280,14 @@ def _write_report(run_dirs: list[Path], out: Path, title: str | None = None, fra
         raise UsageError(str(exc)) from None
 
 
-def _run_evaluation(args: argparse.Namespace, attack, out: str | None) -> int:
-    """Run eval/attack from ``args`` into ``out`` (None: the default run directory)."""
+def _evaluate(args: argparse.Namespace, attack, out: str | None):
+    """The Evaluation of eval/attack's ``args`` under ``attack`` in ``out`` (None: the default run
+    directory under runs/); bad input, checked before anything drives, is a UsageError."""
     from robustdrive.bench.evaluate import evaluate
     from robustdrive.bench.store import StoreLockedError
     from robustdrive.models._zoo import require_own_checkpoint
 
+    _check_run_out(out)
     routes = [r.strip() for r in args.routes.split(",") if r.strip()] if args.routes else None
     record = getattr(args, "record", False)
     if record and (routes or args.shard):
@@ -263,16 +303,17 @@ def _run_evaluation(args: argparse.Namespace, attack, out: str | None) -> int:
                       out=out,
                       scoring=args.scoring, shard=args.shard, lockstep=args.lockstep, progress=not args.quiet)
     except (ValueError, ImportError, StoreLockedError) as exc:
-        raise UsageError(str(exc)) from None
-    print(ev)
-    if record:
-        from robustdrive.models.zoo_table import record_closed_loop
+        raise UsageError(str(exc)) from exc
+    return ev
 
-        record_closed_loop(args.model, ev.table.iloc[0].to_dict(), " ".join(["robustdrive", *sys.argv[1:]]))
-        print(f"recorded the clean closed-loop result in the {args.model} model card")
-    d = ev.run_dir
+
+def _check_run_out(out: str | None) -> None:
+    """A run's ``--out`` (None: its default directory under runs/) must be a writable directory."""
+    _writable_dir(out or "runs", f"--out {out}" if out else "the default run directory runs")
+
+
+def _print_run_files(d: Path) -> None:
     print(f"results: {d}/episodes.jsonl, {d}/simulation_results.json, {d}/summary.csv")
-    return _exit_status(ev.failed)
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -285,8 +326,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
     suite = _suite(args.suite)
     route = _route(suite, args.route)
-    if not args.out.endswith((".mp4", ".gif")):
-        raise UsageError(f"--out must end in .mp4 or .gif, got {args.out!r}")
+    out = _writable_file(args.out, "--out", suffixes=(".mp4", ".gif"))
     try:
         policy = load_model(args.model)
     except ValueError as exc:
@@ -308,9 +348,11 @@ def cmd_render(args: argparse.Namespace) -> int:
         predicted = plan.out["waypoints"][0].cpu().numpy() if "waypoints" in plan.out else None
         frames.append(compose_frame(env, rgb, obs["lidar_bev"], p["seg_bev"], p["expert_waypoints"], title=label, predicted=predicted))
     if slot.error is not None:
-        raise RuntimeError(f"the episode crashed:\n{slot.error}")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    write_video(args.out, frames, fps=env.config["policy_hz"])
+        print(slot.error, file=sys.stderr)
+        print(f"robustdrive: the episode crashed ({slot.error.strip().splitlines()[-1]}); no video written", file=sys.stderr)
+        return EXIT_FAILED_EPISODES
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_video(str(out), frames, fps=env.config["policy_hz"])
     print(f"wrote {args.out}: {len(frames)} frames, {env.world.time:.1f} s of driving, {len(env.events)} infraction events")
     return EXIT_OK
 
@@ -324,6 +366,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise UsageError(f"--sensors must be a JSON object of SensorConfig fields, got {args.sensors!r} ({exc})") from None
     if not isinstance(sensors, dict):
         raise UsageError(f"--sensors must be a JSON object of SensorConfig fields, got {args.sensors!r}")
+    _writable_dir(args.out, f"--out {args.out}")
     command = _command_line(args, ["--suite", "--frames", "--out", "--seed", "--noise", "--every", "--shard-frames", "--sensors",
                                    "--driver", "--executor", "--workers", "--address"])
     try:
@@ -368,6 +411,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if not is_model(args.model):
         raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
+    _writable_dir(args.out, f"--out {args.out}")
     command = _command_line(args, ["--model", "--data", "--epochs", "--batch", "--lr", "--out", "--seed", "--val-fraction",
                                    "--augment", "--threads"])
     try:
@@ -396,6 +440,33 @@ def _exit_status(failed: list) -> int:
         last = r.error.strip().splitlines()[-1] if r.error else "unknown error"
         print(f"failed: {r.episode_id}: {last}", file=sys.stderr)
     return EXIT_FAILED_EPISODES if failed else EXIT_OK
+
+
+def _writable_dir(path: str | Path, what: str) -> Path:
+    """``path`` as a directory this process can create or write into, checked before any work
+    starts (a file there or above it, or a directory that refuses a file, is a UsageError naming
+    ``what``). The probe is an unnamed temporary file: nothing is left behind."""
+    p = Path(path)
+    nearest = next(a for a in (p, *p.parents) if a.exists())
+    if not nearest.is_dir():
+        raise UsageError(f"{what}: {nearest} is not a directory")
+    try:
+        tempfile.TemporaryFile(dir=nearest).close()
+    except OSError as exc:
+        raise UsageError(f"{what}: cannot write into {nearest} ({exc.strerror})") from None
+    return p
+
+
+def _writable_file(path: str, flag: str, suffixes: tuple[str, ...] = ()) -> Path:
+    """``path`` as a file this process can write (its directory as :func:`_writable_dir`), with one
+    of ``suffixes`` when given; checked before the work that makes it."""
+    p = Path(path)
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise UsageError(f"{flag} must end in {' or '.join(suffixes)}, got {path!r}")
+    if p.is_dir():
+        raise UsageError(f"{flag} {path} is a directory; name a file")
+    _writable_dir(p.parent, f"{flag} {path}")
+    return p
 
 
 def _suite(name: str):
@@ -494,11 +565,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--record", action="store_true", help="write the result into the model's zoo card (closed_loop)")
     s.set_defaults(fn=cmd_eval)
 
-    s = sub.add_parser("attack", help="drive a suite with the camera attacked and print the DS/RC/IS table beside clean")
+    s = sub.add_parser("attack", help="drive a suite with the camera attacked, and its clean baseline, and print both with ΔDS")
     _add_attack_flags(s, required=True)
     s.add_argument("--model", default="pcsg", help="zoo model name or a .safetensors path (default pcsg)")
     s.add_argument("--suite", default="smoke", help="route suite (default smoke)")
-    s.add_argument("--with-clean", action="store_true", help="also run (or reuse) the clean run under runs/, to print it beside")
+    s.add_argument("--no-clean", action="store_true",
+                   help="do not drive the clean baseline (by default it is driven, or reused, in its run directory under runs/)")
     _add_run_flags(s)
     s.set_defaults(fn=cmd_attack)
 
@@ -586,12 +658,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one command; its errors and Ctrl-C end in one line on stderr (no traceback)."""
+    args = argparse.Namespace(command=None)
     try:
+        args = build_parser().parse_args(argv)
         return args.fn(args)
     except UsageError as exc:
         print(f"robustdrive: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as exc:  # a path or the disk refused mid-run (removed, read-only, full)
+        print(f"robustdrive: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        resume = "; rerun the same command to resume" if args.command in RESUMABLE else ""
+        print(f"robustdrive: interrupted{resume}", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

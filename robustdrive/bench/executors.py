@@ -22,6 +22,7 @@ import multiprocessing.connection
 import os
 import pickle
 import signal
+import threading
 import time
 import traceback
 from abc import ABC, abstractmethod
@@ -263,13 +264,21 @@ class _Worker:
 
 
 @contextmanager
-def _single_threaded_env() -> Iterator[None]:
-    """Set the BLAS/OpenMP thread counts to 1 while children are spawned, so they inherit it."""
+def _child_env() -> Iterator[None]:
+    """While a child is spawned: BLAS/OpenMP thread counts 1, and SIGINT ignored (in the main
+    thread), so the child inherits both. An ignored SIGINT stays ignored across exec and Python then
+    installs no KeyboardInterrupt handler, so a Ctrl-C during the child's start-up imports, before
+    :func:`_worker_main` runs, does not print a traceback; the parent handles it and stops the workers."""
     saved = {var: os.environ.get(var) for var in _THREAD_ENV_VARS}
     os.environ.update({var: "1" for var in _THREAD_ENV_VARS})
+    previous = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
+    if previous is not None:  # None: not the main thread (no signals there), or a handler set outside Python
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         yield
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
         for var, value in saved.items():
             if value is None:
                 os.environ.pop(var, None)
@@ -304,7 +313,7 @@ class ProcessExecutor(Executor):
             name="robustdrive-worker",
             daemon=True,
         )
-        with _single_threaded_env():
+        with _child_env():
             process.start()
         child_conn.close()
         return _Worker(process=process, conn=parent_conn)
