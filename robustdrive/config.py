@@ -7,6 +7,7 @@ import dataclasses
 import enum
 import hashlib
 import json
+import math
 from pathlib import PurePath
 from typing import Any
 
@@ -54,3 +55,21 @@ def config_hash(obj: Any) -> str:
 def to_jsonable(obj: Any) -> Any:
     """A plain JSON value equal to ``obj`` after a JSON round trip (non-finite floats are kept)."""
     return json.loads(json.dumps(obj, default=json_default))
+
+
+def strict_json(obj: Any, **dumps_kwargs: Any) -> str:
+    """JSON text of ``obj`` that every JSON parser reads: NaN and infinities are written as null
+    (Python's ``json`` writes a bare ``NaN``, which is not JSON), other types as
+    :func:`json_default` maps them. The one writer of model cards, run and result files."""
+    return json.dumps(_finite(to_jsonable(obj)), allow_nan=False, **dumps_kwargs)
+
+
+def _finite(value: Any) -> Any:
+    """``value`` (plain JSON types) with every non-finite float replaced by None."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    return value

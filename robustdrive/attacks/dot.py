@@ -57,6 +57,7 @@ from torch import Tensor, nn
 from robustdrive.attacks._registry import register_attack
 from robustdrive.attacks.base import Attack, AttackResult, AttackState, frozen
 from robustdrive.attacks.losses import LossContext, WaypointLoss
+from robustdrive.config import strict_json
 from robustdrive.models.contract import FEATURE_KEYS
 
 PRESETS = ("pcsg", "li2019")
@@ -701,7 +702,7 @@ class Dot(Attack):
         path.parent.mkdir(parents=True, exist_ok=True)
         rec = self.to_record(**extra)
         tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(rec, indent=1) + "\n")
+        tmp.write_text(strict_json(rec, indent=1) + "\n")
         tmp.replace(path)
         self.record = rec
         self.config = dataclasses.replace(self.config, path=str(path))

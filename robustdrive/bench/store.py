@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from robustdrive.bench.spec import EpisodeResult
-from robustdrive.config import config_hash, json_default, to_jsonable
+from robustdrive.config import config_hash, strict_json, to_jsonable
 
 try:
     import fcntl
@@ -211,7 +211,7 @@ class ResultStore:
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "config": self.config,
         }
-        self._write_line(json.dumps(record, default=json_default))
+        self._write_line(strict_json(record))
         self._fsync_dir()
 
     def _fsync_dir(self) -> None:
@@ -245,7 +245,7 @@ class ResultStore:
 
         Raises ``TypeError``/``ValueError`` without writing anything if the result is not JSON-able.
         """
-        text = json.dumps({"kind": "episode", **result.to_dict()}, default=json_default)
+        text = strict_json({"kind": "episode", **result.to_dict()})
         self._write_line(text)
         self._results.pop(result.episode_id, None)
         self._results[result.episode_id] = result

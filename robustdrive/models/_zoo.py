@@ -14,6 +14,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from robustdrive.config import strict_json
+
 CARD_FORMAT = 1  # version of the model-card layout
 ZOO_ENV = "ROBUSTDRIVE_ZOO"  # environment variable that relocates the zoo
 # Drive variants: a model that drives another's checkpoint with another control law. It has no
@@ -81,7 +83,7 @@ def save_checkpoint(model: Any, directory: str | Path | None = None, card: dict[
 def write_card(card_path: Path, card: dict[str, Any]) -> None:
     """Write a model card (atomically: a reader never sees half a card)."""
     tmp = card_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(card, indent=2, sort_keys=True, default=float) + "\n")
+    tmp.write_text(strict_json(card, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, card_path)
 
 

@@ -20,7 +20,6 @@ per task, written by the worker itself).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Iterator
@@ -38,7 +37,7 @@ from robustdrive.bench.episode import worker_policy
 from robustdrive.bench.executors import Each, Executor, make_executor
 from robustdrive.bench.rollout import Rollout
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
-from robustdrive.config import config_hash
+from robustdrive.config import config_hash, strict_json
 from robustdrive.models._zoo import file_sha256
 from robustdrive.models.contract import N_WAYPOINTS, WAYPOINT_DT_S
 from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
@@ -459,7 +458,7 @@ def _write_manifest(root: Path, cfg: CollectConfig, identity: dict[str, Any], ch
         "failed": [{"episode": r.episode_id, "error": r.error.strip().splitlines()[-1] if r.error else ""} for r in failed],
     }
     tmp = root / f".{MANIFEST}.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True, allow_nan=False) + "\n")
+    tmp.write_text(strict_json(manifest, indent=1, sort_keys=True) + "\n")
     tmp.replace(root / MANIFEST)
     return manifest
 
