@@ -17,6 +17,7 @@ from pathlib import Path
 
 from robustdrive import __version__
 from robustdrive.bench import grids
+from robustdrive.pipelines.grids import run_grid
 
 EXIT_OK, EXIT_FAILED_EPISODES, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 RESUMABLE = ("eval", "attack", "bench", "collect", "train")  # commands whose rerun picks up where an interrupt left them
@@ -212,7 +213,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return _print_grid_status(args, out, models, attacks, tables)
     _writable_dir(out, f"--out {out}")
     try:
-        res = grids.run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
+        res = run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
                        models=models, attacks=attacks, tables=tables, executor=args.executor, workers=args.workers,
                        address=args.address,
                        train_missing=not args.no_train, data=args.data, progress=not args.quiet)
@@ -271,7 +272,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def _write_report(run_dirs: list[Path], out: Path, title: str | None = None, frames: bool = True,
                   notes: list[str] | None = None):
-    from robustdrive.report import write_report
+    from robustdrive.pipelines.report import write_report
 
     try:
         return write_report(run_dirs, out, title=title, command=" ".join(["robustdrive", *map(shlex.quote, sys.argv[1:])]),
