@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import shlex
 import sys
 import tempfile
@@ -17,7 +18,7 @@ from pathlib import Path
 
 from robustdrive import __version__
 from robustdrive.bench import grids
-from robustdrive.pipelines.grids import run_grid
+from robustdrive.config import HOME_ENV
 
 EXIT_OK, EXIT_FAILED_EPISODES, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 RESUMABLE = ("eval", "attack", "bench", "collect", "train")  # commands whose rerun picks up where an interrupt left them
@@ -91,6 +92,14 @@ def _write_route_xml(names: list[str], out: Path) -> int:
     return EXIT_OK
 
 
+def _zoo_lookup() -> str:
+    """Where the zoo's checkpoints are read from, for ``robustdrive zoo``."""
+    from robustdrive.config import artifact_dirs
+
+    dirs = ", ".join(map(str, artifact_dirs("models"))) or "nowhere (no zoo shipped with this install)"
+    return f"checkpoints from: {dirs} (first match wins; --home DIR or ${HOME_ENV}=DIR looks in DIR/models and DIR/dots first)"
+
+
 def cmd_zoo(args: argparse.Namespace) -> int:
     from robustdrive.models.zoo_table import format_zoo, zoo_rows
 
@@ -98,6 +107,7 @@ def cmd_zoo(args: argparse.Namespace) -> int:
         _writable_file(args.markdown, "--markdown")
     rows = zoo_rows()
     print(format_zoo(rows))
+    print(_zoo_lookup())
     if args.markdown:
         Path(args.markdown).write_text(format_zoo(rows, markdown=True) + "\n")
         print(f"wrote {args.markdown}")
@@ -213,7 +223,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return _print_grid_status(args, out, models, attacks, tables)
     _writable_dir(out, f"--out {out}")
     try:
-        res = run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
+        res = grids.run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
                        models=models, attacks=attacks, tables=tables, executor=args.executor, workers=args.workers,
                        address=args.address,
                        train_missing=not args.no_train, data=args.data, progress=not args.quiet)
@@ -272,7 +282,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def _write_report(run_dirs: list[Path], out: Path, title: str | None = None, frames: bool = True,
                   notes: list[str] | None = None):
-    from robustdrive.pipelines.report import write_report
+    from robustdrive.report import write_report
 
     try:
         return write_report(run_dirs, out, title=title, command=" ".join(["robustdrive", *map(shlex.quote, sys.argv[1:])]),
@@ -546,6 +556,8 @@ def _add_run_flags(s: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="robustdrive", description="Adversarial-robustness benchmarking of end-to-end driving policies.")
     p.add_argument("--version", action="version", version=f"robustdrive {__version__}")
+    p.add_argument("--home", metavar="DIR", help="your own artifacts, looked up before the shipped ones: DIR/models "
+                                                 "(checkpoints and cards), DIR/dots (stickers); default $ROBUSTDRIVE_HOME")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     s = sub.add_parser("suites", help="list the route suites and their statistics")
@@ -663,6 +675,8 @@ def main(argv: list[str] | None = None) -> int:
     args = argparse.Namespace(command=None)
     try:
         args = build_parser().parse_args(argv)
+        if args.home:
+            os.environ[HOME_ENV] = str(Path(args.home).resolve())  # worker processes inherit it
         return args.fn(args)
     except UsageError as exc:
         print(f"robustdrive: error: {exc}", file=sys.stderr)

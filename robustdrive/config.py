@@ -1,5 +1,6 @@
 """The configuration leaf (DESIGN §1): canonical JSON and the config hash every record and run
-directory is named by. It imports nothing of robustdrive, so every layer may use it."""
+directory is named by, and where the shipped artifacts are found (:func:`artifact_dirs`). It
+imports nothing of robustdrive, so every layer may use it."""
 
 from __future__ import annotations
 
@@ -8,10 +9,44 @@ import enum
 import hashlib
 import json
 import math
-from pathlib import PurePath
+import os
+from pathlib import Path, PurePath
 from typing import Any
 
 import numpy as np
+
+HOME_ENV = "ROBUSTDRIVE_HOME"  # a user directory of artifacts: <dir>/models, <dir>/dots (robustdrive --home DIR sets it)
+ZOO_ENV = "ROBUSTDRIVE_ZOO"  # a whole zoo in one directory, replacing the lookup of models (isolated zoos, tests)
+_PACKAGE = Path(__file__).resolve().parent
+# kind -> (the installed package's copy, the source checkout's); the wheel maps the checkout's
+# top-level models/ to robustdrive/zoo (pyproject's package-dir), the stickers live in the package
+_SHIPPED = {"models": (_PACKAGE / "zoo", _PACKAGE.parent / "models"), "dots": (_PACKAGE / "attacks" / "dots",)}
+
+
+def artifact_dirs(kind: str) -> list[Path]:
+    """Where artifacts of ``kind`` are looked up, first match wins: ``$ROBUSTDRIVE_HOME/<kind>``
+    when set, then the installed package's copy, then the source checkout's (``models/`` beside
+    ``pyproject.toml``). ``kind``: ``models`` (checkpoints and cards) or ``dots`` (Dot stickers).
+    ``$ROBUSTDRIVE_ZOO``, when set, is the only place models are looked up."""
+    if kind not in _SHIPPED:
+        raise ValueError(f"unknown artifact kind {kind!r}; valid kinds: {', '.join(_SHIPPED)}")
+    if kind == "models" and os.environ.get(ZOO_ENV):
+        return [Path(os.environ[ZOO_ENV])]
+    shipped = [d for d in _SHIPPED[kind] if d.is_dir() and (d.parent != _PACKAGE.parent or (d.parent / "pyproject.toml").is_file())]
+    home = os.environ.get(HOME_ENV)
+    return ([Path(home) / kind] if home else []) + shipped
+
+
+def artifact_dir(kind: str) -> Path:
+    """Where new artifacts of ``kind`` go (a trained model, a fitted sticker): the first of
+    :func:`artifact_dirs` (the user directory when one is set)."""
+    dirs = artifact_dirs(kind)
+    return dirs[0] if dirs else _SHIPPED[kind][-1]
+
+
+def find_artifact(kind: str, filename: str) -> Path:
+    """``filename`` in the first of :func:`artifact_dirs` that holds it, else in :func:`artifact_dir`."""
+    return next((d / filename for d in artifact_dirs(kind) if (d / filename).exists()), artifact_dir(kind) / filename)
 
 
 def json_default(obj: Any) -> Any:

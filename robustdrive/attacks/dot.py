@@ -57,7 +57,7 @@ from torch import Tensor, nn
 from robustdrive.attacks._registry import register_attack
 from robustdrive.attacks.base import Attack, AttackResult, AttackState, frozen
 from robustdrive.attacks.losses import LossContext, WaypointLoss
-from robustdrive.config import strict_json
+from robustdrive.config import find_artifact, strict_json
 from robustdrive.models.contract import FEATURE_KEYS
 
 PRESETS = ("pcsg", "li2019")
@@ -882,12 +882,14 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
 
 
 def sticker_path(model_name: str, dots_dir: str | Path | None = None) -> Path:
-    """Where the sticker of zoo model ``model_name`` is kept: ``<dots_dir>/<model>.json`` (default
-    the committed ``robustdrive/attacks/dots/``); a drive variant (``interfuser_pid``) has its
-    owner's network, so its owner's sticker."""
+    """Where the sticker of zoo model ``model_name`` is kept: ``<dots_dir>/<model>.json``, by
+    default the first of :func:`~robustdrive.config.artifact_dirs` ``("dots")`` that has it
+    (``$ROBUSTDRIVE_HOME/dots``, then the shipped ``robustdrive/attacks/dots/``), else where a fit
+    saves it; a drive variant (``interfuser_pid``) has its owner's network, so its owner's sticker."""
     from robustdrive.models._zoo import weights_owner
 
-    return Path(dots_dir if dots_dir is not None else DOTS_DIR) / f"{weights_owner(model_name)}.json"
+    name = f"{weights_owner(model_name)}.json"
+    return Path(dots_dir) / name if dots_dir is not None else find_artifact("dots", name)
 
 
 def sticker_for(model_name: str, *, data_dir: str | Path = "data/train", dots_dir: str | Path | None = None,
@@ -932,7 +934,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     f = sub.add_parser("fit", help="fit (and cache) the sticker of zoo models")
     f.add_argument("--model", nargs="+", required=True)
     f.add_argument("--data", default="data/train")
-    f.add_argument("--out", default=None, help=f"sticker directory (default {DOTS_DIR})")
+    f.add_argument("--out", default=None, help="sticker directory (default: $ROBUSTDRIVE_HOME/dots when set, else the shipped "
+                                                 f"{DOTS_DIR})")
     f.add_argument("--frames", type=int, default=3000, help="frames read from --data (20%% of the routes held out)")
     f.add_argument("--epochs", type=int, default=5)
     f.add_argument("--batch", type=int, default=32)
@@ -956,7 +959,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                preset=args.preset, n_dots=args.n_dots, eot=args.eot, optimize_beta=args.optimize_beta,
                                threads=args.threads)
             print(f"{m}: {path} ({time.perf_counter() - t0:.0f} s)", flush=True)
-        args.paths = [Path(args.out or DOTS_DIR) / f"{m}.json" for m in args.model]
+        args.paths = [sticker_path(m, args.out) for m in args.model]
     rows = summary_rows(args.paths)
 
     def fmt(v: float | None) -> str:

@@ -1,7 +1,9 @@
 """The model zoo on disk: ``<zoo>/<name>.safetensors`` (weights) + ``<zoo>/<name>.json`` (model card).
 
-The zoo is the repository's top-level ``models/`` directory, or ``$ROBUSTDRIVE_ZOO`` when set. A
-card records what rebuilds the architecture (name, preset, sensors, full config), the parameter
+The zoo is found by :func:`robustdrive.config.artifact_dirs` (``$ROBUSTDRIVE_HOME/models``, the
+installed package's ``robustdrive/zoo``, the checkout's top-level ``models/``; first match per model;
+``$ROBUSTDRIVE_ZOO`` alone when set), or is the directory a caller names. A card records what
+rebuilds the architecture (name, preset, sensors, full config), the parameter
 count, the SHA-256 of the weights file, and whatever the trainer adds (data, epochs, losses).
 Loading checks the file against the card and the model, and names the file in every error.
 """
@@ -14,10 +16,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-from robustdrive.config import strict_json
+from robustdrive.config import ZOO_ENV as ZOO_ENV  # re-exported: $ROBUSTDRIVE_ZOO is the whole zoo
+from robustdrive.config import artifact_dir, find_artifact, strict_json
 
 CARD_FORMAT = 1  # version of the model-card layout
-ZOO_ENV = "ROBUSTDRIVE_ZOO"  # environment variable that relocates the zoo
 # Drive variants: a model that drives another's checkpoint with another control law. It has no
 # files of its own; it is not trained, and its card (closed-loop record included) is the owner's.
 SHARED_WEIGHTS = {"interfuser_pid": "interfuser"}
@@ -28,12 +30,9 @@ class MissingCheckpointError(FileNotFoundError, ValueError):
 
 
 def zoo_dir(directory: str | Path | None = None) -> Path:
-    """``directory``, else ``$ROBUSTDRIVE_ZOO``, else the repository's top-level ``models/``."""
-    if directory is not None:
-        return Path(directory)
-    if os.environ.get(ZOO_ENV):
-        return Path(os.environ[ZOO_ENV])
-    return Path(__file__).resolve().parents[2] / "models"
+    """``directory``, else the first zoo of :func:`~robustdrive.config.artifact_dirs` (where a
+    trained model is saved: the user directory when one is set)."""
+    return Path(directory) if directory is not None else artifact_dir("models")
 
 
 def weights_owner(name: str) -> str:
@@ -50,8 +49,10 @@ def require_own_checkpoint(name: str, action: str) -> None:
 
 
 def checkpoint_paths(name: str, directory: str | Path | None = None) -> tuple[Path, Path]:
-    """(weights, card) paths of ``name`` in the zoo (a drive variant's are its owner's)."""
-    d, owner = zoo_dir(directory), weights_owner(name)
+    """(weights, card) paths of ``name`` in ``directory``, else in the first zoo that has its card
+    (a drive variant's are its owner's)."""
+    owner = weights_owner(name)
+    d = Path(directory) if directory is not None else find_artifact("models", f"{owner}.json").parent
     return d / f"{owner}.safetensors", d / f"{owner}.json"
 
 

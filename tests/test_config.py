@@ -1,0 +1,103 @@
+"""robustdrive.config's artifact lookup: a user directory ($ROBUSTDRIVE_HOME, ``robustdrive --home``)
+beats the installed package's copy, which beats the source checkout's; and the wheel carries the zoo."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from cli_runner import cli
+
+from robustdrive import config
+from robustdrive.config import HOME_ENV, ZOO_ENV, artifact_dir, artifact_dirs, find_artifact
+from robustdrive.models import load_model
+from robustdrive.models._zoo import checkpoint_paths
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def layout(tmp_path, monkeypatch):
+    """A package copy and a checkout copy of the models, each holding a.json; only the checkout has b.json."""
+    package, checkout = tmp_path / "site" / "robustdrive" / "zoo", tmp_path / "src" / "models"
+    for d in (package, checkout):
+        d.mkdir(parents=True)
+        (d / "a.json").write_text("{}")
+    (checkout / "b.json").write_text("{}")
+    (checkout.parent / "pyproject.toml").write_text("")
+    monkeypatch.setattr(config, "_SHIPPED", {"models": (package, checkout), "dots": ()})
+    monkeypatch.setattr(config, "_PACKAGE", tmp_path / "src" / "robustdrive")
+    monkeypatch.delenv(HOME_ENV, raising=False)
+    monkeypatch.delenv(ZOO_ENV, raising=False)
+    return tmp_path, package, checkout
+
+
+def test_the_package_copy_beats_the_checkout_and_the_user_directory_beats_both(layout, monkeypatch):
+    tmp_path, package, checkout = layout
+    assert artifact_dirs("models") == [package, checkout]
+    assert find_artifact("models", "a.json") == package / "a.json"
+    assert find_artifact("models", "b.json") == checkout / "b.json"
+    assert find_artifact("models", "new.json") == package / "new.json" == artifact_dir("models") / "new.json"
+    home = tmp_path / "home"
+    (home / "models").mkdir(parents=True)
+    (home / "models" / "a.json").write_text("{}")
+    monkeypatch.setenv(HOME_ENV, str(home))
+    assert artifact_dirs("models") == [home / "models", package, checkout]
+    assert find_artifact("models", "a.json") == home / "models" / "a.json"
+    assert find_artifact("models", "b.json") == checkout / "b.json", "what the user directory lacks comes from the shipped zoo"
+    assert artifact_dir("models") == home / "models", "new artifacts go to the user directory"
+
+
+def test_a_models_directory_without_a_checkout_beside_it_is_not_the_zoo(layout):
+    _, package, checkout = layout
+    (checkout.parent / "pyproject.toml").unlink()  # e.g. some other project's top-level site-packages/models
+    assert artifact_dirs("models") == [package]
+
+
+def test_an_unknown_kind_names_the_valid_ones():
+    with pytest.raises(ValueError, match="unknown artifact kind 'weights'; valid kinds: models, dots"):
+        artifact_dirs("weights")
+
+
+def test_load_model_reads_a_checkpoint_from_the_user_directory_first(tmp_path, monkeypatch):
+    shipped_weights, shipped_card = checkpoint_paths("latefusion")
+    (tmp_path / "models").mkdir()
+    for f in (shipped_weights, shipped_card):
+        shutil.copy(f, tmp_path / "models" / f.name)
+    monkeypatch.setenv(HOME_ENV, str(tmp_path))
+    assert checkpoint_paths("latefusion") == (tmp_path / "models" / "latefusion.safetensors", tmp_path / "models" / "latefusion.json")
+    assert checkpoint_paths("pcsg")[1] == shipped_card.parent / "pcsg.json"
+    assert load_model("latefusion").identity["weights_sha256"] == load_model(str(shipped_weights)).identity["weights_sha256"]
+
+
+def test_zoo_names_where_it_looks_and_home_puts_a_directory_first(capsys, tmp_path, monkeypatch):
+    monkeypatch.delenv(HOME_ENV, raising=False)
+    code, out, _ = cli(capsys, "zoo")
+    assert code == 0 and f"checkpoints from: {ROOT / 'models'} (first match wins" in out
+    monkeypatch.setenv(HOME_ENV, "")  # restored after the test: --home sets it for the process (and its workers)
+    code, out, _ = cli(capsys, "--home", str(tmp_path), "zoo")
+    assert code == 0 and f"checkpoints from: {tmp_path / 'models'}, {ROOT / 'models'} (" in out
+
+
+def test_the_wheel_carries_the_zoo_and_every_package():
+    """pyproject maps the checkout's models/ into the package as robustdrive/zoo, with its weights
+    and cards, and lists every committed package (setuptools would drop one silently)."""
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert tool["package-dir"] == {"robustdrive.zoo": "models"}
+    assert {"*.safetensors", "*.json"} <= set(tool["package-data"]["robustdrive.zoo"])
+    tracked = subprocess.run(["git", "ls-files", "robustdrive"], cwd=ROOT, capture_output=True, text=True)
+    if tracked.returncode != 0:
+        pytest.skip("not a git checkout")
+    committed = {".".join(Path(f).parent.parts) for f in tracked.stdout.split() if f.endswith("__init__.py")}
+    data_dirs = {"robustdrive.attacks.dots", "robustdrive.sim.suites", "robustdrive.zoo"}
+    assert set(tool["packages"]) == committed | data_dirs
+
+
+def test_robustdrive_zoo_is_the_whole_zoo(layout, monkeypatch):
+    tmp_path, _, _ = layout
+    monkeypatch.setenv(HOME_ENV, str(tmp_path / "home"))
+    monkeypatch.setenv(ZOO_ENV, str(tmp_path / "isolated"))
+    assert artifact_dirs("models") == [tmp_path / "isolated"] and find_artifact("models", "b.json") == tmp_path / "isolated" / "b.json"
