@@ -9,7 +9,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from robustdrive.sim.routes import SCENARIO_TYPES, RoutePath, list_suites, load_suite, route_xml
+from robustdrive.sim.routes import SCENARIO_TYPES, RoutePath, list_suites, load_suite, route_xml, suite_statistics
 from robustdrive.sim.town import TOWNS, make_town
 
 TRAINING = {f"train{k:02d}" for k in range(8)}
@@ -152,3 +152,12 @@ def test_the_route_xml_parses_back_to_the_suite_routes(name):
         np.testing.assert_allclose(got[:, :2], path.points, atol=5e-4)
         np.testing.assert_allclose(got[:, 2], np.degrees(path.headings), atol=5e-4)
         assert {w.get("z") for w in node.findall("waypoint")} == {"0.0"}
+
+
+@pytest.mark.parametrize("name", list_suites())
+def test_each_suite_file_stores_the_statistics_its_routes_give(name):
+    """`robustdrive suites` prints the stored statistics (computing them builds every town); a change to
+    town generation that moves them fails here: `python -m robustdrive.sim.routes --statistics` rewrites them."""
+    suite = load_suite(name)
+    assert suite.statistics is not None and suite_statistics(suite) is suite.statistics
+    assert suite_statistics(suite, recompute=True) == suite.statistics
