@@ -16,6 +16,7 @@ import pandas as pd
 from robustdrive.bench.grids import REPS
 from robustdrive.report import claims as claims_mod
 from robustdrive.report import figures, tables
+from robustdrive.report.checks import FLAGGED, sanity_checks
 from robustdrive.report.data import Pool, attack_info, episode_cost, episode_cpus, load_runs, paper_grid_cost, summary_table
 from robustdrive.report.document import (
     Block,
@@ -28,6 +29,10 @@ from robustdrive.report.document import (
     to_html,
     to_markdown,
 )
+from robustdrive.report.scenes import DEFAULT_ATTACKS, ExampleFramesUnavailable, Scenes
+
+NO_SCENES = ("Not drawn: they need the towns and the simulator, which this report was not given "
+             "(robustdrive report and robustdrive.pipelines.report.write_report draw them).")
 
 
 @dataclass(frozen=True)
@@ -81,24 +86,24 @@ def _frames_choice(pool: Pool, table: pd.DataFrame) -> tuple[str, str, str, list
         name, params = attack_info(r)
         if name in ("fgsm", "dot") and name not in attacks:
             attacks[name] = {"name": name, "params": params}
-    from robustdrive.report.frames import DEFAULT_ATTACKS
-
     chosen = [attacks.get(d["name"], d) for d in DEFAULT_ATTACKS]
     return model, suite, route, chosen
 
 
 def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, command: str | None = None,
                  paper_claims: bool = True, frames: bool = True, route_maps: bool = True,
-                 notes: list[str] | None = None) -> ReportFiles:
+                 notes: list[str] | None = None, scenes: Scenes | None = None) -> ReportFiles:
     """Read ``run_dirs`` (each with an ``episodes.jsonl``), pool their episodes and write the
     report into ``out``: ``report.md``, ``report.html`` (self-contained), ``tables.tex``,
     ``summary.csv`` and ``figures/*.png``.
 
     ``command`` is printed in the header (the command line that made the report);
     ``paper_claims`` adds the "paper vs this simulator" section; ``frames`` the example frames
-    (they load a model and drive the sim; skipped, with a note, when that is impossible);
-    ``route_maps`` the town maps with infraction markers; ``notes`` (e.g. a grid's skipped cells)
-    are listed under the header.
+    and ``route_maps`` the town maps with infraction markers, both drawn by ``scenes`` (the
+    pipelines layer's :class:`~robustdrive.pipelines.scenes.SimScenes`: they need the towns and
+    the simulator, which the report does not read; without ``scenes`` the sections say so; an
+    example frame that cannot be made is skipped with a note); ``notes`` (e.g. a grid's skipped
+    cells) are listed under the header.
     """
     out = Path(out).resolve()
     fig_dir = out / "figures"
@@ -175,13 +180,34 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
     else:
         doc.append(Para("Not measured: no attack was run at two or more eps values on one suite."))
 
+    # ---------------------------------------------------------------- sanity checks
+    doc.append(Heading(2, "Sanity checks of the attacks"))
+    checks = sanity_checks(table, pool.groups())
+    if checks:
+        rows = [[c.name, c.model, c.suite, c.verdict, c.evidence] for c in checks]
+        flagged = sum(c.verdict == FLAGGED for c in checks)
+        doc.append(Table(["check", "model", "suite", "verdict", "evidence"], rows,
+                         {(i, 3) for i, c in enumerate(checks) if c.verdict == FLAGGED},
+                         f"Symptoms of a weak, broken or masked attack, decided from the runs (robustdrive.report.checks): "
+                         f"{flagged} of {len(checks)} flagged. ΔDS: paired mean [95% bootstrap interval] over (route, "
+                         "repetition) pairs; objective gain: the attack's objective after minus before, per attacked frame."))
+        if flagged:
+            notes.append(f"{flagged} sanity check(s) of the attacks flagged: see 'Sanity checks of the attacks'")
+    else:
+        doc.append(Para("Not measured: no learned model was attacked in these runs."))
+
     # ---------------------------------------------------------------- route maps
     doc.append(Heading(2, "Route maps"))
-    if route_maps:
+    if not route_maps:
+        doc.append(Para("Not drawn (route_maps=False)."))
+    elif scenes is None:
+        doc.append(Para(NO_SCENES))
+    else:
         for key, group in sorted(pool.groups().items()):
             model, attack, suite = key
             try:
-                p = figures.route_map(group, f"{model} / {attack} / {suite}", fig_dir / f"map-{_slug(model, attack, suite)}.png")
+                town = scenes.town_map(suite, sorted({r.spec.route_id for r in group}))
+                p = figures.route_map(group, town, f"{model} / {attack} / {suite}", fig_dir / f"map-{_slug(model, attack, suite)}.png")
             except Exception as exc:
                 notes.append(f"route map of {model}/{attack}/{suite} failed: {type(exc).__name__}: {exc}")
                 continue
@@ -189,40 +215,33 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
             doc.append(Image(rel(p), f"{model}, attack {attack}, suite {suite}: planned routes (blue), "
                                       f"{figures.count_positioned_events(group)} positioned infraction events, "
                                       "stars where an episode ended short of its goal."))
-    else:
-        doc.append(Para("Not drawn (route_maps=False)."))
 
     # ---------------------------------------------------------------- example frames
     doc.append(Heading(2, "Example frames"))
     frame_notes: list[str] = []
+    choice = _frames_choice(pool, table)
     if not frames:
         doc.append(Para("Not drawn (frames=False)."))
+    elif choice is None:
+        doc.append(Para("Not drawn: the runs hold no learned (attackable) model."))
+    elif scenes is None:
+        doc.append(Para(NO_SCENES))
     else:
-        choice = _frames_choice(pool, table)
-        if choice is None:
-            doc.append(Para("Not drawn: the runs hold no learned (attackable) model."))
+        model, suite, route, attacks = choice
+        try:
+            png = scenes.example_frames(model, route, attacks, suite=suite, notes=frame_notes)
+        except ExampleFramesUnavailable as exc:
+            frame_notes.append(f"example frames not drawn: {exc}")
+        except Exception as exc:  # a bug in a model or an attack must not cost the whole report
+            frame_notes.append(f"example frames not drawn: {type(exc).__name__}: {exc}")
+            doc.append(Code(traceback.format_exc(limit=4)))
         else:
-            model, suite, route, attacks = choice
-            try:
-                from robustdrive.report.frames import ExampleFramesUnavailable, example_frames
-            except ImportError as exc:  # torch or the sim missing from this install
-                example_frames, ExampleFramesUnavailable = None, None
-                frame_notes.append(f"example frames not drawn: {exc}")
-            if example_frames is not None:
-                try:
-                    png = example_frames(model, route, attacks, suite=suite, notes=frame_notes)
-                except ExampleFramesUnavailable as exc:
-                    frame_notes.append(f"example frames not drawn: {exc}")
-                except Exception as exc:  # a bug in a model or an attack must not cost the whole report
-                    frame_notes.append(f"example frames not drawn: {type(exc).__name__}: {exc}")
-                    doc.append(Code(traceback.format_exc(limit=4)))
-                else:
-                    p = fig_dir / f"frames-{_slug(model, suite, route)}.png"
-                    p.write_bytes(png)
-                    written.append(p)
-                    doc.append(Image(rel(p), f"{model} on {suite}/{route}: clean, then each attack; camera (top) and BEV "
-                                              "(bottom) with the predicted (red) and the expert's (green) waypoints."))
-            doc += [Para(n[0].upper() + n[1:]) for n in frame_notes]
+            p = fig_dir / f"frames-{_slug(model, suite, route)}.png"
+            p.write_bytes(png)
+            written.append(p)
+            doc.append(Image(rel(p), f"{model} on {suite}/{route}: clean, then each attack; camera (top) and BEV "
+                                      "(bottom) with the predicted (red) and the expert's (green) waypoints."))
+        doc += [Para(n[0].upper() + n[1:]) for n in frame_notes]
     notes += frame_notes
 
     # ---------------------------------------------------------------- paper vs this simulator
