@@ -18,7 +18,7 @@ _MODELS: dict[str, Callable[..., Any]] = {}
 
 FAMILY_MODELS: dict[str, tuple[str, ...]] = {
     "robustdrive.models.pcsg": ("pcsg", "pcsg_no_csg", "pcsg_no_penalty", "pcsg_lambda1_0.3", "pcsg_lambda1_0.7",
-                                "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7"),
+                                "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7", "pcsg_sampled"),
     "robustdrive.models.transfuser": ("transfuser", "transfuser_plus"),
     "robustdrive.models.interfuser": ("interfuser", "interfuser_pid"),
     "robustdrive.models.latefusion": ("latefusion",),
@@ -78,7 +78,7 @@ def load_model(name: str, zoo_dir: str | Path | None = None) -> Any:
     Models without weights (``expert``) are returned as built. ``name`` may also be the path of a
     ``.safetensors`` checkpoint with its card (``.json``) beside it. A loaded model carries
     ``identity`` (:func:`~robustdrive.models._zoo.model_identity`: its weights checksum, which the
-    file was verified against, and its card's build hash).
+    file was verified against, and its card's build hash; a randomised model adds its ``randomness``).
     """
     from robustdrive.models import _zoo
 
@@ -107,5 +107,7 @@ def load_model(name: str, zoo_dir: str | Path | None = None) -> Any:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"model card {card_path} does not describe a buildable {name!r}: {exc}") from None
     _zoo.load_weights(model, weights, card)
-    model.identity = _zoo.model_identity(card)
+    identity = _zoo.model_identity(card)
+    randomness = getattr(model, "randomness", None)  # a randomised model says so in its run headers (the report reads it)
+    model.identity = identity if randomness is None else {**identity, "randomness": randomness}
     return model.eval()

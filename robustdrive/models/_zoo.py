@@ -20,9 +20,10 @@ from robustdrive.config import ZOO_ENV as ZOO_ENV  # re-exported: $ROBUSTDRIVE_Z
 from robustdrive.config import artifact_dir, find_artifact, strict_json
 
 CARD_FORMAT = 1  # version of the model-card layout
-# Drive variants: a model that drives another's checkpoint with another control law. It has no
-# files of its own; it is not trained, and its card (closed-loop record included) is the owner's.
-SHARED_WEIGHTS = {"interfuser_pid": "interfuser"}
+# Drive variants: a model that drives another's checkpoint with another control law (interfuser_pid)
+# or inference (pcsg_sampled samples its latents). It has no files of its own; it is not trained,
+# and its card (closed-loop record included) is the owner's.
+SHARED_WEIGHTS = {"interfuser_pid": "interfuser", "pcsg_sampled": "pcsg"}
 
 
 class MissingCheckpointError(FileNotFoundError, ValueError):

@@ -46,12 +46,20 @@ class GaussianHead(nn.Module):
         return self.mu(x), self.logvar(x)
 
 
-def sample_gaussian(mu: Tensor, var: Tensor, training: bool) -> Tensor:
-    """Reparameterised sample ``mu + sqrt(var) * eps`` while training; the mean in eval mode, so a
-    deployed policy (and every attack on it) is deterministic."""
-    if not training:
+def sample_gaussian(mu: Tensor, var: Tensor, sample: bool, generators: Sequence[torch.Generator] | None = None) -> Tensor:
+    """Reparameterised sample ``mu + sqrt(var) * eps`` when ``sample`` (training, or a policy that
+    samples in eval mode), else the mean (a deployed policy, and every attack on it, is then
+    deterministic). With ``generators`` (one per row) row ``i``'s ``eps`` is drawn from
+    ``generators[i]``, so it does not depend on the other rows; without, from torch's global RNG."""
+    if not sample:
         return mu
-    return mu + var.clamp_min(0).sqrt() * torch.randn_like(mu)
+    if generators is None:
+        eps = torch.randn_like(mu)
+    else:
+        if len(generators) != mu.shape[0]:
+            raise ValueError(f"{len(generators)} generators for a batch of {mu.shape[0]} rows")
+        eps = torch.stack([torch.randn(mu.shape[1:], generator=g, dtype=mu.dtype) for g in generators]).to(mu.device)
+    return mu + var.clamp_min(0).sqrt() * eps
 
 
 class GRUWaypointDecoder(nn.Module):

@@ -21,7 +21,10 @@ N(0, I)) + 0.5 traffic light + 0.5 stop sign + 0.1 alignment (eta as the officia
 
 Not carried over: the official code's third decoder (camera-unique latent -> BEV road lines) and
 its Gaussian, since the simulator has no road-line class, and the unused LiDAR-unique extractor.
-Gaussian latents are sampled while training and replaced by their means in eval mode.
+Gaussian latents are sampled while training and replaced by their means in eval mode, unless
+``sample_latent`` (the ``pcsg_sampled`` drive variant of the ``pcsg`` checkpoint): then they are
+sampled on every forward pass, as the official agent drives and is attacked, each batch row from
+its episode's generator (:func:`robustdrive.models.driver.drawing_from`).
 """
 
 from __future__ import annotations
@@ -82,6 +85,7 @@ class PCSGConfig:
     stop_pos_weight: float = 5.0  # BCE weight of stop-sign positives (official [5, 1])
     official_logvar_quirk: bool = False  # reproduce the official in-place exp_(): KL and alignment see variance as log-variance
     controller: PIDConfig = field(default_factory=PIDConfig.pcsg)  # P-CSG's PID and creep
+    sample_latent: bool = False  # eval mode samples the Gaussian latents (as the official agent) instead of taking their means
 
 
 PAPER = {"image_encoder": "resnet50", "lidar_encoder": "resnet18", "feat_dim": 512, "extract_dim": 256, "z_dim": 128,
@@ -119,8 +123,13 @@ class PCSG(DrivingPolicy):
         self.register_buffer("seg_w", torch.tensor(cfg.seg_class_weights), persistent=False)
         self.register_buffer("light_w", torch.tensor(cfg.light_class_weights), persistent=False)
 
+    @property
+    def randomness(self) -> str | None:
+        return "Gaussian latents sampled on every forward pass" if self.config.csg and self.config.sample_latent else None
+
     def forward(self, feats: Mapping[str, Tensor], aux: bool = True) -> dict[str, Tensor]:
         cfg = self.config
+        sample = self.training or cfg.sample_latent
         img = self.image(self.normalize_rgb(feats["rgb"]))
         lid = self.lidar(feats["lidar_bev"])
         meas = torch.cat([feats["speed"][:, None], feats["prev_control"]], dim=1)
@@ -132,11 +141,11 @@ class PCSG(DrivingPolicy):
             mu_l, lv_l = self.gauss_lidar(self.lidar_shared(lid))
             var_r, var_l = lv_r.exp(), lv_l.exp()
             mu_s, var_s = L.merge_gaussians(mu_r, var_r, mu_l, var_l)
-            parts.append(sample_gaussian(mu_s, var_s, self.training))
+            parts.append(sample_gaussian(mu_s, var_s, sample, self.generators))
             out.update(mu_rgb=mu_r, logvar_rgb=lv_r, mu_lidar=mu_l, logvar_lidar=lv_l, mu_shared=mu_s, var_shared=var_s)
             if aux:
-                out["seg_front"] = self.front_decoder(sample_gaussian(mu_l, var_l, self.training))
-                out["seg_bev"] = self.bev_decoder(sample_gaussian(mu_r, var_r, self.training))
+                out["seg_front"] = self.front_decoder(sample_gaussian(mu_l, var_l, sample, self.generators))
+                out["seg_bev"] = self.bev_decoder(sample_gaussian(mu_r, var_r, sample, self.generators))
         light = self.light_head(unique)
         p_light = light.softmax(dim=1)
         out["light"] = light
@@ -213,3 +222,11 @@ def _register(name: str, doc: str, fixed: dict[str, Any]) -> None:
 
 for _name, (_doc, _fixed) in ABLATIONS.items():
     _register(_name, _doc, _fixed)
+
+
+@register_model
+def pcsg_sampled(preset: str = "cpu", sensors: SensorConfig | Mapping[str, Any] | None = None, **overrides: Any) -> PCSG:
+    """P-CSG as the official agent drives and is attacked: the ``pcsg`` network (its checkpoint,
+    ``_zoo.SHARED_WEIGHTS``) with its Gaussian latents sampled on every forward pass in eval mode,
+    each episode from its own seeded generator. Attack it with EOT (``eot=N``)."""
+    return build_pcsg("pcsg_sampled", preset, sensors, **{**overrides, "sample_latent": True})

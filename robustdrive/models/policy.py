@@ -91,11 +91,18 @@ class DrivingPolicy(nn.Module, ABC):
         self.register_buffer("rgb_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("rgb_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self._controller: Controller | None = None
+        self.generators: list[torch.Generator] | None = None  # one per batch row while drawing (models.driver.drawing_from)
 
     # ------------------------------------------------------------------ model
     @property
     def device(self) -> torch.device:
         return self.rgb_mean.device
+
+    @property
+    def randomness(self) -> str | None:
+        """What the policy draws at random in eval mode, for run headers; None: it is deterministic
+        (the same input, the same output), which every family is unless its config says otherwise."""
+        return None
 
     def normalize_rgb(self, rgb: Tensor) -> Tensor:
         """[0, 1] pixels -> ImageNet-normalised network input (differentiable)."""
