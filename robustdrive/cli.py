@@ -19,6 +19,7 @@ from pathlib import Path
 from robustdrive import __version__
 from robustdrive.bench import grids
 from robustdrive.config import HOME_ENV
+from robustdrive.pipelines.grids import run_grid
 
 EXIT_OK, EXIT_FAILED_EPISODES, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 RESUMABLE = ("eval", "attack", "bench", "collect", "train")  # commands whose rerun picks up where an interrupt left them
@@ -223,7 +224,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return _print_grid_status(args, out, models, attacks, tables)
     _writable_dir(out, f"--out {out}")
     try:
-        res = grids.run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
+        res = run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
                        models=models, attacks=attacks, tables=tables, executor=args.executor, workers=args.workers,
                        address=args.address,
                        train_missing=not args.no_train, data=args.data, progress=not args.quiet)
@@ -282,7 +283,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def _write_report(run_dirs: list[Path], out: Path, title: str | None = None, frames: bool = True,
                   notes: list[str] | None = None):
-    from robustdrive.report import write_report
+    from robustdrive.pipelines.report import write_report
 
     try:
         return write_report(run_dirs, out, title=title, command=" ".join(["robustdrive", *map(shlex.quote, sys.argv[1:])]),
@@ -530,7 +531,7 @@ def _add_attack_flags(s: argparse.ArgumentParser, required: bool) -> None:
     s.add_argument("--alpha", type=float, default=None, help="pgd step size (default eps/4) or rfgsm random step (eps/2)")
     s.add_argument("--restarts", type=_positive_int, default=None, help="pgd random restarts (default 1)")
     s.add_argument("--no-random-start", action="store_true", help="pgd without its random start")
-    s.add_argument("--loss", default=None, help="objective: expert_l1 (default), deviation, directional, pcsg_ref")
+    s.add_argument("--loss", default=None, help="objective: expert_l1 (default), deviation, directional, authors_ref")
     s.add_argument("--target", default=None, help="directional loss: left, right, fast, stop")
     s.add_argument("--severity", type=_positive_int, default=None, help="corruption severity 1-5 (default 3)")
     s.add_argument("--n-dots", type=_positive_int, default=None, help="random_dots: number of dots (default 9)")

@@ -21,11 +21,11 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from robustdrive.bench.evaluate import Evaluation, evaluate, locate_run, run_config
+from robustdrive.bench.evaluate import locate_run, run_config
 
 ZOO = ("pcsg", "transfuser", "transfuser_plus", "interfuser", "latefusion", "pcsg_no_csg", "pcsg_no_penalty")
 LAMBDA_ROWS = ("pcsg_lambda1_0.3", "pcsg_lambda1_0.7", "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7")
@@ -134,24 +134,14 @@ def cell_matches(cell: Cell, model: str, suite: str, attack_name: str, attack_pa
     return attack_name == cell.attack["name"] and all(attack_params.get(k) == v for k, v in cell.attack["params"].items())
 
 
-@dataclass
-class GridResult:
-    """What a grid run produced."""
+def planned_episodes(cell: Cell, reps: int, max_routes: int | None = None) -> int:
+    """Episodes of ``cell`` at ``reps`` repetitions of (the first ``max_routes``) routes of its suite."""
+    from robustdrive.sim.routes import load_suite
 
-    cells: list[Cell]
-    runs: list[Evaluation] = field(default_factory=list)
-    skipped: list[tuple[Cell, str]] = field(default_factory=list)  # cells not run, with the reason
-
-    @property
-    def run_dirs(self) -> list[Path]:
-        return [r.run_dir for r in self.runs]
-
-    @property
-    def failed(self) -> int:
-        return sum(len(r.failed) for r in self.runs)
+    return len(load_suite(cell.suite).routes[:max_routes]) * reps
 
 
-def _cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
+def cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
               dot_sticker: Callable[[str], Path]) -> tuple[Any, list[str] | None, Path]:
     """(attack or None, the routes to drive (None: every route of the suite), run directory) of
     ``cell``; ``dot_sticker(model)`` gives the sticker of a Dot cell that names none."""
@@ -170,43 +160,6 @@ def _cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
     card = read_card(cell.model)
     config = run_config(cell.model, cell.suite, routes or every, seed, "lb1", attack, model_identity(card) if card else None)
     return attack, routes, locate_run(config, root=out)[0]
-
-
-def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max_routes: int | None = None,
-             suite: str | None = None, models: list[str] | None = None, attacks: list[str] | None = None,
-             tables: list[str] | None = None, executor: str = "process",
-             workers: int | None = None, address: str | None = None, train_missing: bool = True,
-             data: str = "data/train", progress: bool = True, log: Callable[[str], None] = print) -> GridResult:
-    """Run every cell of grid ``name`` into ``out`` (see the module docstring). A model without a
-    checkpoint is trained first with the zoo's recipe when ``train_missing`` (on ``data``), and
-    skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite; ``suite``,
-    ``models``, ``attacks`` and ``tables`` narrow the grid (:func:`grid_cells`)."""
-    from robustdrive.attacks.dot import sticker_for
-    from robustdrive.models import load_model
-    from robustdrive.models._zoo import MissingCheckpointError
-
-    out = Path(out)
-    cells = grid_cells(name, suite=suite, models=models, attacks=attacks, tables=tables)
-    result = GridResult(cells)
-    missing: dict[str, str] = {}
-    for i, cell in enumerate(cells, 1):
-        if cell.model in missing:
-            result.skipped.append((cell, missing[cell.model]))
-            continue
-        try:
-            load_model(cell.model)
-        except MissingCheckpointError as exc:
-            if not train_missing:
-                missing[cell.model] = f"no checkpoint ({exc})"
-                result.skipped.append((cell, missing[cell.model]))
-                log(f"[{i}/{len(cells)}] skip {cell.model}: no checkpoint (rerun without --no-train to train it)")
-                continue
-            train_like_zoo(cell.model, data, progress=progress, log=log)
-        attack, routes, run_dir = _cell_run(cell, out, seed, max_routes, lambda m: sticker_for(m, progress=progress))
-        log(f"[{i}/{len(cells)}] {cell.table}: {cell.model} {attack.tag if attack else 'clean'} on {cell.suite} -> {run_dir}")
-        result.runs.append(evaluate(cell.model, cell.suite, attack=attack, routes=routes, reps=reps, seed=seed,
-                                    executor=executor, workers=workers, address=address, out=run_dir, progress=progress))
-    return result
 
 
 @dataclass(frozen=True)
@@ -228,7 +181,6 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
     from robustdrive.attacks.dot import sticker_path
     from robustdrive.bench.store import read_run
     from robustdrive.models._zoo import read_card
-    from robustdrive.sim.routes import load_suite
 
     def committed_sticker(model: str) -> Path:
         path = sticker_path(model)
@@ -238,12 +190,12 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
 
     out, status = Path(out), []
     for cell in grid_cells(name, suite=suite, models=models, attacks=attacks, tables=tables):
-        planned = len(load_suite(cell.suite).routes[:max_routes]) * reps
+        planned = planned_episodes(cell, reps, max_routes)
         if read_card(cell.model) is None:
             status.append(CellStatus(cell, None, 0, planned, "no checkpoint (bench trains it)"))
             continue
         try:
-            _, _, run_dir = _cell_run(cell, out, seed, max_routes, committed_sticker)
+            _, _, run_dir = cell_run(cell, out, seed, max_routes, committed_sticker)
         except FileNotFoundError:
             status.append(CellStatus(cell, None, 0, planned, "no sticker (bench fits it)"))
             continue
@@ -252,23 +204,3 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
             done = sum(r.ok and r.spec.repetition < reps for r in read_run(run_dir).results)
         status.append(CellStatus(cell, run_dir, done, planned))
     return status
-
-
-def train_like_zoo(model: str, data: str, *, progress: bool = True, log: Callable[[str], None] = print) -> None:
-    """Train ``model`` into the zoo with the recipe of the shipped ``pcsg`` card (same data, with
-    its aggregated DAgger directories, epochs, batch, learning rate and seed), as the paper trains
-    its ablation rows."""
-    from robustdrive.models._zoo import read_card
-    from robustdrive.training.trainer import TrainConfig, train
-
-    if not (Path(data) / "manifest.json").exists():
-        raise ValueError(f"{model} has no checkpoint and there is no training data in {data}; collect it with: "
-                         f"robustdrive collect --suite train --frames 14400 --shard-frames 300 --out {data}")
-    recipe = (read_card("pcsg") or {}).get("training", {}).get("config", {})
-    cfg = TrainConfig(model=model, data=data, extra_data=tuple(recipe.get("extra_data", ())),
-                      epochs=int(recipe.get("epochs", 8)), batch=int(recipe.get("batch", 32)),
-                      lr=float(recipe.get("lr", 1e-3)), seed=int(recipe.get("seed", 0)),
-                      val_fraction=float(recipe.get("val_fraction", 0.2)), threads=1)
-    log(f"training {model}: {cfg}")
-    train(cfg, progress=progress, command=f"robustdrive train --model {model} --data {data} --epochs {cfg.epochs} --batch "
-                                          f"{cfg.batch} --lr {cfg.lr} --out models --seed {cfg.seed} --val-fraction {cfg.val_fraction} --threads 1")

@@ -20,9 +20,13 @@ from dataclasses import dataclass
 import pandas as pd
 
 from robustdrive.bench.evaluate import CLEAN
-from robustdrive.bench.grids import FGSM, LAMBDA_ROWS, TABLE4_MODELS  # Table 4's FGSM and models (claim 3), Table 3's lambda rows (claim 5)
+from robustdrive.bench.grids import (  # Table 1's models (claim 1), Table 4's FGSM and models (claim 3), Table 3's lambda rows (claim 5)
+    FGSM,
+    LAMBDA_ROWS,
+    TABLE4_MODELS,
+    ZOO,
+)
 from robustdrive.bench.spec import EpisodeResult
-from robustdrive.models._zoo import SHARED_WEIGHTS
 from robustdrive.report import paper
 from robustdrive.report.data import GroupKey, paired_difference
 
@@ -116,8 +120,8 @@ def claim_best_clean_ds(table: pd.DataFrame, groups: dict[GroupKey, list[Episode
     t05, l6 = paper.TOWN05_LONG, paper.LONGEST6
     paper_txt = (f"Town05 Long: P-CSG DS {t05['pcsg']['DS'][0]:.2f} vs best other {max(v['DS'][0] for k, v in t05.items() if k != 'pcsg'):.2f}; "
                  f"Longest6: {l6['pcsg']['DS'][0]:.2f} vs {max(v['DS'][0] for k, v in l6.items() if k != 'pcsg'):.2f}")
-    clean = table[(table.attack_name == "clean") & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)
-                  & ~table.model.isin(list(SHARED_WEIGHTS))]  # Table 1's InterFuser is interfuser, not Table 4's Interfuser*
+    clean = table[(table.attack_name == "clean") & table.model.isin(ZOO) & ~table.model.map(is_ablation)]  # Table 1's models
+    # (its InterFuser is interfuser, not Table 4's Interfuser*)
     parts, directions = [], []
     for suite, rows in clean.groupby("suite", sort=True):
         if REFERENCE not in set(rows.model) or len(rows) < 2:

@@ -202,8 +202,7 @@ def paper_grid_cost(pool: Pool, reps: int | None = None) -> list[TableCost]:
     (every cell, ``reps`` repetitions, default the grid's) would cost at the same episode times:
     the "wall time of the grid and of its Table 4 part" from the runs themselves. A cell in two
     tables (the clean Table 4 cells are Table 1's) counts in both. Empty when no run is a cell."""
-    from robustdrive.bench.grids import GRIDS, REPS, cell_matches
-    from robustdrive.sim.routes import load_suite
+    from robustdrive.bench.grids import GRIDS, REPS, cell_matches, planned_episodes
 
     reps = reps or REPS
     groups = pool.groups()
@@ -211,7 +210,7 @@ def paper_grid_cost(pool: Pool, reps: int | None = None) -> list[TableCost]:
     by_table: dict[str, list[tuple[int, list[EpisodeResult]]]] = {}
     for cell in GRIDS["paper"]():
         mine = [r for key, group in groups.items() if cell_matches(cell, key[0], key[2], *info[key]) for r in group]
-        by_table.setdefault(cell.table, []).append((len(load_suite(cell.suite).routes) * reps, mine))
+        by_table.setdefault(cell.table, []).append((planned_episodes(cell, reps), mine))
     out = []
     for name, cells in by_table.items():
         costs = [(planned, *episode_cost(mine), len([r for r in mine if r.ok and r.timings])) for planned, mine in cells]

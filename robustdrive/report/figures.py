@@ -18,6 +18,7 @@ import pandas as pd  # noqa: E402
 
 from robustdrive.bench.spec import EpisodeResult  # noqa: E402
 from robustdrive.report.data import INFRACTION_KEYS, INFRACTION_LABELS, METRICS  # noqa: E402
+from robustdrive.report.scenes import TownMap  # noqa: E402
 
 DPI = 100
 METRIC_LABELS = {"DS": "Driving Score (%)", "RC": "Route Completion (%)", "IS": "Infraction Score"}
@@ -120,24 +121,16 @@ def robustness_curve(rows: pd.DataFrame, suite: str, family: str, path: Path) ->
     return _save(fig, path)
 
 
-def route_map(group: list[EpisodeResult], title: str, path: Path) -> Path:
+def route_map(group: list[EpisodeResult], town: TownMap, title: str, path: Path) -> Path:
     """The town with the group's routes, where each episode ended (when short of the goal) and
     every positioned infraction event, one marker style per type."""
-    from robustdrive.sim.routes import RoutePath, load_suite
-    from robustdrive.sim.town import make_town
-
-    suite = load_suite(group[0].spec.suite)
-    route_ids = sorted({r.spec.route_id for r in group})
-    routes = [suite.route(rid) for rid in route_ids]
-    town = make_town(routes[0].town)
-    g = town.ground
-    step = max(1, int(round(max(g.rgb.shape[:2]) / 900)))
-    img = g.rgb[::step, ::step]
-    ox, oy = g.origin_xy
-    h, w = g.rgb.shape[:2]
+    step = max(1, int(round(max(town.rgb.shape[:2]) / 900)))
+    img = town.rgb[::step, ::step]
+    ox, oy = town.origin_xy
+    h, w = town.rgb.shape[:2]
     fig, ax = plt.subplots(figsize=(7.5, 7.5 * h / w))
-    ax.imshow(img, extent=(ox, ox + w * g.resolution_m, oy + h * g.resolution_m, oy), interpolation="nearest")
-    paths = {r.id: RoutePath(town, r) for r in routes if r.town == town.name}
+    ax.imshow(img, extent=(ox, ox + w * town.resolution_m, oy + h * town.resolution_m, oy), interpolation="nearest")
+    paths = town.routes
     for rid, p in paths.items():
         ax.plot(p.points[:, 0], p.points[:, 1], color="deepskyblue", lw=1.5, alpha=0.8)
         ax.annotate(rid, p.points[0], fontsize=6, color="navy", xytext=(3, 3), textcoords="offset points",
@@ -149,7 +142,7 @@ def route_map(group: list[EpisodeResult], title: str, path: Path) -> Path:
         p = paths[r.spec.route_id]
         rc = float((r.scores or {}).get("route_completion", 100.0))
         if rc < 99.0:
-            xy, _ = p.pose_at(rc / 100.0 * p.length)
+            xy = p.point_at(rc / 100.0 * p.length)
             ax.plot(*xy, marker="*", ms=11, color="yellow", mec="black", ls="none",
                     label="episode ended" if "end" not in seen else None)
             seen.add("end")

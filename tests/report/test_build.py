@@ -17,6 +17,7 @@ import torch
 
 from robustdrive.bench.aggregate import summarize
 from robustdrive.bench.store import read_run
+from robustdrive.pipelines.scenes import SimScenes
 from robustdrive.report import write_report
 from robustdrive.report.claims import NOT_MEASURED, WITHIN_NOISE
 
@@ -27,7 +28,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 def report(grid_runs, expert_run, tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
     files = write_report([expert_run, *grid_runs], out, title="test report", command="robustdrive report RUNS --out X",
-                         frames=False)
+                         frames=False, scenes=SimScenes())
     return files
 
 
@@ -245,7 +246,7 @@ def test_without_paper_claims_the_section_is_left_out(expert_run, tmp_path):
 
 def test_report_without_attacks_module_says_why_there_are_no_frames(grid_runs, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "robustdrive.attacks", None)  # import robustdrive.attacks -> ImportError
-    files = write_report(grid_runs[:1], tmp_path, route_maps=False)
+    files = write_report(grid_runs[:1], tmp_path, route_maps=False, scenes=SimScenes())
     md = files.markdown.read_text()
     assert "robustdrive.attacks is not available" in md
     assert not any(p.name.startswith("frames-") for p in files.figures)
@@ -295,3 +296,14 @@ def test_run_dirs_under_the_working_directory_are_named_relative(tmp_path, monke
     monkeypatch.chdir(tmp_path)
     assert _shown((tmp_path / "runs" / "x").resolve()) == "runs/x"
     assert _shown(Path("/elsewhere/y")) == "/elsewhere/y"
+
+
+def test_a_report_without_scenes_reads_files_only_and_says_what_it_did_not_draw(grid_runs, tmp_path, monkeypatch):
+    for part in ("robustdrive.sim.town", "robustdrive.sim.env", "robustdrive.models.pcsg"):
+        monkeypatch.setitem(sys.modules, part, None)  # importing any of them now fails
+    files = write_report(grid_runs[:1], tmp_path, paper_claims=False)
+    md = files.markdown.read_text()
+    route_maps, frames = md.split("## Route maps")[1].split("## Example frames")
+    assert "they need the towns and the simulator" in route_maps and "they need the towns and the simulator" in frames
+    assert not any(p.name.startswith(("map-", "frames-")) for p in files.figures)
+

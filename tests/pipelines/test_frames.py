@@ -11,12 +11,8 @@ import pytest
 import torch
 
 from robustdrive.attacks.base import Attack, AttackResult
-from robustdrive.report.frames import (
-    ExampleFramesUnavailable,
-    _bev_px,
-    _camera_px,
-    example_frames,
-)
+from robustdrive.pipelines.frames import _bev_px, _camera_px, example_frames
+from robustdrive.report.scenes import ExampleFramesUnavailable
 from robustdrive.sim.sensors import SensorConfig
 
 

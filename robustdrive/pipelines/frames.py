@@ -1,9 +1,8 @@
 """Example frames: one camera frame and BEV of a route, clean and under each attack, with the
-policy's predicted waypoints and the expert's drawn on both.
+policy's predicted waypoints and the expert's drawn on both (the report's example-frame figure).
 
-Unlike the rest of the report (which only reads result files), this drives the simulator to the
-frame, loads the model and runs the attacks; the imports are local so that a report without
-example frames needs none of them.
+It drives the simulator to the frame, loads the model and runs the attacks; the imports are local
+so that importing the pipelines needs none of them.
 """
 
 from __future__ import annotations
@@ -15,13 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from robustdrive.report.scenes import DEFAULT_ATTACKS, ExampleFramesUnavailable
+
 PRED_COLOR = (255, 60, 60)  # predicted waypoints (red)
 EXPERT_COLOR = (60, 255, 60)  # expert waypoints (green)
-DEFAULT_ATTACKS = ({"name": "fgsm", "params": {"eps": 0.01}}, {"name": "dot", "params": {"preset": "pcsg"}})
-
-
-class ExampleFramesUnavailable(RuntimeError):
-    """The example frames cannot be made (no attacks module, no such model, ...)."""
 
 
 @dataclass
