@@ -54,6 +54,17 @@ def _int_at_least(minimum: int):
 _positive_int, _non_negative_int = _int_at_least(1), _int_at_least(0)
 
 
+def _positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return value
+
+
 # ---------------------------------------------------------------------- commands
 def cmd_suites(args: argparse.Namespace) -> int:
     from robustdrive.sim.routes import list_suites, suite_statistics
@@ -626,7 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--suite", required=True)
     s.add_argument("--route", required=True)
     s.add_argument("--seed", type=_non_negative_int, default=0)
-    s.add_argument("--max-seconds", type=float, default=None, help="stop after this much driving")
+    s.add_argument("--max-seconds", type=_positive_float, default=None, help="stop after this much driving (seconds > 0)")
     s.add_argument("--out", required=True, help="output .mp4 or .gif")
     s.add_argument("--quiet", action="store_true", help="no progress bar (while a Dot sticker is fitted)")
     _add_attack_flags(s, required=False)
@@ -650,7 +661,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("calibrate", help="choose InterFuser's density-map decode thresholds on its held-out validation routes")
     s.add_argument("--model", default="interfuser", help="zoo model with a density map (default interfuser)")
-    s.add_argument("--frames", type=int, default=2000, help="validation frames used, evenly spaced (default 2000)")
+    s.add_argument("--frames", type=_positive_int, default=2000, help="validation frames used, evenly spaced (default 2000)")
     s.add_argument("--write", action="store_true", help="store the F1-best thresholds in the model's card")
     s.set_defaults(fn=cmd_calibrate)
 

@@ -95,10 +95,18 @@ def test_render_refuses_a_directory_or_a_wrong_extension_before_driving(capsys, 
     assert tree(tmp_path) == ["video.mp4"]
 
 
-def test_a_bad_flag_is_one_line_naming_the_help(capsys):
-    code, out, err = cli(capsys, "eval", "--model", "expert", "--suite", "smoke", "--reps", "0")
+@pytest.mark.parametrize("argv, line", [
+    (["eval", "--model", "expert", "--suite", "smoke", "--reps", "0"], "argument --reps: expected an integer >= 1, got 0 (see: robustdrive eval --help)"),
+    (["render", "--model", "expert", "--suite", "smoke", "--route", "0", "--max-seconds", "-1", "--out", "x.mp4"],
+     "argument --max-seconds: expected a number > 0, got -1 (see: robustdrive render --help)"),
+    (["calibrate", "--frames", "0"], "argument --frames: expected an integer >= 1, got 0 (see: robustdrive calibrate --help)"),
+    (["evaluate"], "argument command: invalid choice: 'evaluate'"),
+])
+def test_a_bad_flag_is_one_line_naming_the_help(capsys, argv, line):
+    code, out, err = cli(capsys, *argv)
     assert code == 2 and out == ""
-    assert err.splitlines() == ["robustdrive: error: argument --reps: expected an integer >= 1, got 0 (see: robustdrive eval --help)"]
+    (got,) = err.splitlines()
+    assert got.startswith(f"robustdrive: error: {line}")
 
 
 def episode_ids(path: Path) -> list[str]:
