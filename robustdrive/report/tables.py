@@ -9,12 +9,14 @@ bold.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterable
 
 import pandas as pd
 
 from robustdrive.bench.aggregate import INFRACTION_HEADERS
+from robustdrive.config import find_artifact
 from robustdrive.report import paper
 from robustdrive.report.data import INFRACTION_KEYS, INFRACTION_LABELS, METRICS
 from robustdrive.report.document import Table
@@ -146,27 +148,39 @@ def _count_rate(r: pd.Series, cols: tuple[str, ...]) -> str:
     return f"{n} ({fmt(n / r.km_driven if r.km_driven > 0 else math.nan, 2)}/km)"
 
 
+def _card_config(model: str) -> dict | None:
+    """The architecture config in ``model``'s card (the zoo's JSON beside its weights), or None."""
+    path = find_artifact("models", f"{model}.json")
+    return json.loads(path.read_text()).get("config") if path.is_file() else None
+
+
 def penalty_weights_table(table: pd.DataFrame, suite: str = "long") -> Table | None:
     """Table 3's lambda rows regrouped by the penalty weight they change: per weight, the
     infractions per km next to DS, so a reader sees whether a penalty acts on the infraction it
     targets (does a larger lambda_1 run fewer red lights?). P-CSG's own weight sits in every
-    group; No Penalty (all three 0, no label surgery) closes the table. None without a lambda row."""
-    from robustdrive.models.pcsg import ABLATIONS, PCSGConfig  # each row's config: the one source of its weights
-
+    group; No Penalty (all three 0, no label surgery) closes the table. The weights are read from
+    the model cards: a row is a lambda row when its config differs from pcsg's in that one weight.
+    None without a lambda row."""
     clean = table[(table.suite == suite) & (table.attack_name == "clean")].set_index("model")
-    if "pcsg" not in clean.index:
+    cfg = _card_config("pcsg")
+    if "pcsg" not in clean.index or cfg is None:
         return None
+    changed = {}
+    for m in clean.index:
+        other = _card_config(m) if m != "pcsg" else None
+        if other is not None:
+            changed[m] = {k for k in cfg.keys() | other.keys() if cfg.get(k) != other.get(k)}
 
     def row(penalty: str, weight: str, model: str) -> list[str]:
         r = clean.loc[model]
         return [penalty, weight, model, str(int(r.reps)), f"{r.km_driven:.2f}", _count_rate(r, ("red_light",)),
                 _count_rate(r, ("stop_infraction",)), _count_rate(r, COLLISIONS), pm(r.DS, r.DS_std, DIGITS["DS"])]
 
-    cfg, rows = PCSGConfig(), []
+    rows = []
     for field_name, label in PENALTIES.items():
-        varied = {m: fixed[field_name] for m, (_doc, fixed) in ABLATIONS.items() if set(fixed) == {field_name} and m in clean.index}
+        varied = {m: _card_config(m)[field_name] for m, keys in changed.items() if keys == {field_name}}
         if varied:
-            weights = sorted({**varied, "pcsg": getattr(cfg, field_name)}.items(), key=lambda kv: kv[1])
+            weights = sorted({**varied, "pcsg": cfg[field_name]}.items(), key=lambda kv: kv[1])
             rows += [row(label, f"{w:g}" + (" (paper)" if m == "pcsg" else ""), m) for m, w in weights]
     if not rows:
         return None
@@ -176,9 +190,9 @@ def penalty_weights_table(table: pd.DataFrame, suite: str = "long") -> Table | N
     return Table(header, rows, set(), (
         f"Suite `{suite}`, clean: infraction counts over all episodes (per km driven). lambda1 penalises "
         "waypoints past a red or yellow light's stop line, lambda3 planned speed over "
-        f"{cfg.eps_stop_mps:g} m/s in a stop-sign zone, lambda2 planned speed over {cfg.eps_speed_mps:g} m/s in curves "
+        f"{cfg['eps_stop_mps']:g} m/s in a stop-sign zone, lambda2 planned speed over {cfg['eps_speed_mps']:g} m/s in curves "
         "(no infraction of its own). Each lambda row changes one weight of P-CSG's "
-        f"({cfg.lambda_red:g}, {cfg.lambda_speed:g}, {cfg.lambda_stop:g})."))
+        f"({cfg['lambda_red']:g}, {cfg['lambda_speed']:g}, {cfg['lambda_stop']:g})."))
 
 
 # ------------------------------------------------------------------ LaTeX
