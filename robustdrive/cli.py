@@ -14,6 +14,7 @@ import os
 import shlex
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 from robustdrive import __version__
@@ -196,7 +197,7 @@ def _attack_from_args(args: argparse.Namespace):
 
 def _sticker(args: argparse.Namespace) -> Path:
     """The Dot sticker for ``--model``: ``--sticker FILE``, the committed one, or a fresh fit."""
-    from robustdrive.attacks.dot import sticker_for
+    from robustdrive.pipelines.dots import sticker_for
 
     if args.sticker:
         if not Path(args.sticker).is_file():
@@ -337,6 +338,33 @@ def _check_run_out(out: str | None) -> None:
 
 def _print_run_files(d: Path) -> None:
     print(f"results: {d}/episodes.jsonl, {d}/simulation_results.json, {d}/summary.csv")
+
+
+def cmd_dots(args: argparse.Namespace) -> int:
+    """``robustdrive dots fit|show``: fit (and cache) the zoo's Dot stickers; their held-out objectives."""
+    from robustdrive.attacks.dot import sticker_path
+    from robustdrive.pipelines.dots import format_summary, sticker_for, summary_rows
+
+    paths = args.paths if args.dots_command == "show" else []
+    if args.dots_command == "fit":
+        if args.out:
+            _writable_dir(Path(args.out), f"--out {args.out}")
+        for m in args.model:
+            t0 = time.perf_counter()
+            try:
+                path = sticker_for(m, data_dir=args.data, dots_dir=args.out, refit=args.refit, max_frames=args.frames,
+                                   epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed, n_random=args.random,
+                                   preset=args.preset, n_dots=args.n_dots, eot=args.eot, optimize_beta=args.optimize_beta,
+                                   threads=args.threads, progress=not args.quiet)
+            except (ValueError, FileNotFoundError) as exc:
+                raise UsageError(str(exc)) from None
+            print(f"{m}: {path} ({time.perf_counter() - t0:.0f} s)", flush=True)
+        paths = [sticker_path(m, args.out) for m in args.model]
+    try:
+        print(format_summary(summary_rows(paths)))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return EXIT_OK
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -623,6 +651,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="grid directory (default runs/<grid>); rerunning resumes")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(fn=cmd_bench)
+
+    s = sub.add_parser("dots", help="fit the zoo's Dot stickers (robustdrive dots fit) or show their held-out objectives")
+    dots = s.add_subparsers(dest="dots_command", required=True, parser_class=_Parser)
+    f = dots.add_parser("fit", help="fit (and cache) the sticker of zoo models on collected training-town data")
+    f.add_argument("--model", nargs="+", required=True)
+    f.add_argument("--data", default="data/train", help="a collected data set (robustdrive collect --suite train)")
+    f.add_argument("--out", default=None, help="sticker directory (default: $ROBUSTDRIVE_HOME/dots when set, else the shipped one)")
+    f.add_argument("--frames", type=_positive_int, default=3000, help="frames read from --data (20%% of its routes held out)")
+    f.add_argument("--epochs", type=_positive_int, default=5)
+    f.add_argument("--batch", type=_positive_int, default=32)
+    f.add_argument("--lr", type=float, default=1e-2)
+    f.add_argument("--seed", type=_non_negative_int, default=0)
+    f.add_argument("--random", type=_non_negative_int, default=5, help="random-dot control stickers measured on the held-out frames")
+    f.add_argument("--preset", default="pcsg", choices=("pcsg", "li2019"))
+    f.add_argument("--n-dots", type=_positive_int, default=9)
+    f.add_argument("--eot", action="store_true", help="fit with expectation over jitter, blur, opacity and brightness")
+    f.add_argument("--optimize-beta", action="store_true")
+    f.add_argument("--threads", type=_positive_int, default=1)
+    f.add_argument("--refit", action="store_true", help="fit even where a sticker exists")
+    f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.set_defaults(fn=cmd_dots)
+    sh = dots.add_parser("show", help="held-out objective of stickers: clean, initial grid, random dots, fitted")
+    sh.add_argument("paths", nargs="*", help="sticker JSON files (default: the shipped ones)")
+    sh.set_defaults(fn=cmd_dots)
 
     s = sub.add_parser("report", help="write report.md, report.html, tables.tex and figures from run directories")
     s.add_argument("runs", nargs="+", help="run directories, or directories of runs (a bench grid)")

@@ -23,12 +23,13 @@ a convex combination, so the image stays in [0, 1] and zero opacity returns it u
   bounds, drawn once per episode from its random stream (:class:`~robustdrive.attacks.base.AttackState`).
 
 Stickers for the zoo live in ``robustdrive/attacks/dots/<model>.json`` (with a preview PNG and the
-loss curve beside it). :func:`sticker_for` returns the committed one or fits and caches it; fit them
-all (one CPU thread, about 1-3 min each) with::
+loss curve beside it). :func:`robustdrive.pipelines.dots.sticker_for` returns the committed one or
+fits and caches it (fitting reads collected data, so it sits in the pipelines layer); fit them all
+(one CPU thread, about 1-3 min each) with::
 
-    python -m robustdrive.attacks.dot fit --model pcsg pcsg_no_penalty pcsg_no_csg interfuser \\
+    robustdrive dots fit --model pcsg pcsg_no_penalty pcsg_no_csg interfuser \\
         transfuser latefusion --data data/train --frames 3000 --epochs 5 --threads 1
-    python -m robustdrive.attacks.dot show          # fitted vs initial vs random dots, held-out
+    robustdrive dots show          # fitted vs initial vs random dots, held-out
 
 A fitted sticker rebuilds from its spec alone: ``create_attack(**Dot.load(p).to_spec())``, or
 ``create_attack("dot", path=p)``.
@@ -36,14 +37,11 @@ A fitted sticker rebuilds from its spec alone: ``create_attack(**Dot.load(p).to_
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
-import sys
 import time
-import warnings
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -310,22 +308,22 @@ class FrameSet:
         desc = {**self.description, "frames": len(ix), "routes": sorted(set(routes))}
         return FrameSet({k: v[ix] for k, v in self.tensors.items()}, routes, desc)
 
-    def split(self, fraction: float = 0.2, seed: int = 0) -> tuple[FrameSet, FrameSet]:
-        """(fit, held-out): route-disjoint (training.dataset.split_routes, the trainer's split at
-        seed 0) when the frames come from two or more routes, else a seeded split of the frames."""
-        from robustdrive.training.dataset import split_routes
-
+    def split(self, fraction: float = 0.2, seed: int = 0, held_out_routes: Collection[str] | None = None
+              ) -> tuple[FrameSet, FrameSet]:
+        """(fit, held-out): the frames of ``held_out_routes`` held out when given (route-disjoint;
+        robustdrive.pipelines.dots passes the trainer's route split), else a seeded ``fraction`` of
+        the frames."""
         n = len(self)
-        if len(set(self.routes)) >= 2:
-            _fit, held = split_routes(list(set(self.routes)), fraction, seed)
-            held_set = set(held)
+        if held_out_routes is not None:
+            held_set = set(held_out_routes)
             mask = np.array([r in held_set for r in self.routes])
         else:
             perm = np.random.default_rng(seed).permutation(n)
             mask = np.zeros(n, bool)
             mask[perm[: max(1, round(fraction * n))]] = True
         if mask.all() or not mask.any():
-            raise ValueError(f"cannot split {n} frames into fit and held-out parts (fraction {fraction})")
+            raise ValueError(f"cannot split {n} frames into fit and held-out parts "
+                             + (f"(held-out routes {sorted(held_out_routes)})" if held_out_routes is not None else f"(fraction {fraction})"))
         return self.subset(np.flatnonzero(~mask)), self.subset(np.flatnonzero(mask))
 
     def batch(self, idx: Sequence[int] | Tensor | slice) -> dict[str, Tensor]:
@@ -342,56 +340,6 @@ class FrameSet:
         order = torch.randperm(n, generator=generator) if generator is not None else torch.arange(n)
         for s in range(0, n, size):
             yield self.batch(order[s : s + size])
-
-
-def _evaluation_towns() -> set[str]:
-    from robustdrive.sim.routes import list_suites, load_suite
-
-    return {r.town for name in list_suites() if name != "train" for r in load_suite(name).routes}
-
-
-def load_frames(data_dir: str | Path, *, max_frames: int = 3000, seed: int = 0, split: str = "all",
-                allow_eval_town: bool = False, progress: bool = False) -> FrameSet:
-    """Up to ``max_frames`` frames (a seeded uniform pick) of a collected data directory, read with
-    the training :class:`~robustdrive.training.dataset.DrivingDataset` (``split`` is its route
-    split). The frames must come from training towns, never from a town of an evaluation suite
-    (``allow_eval_town`` fits an in-distribution variant, which must be reported separately)."""
-    from robustdrive.sim.routes import load_suite
-    from robustdrive.training.dataset import DrivingDataset
-
-    ds = DrivingDataset(data_dir, split=split, in_memory=False, cache_shards=2)
-    suite = ds.manifest.get("config", {}).get("suite") or ds.manifest.get("identity", {}).get("suite")
-    town_of = {r.id: r.town for r in load_suite(suite).routes}
-    towns = sorted({town_of.get(r, "?") for r in ds.routes})
-    bad = sorted(set(towns) & _evaluation_towns())
-    if bad and not allow_eval_town:
-        raise ValueError(f"{data_dir} (suite {suite!r}) holds frames of the evaluation town(s) {bad}; fit stickers on "
-                         "training-town data (robustdrive collect --suite train), or pass allow_eval_town=True for an "
-                         "in-distribution variant reported separately")
-    n = len(ds)
-    if n == 0:
-        raise ValueError(f"{data_dir} split {split!r} has no frames")
-    pick = np.sort(np.random.default_rng(seed).choice(n, size=min(int(max_frames), n), replace=False))
-    route_of = np.empty(n, object)
-    for s, r in zip(ds.shards, ds.shard_ranges()):
-        route_of[r.start : r.stop] = s["route_id"]
-    cols: dict[str, list[Tensor]] = {k: [] for k in (*FEATURE_KEYS, LABEL)}
-    it = pick
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(pick, desc=f"frames {Path(data_dir).name}", unit="fr", leave=False)
-    for i in it:
-        s = ds[int(i)]
-        s["rgb"] = s["rgb"].mul(255.0).round_().to(torch.uint8)  # exact: it was read from uint8
-        s["lidar_bev"] = s["lidar_bev"].half()  # exact: stored as float16
-        for k, col in cols.items():
-            col.append(s[k])
-    routes = [str(route_of[i]) for i in pick]
-    desc = {"directory": str(data_dir), "suite": suite, "split": split, "frames": len(pick), "of_frames": n,
-            "seed": int(seed), "routes": sorted(set(routes)), "towns": sorted({town_of.get(r, "?") for r in set(routes)}),
-            "data_hash": ds.manifest.get("data_hash"), "in_distribution": bool(bad)}
-    return FrameSet({k: torch.stack(v) for k, v in cols.items()}, routes, desc)
 
 
 def _as_frames(frames: FrameSet | Mapping[str, Tensor]) -> FrameSet:
@@ -830,7 +778,7 @@ def _plot_curve(curve: list[dict[str, Any]], path: Path, title: str = "") -> Non
     plt.close(fig)
 
 
-def _model_info(model_name: str, policy: Any = None) -> dict[str, Any]:
+def model_info(model_name: str, policy: Any = None) -> dict[str, Any]:
     from robustdrive.models import _zoo
 
     card = _zoo.read_card(model_name) or {}
@@ -854,33 +802,6 @@ def stale_reason(path: str | Path) -> str | None:
             f"{str(card.get('sha256'))[:12]}")
 
 
-def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "data/train", max_frames: int = 3000,
-                epochs: int = 5, batch: int = 32, lr: float = 1e-2, eot: bool = False, seed: int = 0,
-                held_out_fraction: float = 0.2, n_random: int = 5, n_dots: int = 9, preset: str = "pcsg",
-                optimize_beta: bool = False, threads: int | None = None, progress: bool = True) -> Path:
-    """Fit a sticker to zoo model ``model_name`` on ``max_frames`` frames of ``data_dir`` (a
-    route-disjoint ``held_out_fraction`` held out), measure the controls (:func:`compare`) and save
-    it to ``out`` (JSON + PNGs). ``threads`` sets torch's CPU threads."""
-    from robustdrive.models import load_model
-
-    if threads is not None:
-        torch.set_num_threads(int(threads))
-    t0 = time.perf_counter()
-    policy = load_model(model_name)
-    frames = load_frames(data_dir, max_frames=max_frames, seed=seed, progress=progress)
-    fit_frames, held = frames.split(held_out_fraction, seed)
-    dot = Dot(DotConfig(n_dots=n_dots, preset=preset, optimize_beta=optimize_beta))
-    res = dot.fit(policy, fit_frames, held_out=held, epochs=epochs, batch=batch, lr=lr, eot=eot, seed=seed, progress=progress)
-    controls = compare(policy, held, dot, n_random=n_random, seed=seed)
-    command = (f"python -m robustdrive.attacks.dot fit --model {model_name} --data {data_dir} --frames {max_frames} "
-               f"--epochs {epochs} --batch {batch} --lr {lr:g} --seed {seed} --random {n_random} --preset {preset} "
-               f"--n-dots {n_dots}{' --eot' if eot else ''}{' --optimize-beta' if optimize_beta else ''}"
-               f"{f' --threads {threads}' if threads else ''}")
-    path = dot.save(out, model=_model_info(model_name, policy), controls=controls, command=command,
-                    wall_s={"fit": res.wall_s, "total": time.perf_counter() - t0})
-    return path
-
-
 def sticker_path(model_name: str, dots_dir: str | Path | None = None) -> Path:
     """Where the sticker of zoo model ``model_name`` is kept: ``<dots_dir>/<model>.json``, by
     default the first of :func:`~robustdrive.config.artifact_dirs` ``("dots")`` that has it
@@ -890,89 +811,3 @@ def sticker_path(model_name: str, dots_dir: str | Path | None = None) -> Path:
 
     name = f"{weights_owner(model_name)}.json"
     return Path(dots_dir) / name if dots_dir is not None else find_artifact("dots", name)
-
-
-def sticker_for(model_name: str, *, data_dir: str | Path = "data/train", dots_dir: str | Path | None = None,
-                refit: bool = False, progress: bool = True, **fit_kw: Any) -> Path:
-    """The sticker JSON of zoo model ``model_name`` (:func:`sticker_path`) if it exists and
-    ``refit`` is off (a warning if the model's weights changed since), else fitted now on
-    ``data_dir`` (:func:`fit_sticker`, with ``fit_kw``) and cached there.
-    ``create_attack("dot", path=str(sticker_for(m)))`` attacks with it."""
-    path = sticker_path(model_name, dots_dir)
-    if path.is_file() and not refit:
-        reason = stale_reason(path)
-        if reason:
-            warnings.warn(f"{reason}; refit with: python -m robustdrive.attacks.dot fit --model {model_name} --refit",
-                          stacklevel=2)
-        return path
-    return fit_sticker(model_name, path, data_dir=data_dir, progress=progress, **fit_kw)
-
-
-def summary_rows(paths: Sequence[str | Path] | None = None) -> list[dict[str, Any]]:
-    """One row per sticker JSON (default: the committed ones): held-out objective of clean frames,
-    the initial grid, random dots (mean of 5) and the fitted sticker, with fit time and staleness."""
-    paths = sorted(DOTS_DIR.glob("*.json")) if not paths else [Path(p) for p in paths]
-    rows = []
-    for p in paths:
-        rec = read_sticker_json(p)
-        c = rec.get("controls") or {}
-        fit = rec.get("fit") or {}
-        rows.append({"sticker": Path(p).name, "model": (rec.get("model") or {}).get("name"), "tag": rec.get("tag"),
-                     "clean": c.get("clean"), "initial": c.get("initial", rec.get("initial_held_out_loss")),
-                     "random_mean": c.get("random_mean"), "random_std": c.get("random_std"),
-                     "fitted": c.get("fitted", rec.get("held_out_loss")), "best_epoch": fit.get("best_epoch"),
-                     "fit_s": fit.get("wall_s"), "frames": fit.get("fit_frames"), "held_out_frames": fit.get("held_out_frames"),
-                     "stale": stale_reason(p)})
-    return rows
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m robustdrive.attacks.dot {fit,show}`` (the top-level CLI's ``attack --method dot``
-    calls :func:`sticker_for`)."""
-    ap = argparse.ArgumentParser(prog="python -m robustdrive.attacks.dot", description=__doc__.split("\n\n")[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    f = sub.add_parser("fit", help="fit (and cache) the sticker of zoo models")
-    f.add_argument("--model", nargs="+", required=True)
-    f.add_argument("--data", default="data/train")
-    f.add_argument("--out", default=None, help="sticker directory (default: $ROBUSTDRIVE_HOME/dots when set, else the shipped "
-                                                 f"{DOTS_DIR})")
-    f.add_argument("--frames", type=int, default=3000, help="frames read from --data (20%% of the routes held out)")
-    f.add_argument("--epochs", type=int, default=5)
-    f.add_argument("--batch", type=int, default=32)
-    f.add_argument("--lr", type=float, default=1e-2)
-    f.add_argument("--seed", type=int, default=0)
-    f.add_argument("--random", type=int, default=5, help="random-dot control stickers measured on the held-out frames")
-    f.add_argument("--preset", default="pcsg", choices=PRESETS)
-    f.add_argument("--n-dots", type=int, default=9)
-    f.add_argument("--eot", action="store_true")
-    f.add_argument("--optimize-beta", action="store_true")
-    f.add_argument("--threads", type=int, default=1)
-    f.add_argument("--refit", action="store_true", help="fit even where a sticker exists")
-    s = sub.add_parser("show", help="held-out objective of stickers: fitted vs initial vs random dots")
-    s.add_argument("paths", nargs="*")
-    args = ap.parse_args(argv)
-    if args.cmd == "fit":
-        for m in args.model:
-            t0 = time.perf_counter()
-            path = sticker_for(m, data_dir=args.data, dots_dir=args.out, refit=args.refit, max_frames=args.frames,
-                               epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed, n_random=args.random,
-                               preset=args.preset, n_dots=args.n_dots, eot=args.eot, optimize_beta=args.optimize_beta,
-                               threads=args.threads)
-            print(f"{m}: {path} ({time.perf_counter() - t0:.0f} s)", flush=True)
-        args.paths = [sticker_path(m, args.out) for m in args.model]
-    rows = summary_rows(args.paths)
-
-    def fmt(v: float | None) -> str:
-        return "-" if v is None else f"{v:.4f}"
-
-    print(f"{'model':<18} {'clean':>7} {'initial':>8} {'random':>15} {'fitted':>7} {'epoch':>5} {'fit_s':>6}  held-out expert_l1, m")
-    for r in rows:
-        rnd = f"{fmt(r['random_mean'])}+-{fmt(r['random_std'])}" if r["random_mean"] is not None else "-"
-        fit_s = "-" if r["fit_s"] is None else f"{r['fit_s']:.0f}"
-        print(f"{r['model']!s:<18} {fmt(r['clean']):>7} {fmt(r['initial']):>8} {rnd:>15} {fmt(r['fitted']):>7} "
-              f"{r['best_epoch']!s:>5} {fit_s:>6}" + (f"  STALE: {r['stale']}" if r["stale"] else ""))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

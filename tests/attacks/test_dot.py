@@ -19,12 +19,9 @@ from robustdrive.attacks.dot import (
     Sticker,
     dot_bounds,
     held_out_objective,
-    load_frames,
-    read_sticker_json,
-    sticker_for,
 )
 from robustdrive.models import load_model
-from robustdrive.training.collect import CollectConfig, collect
+from robustdrive.pipelines.dots import load_frames, split_frames
 
 H, W = 64, 160  # the default camera
 
@@ -171,13 +168,6 @@ def test_random_dots_respect_bounds_and_are_reproducible_per_seed():
 
 # ---------------------------------------------------------------------- fitting on real frames
 @pytest.fixture(scope="module")
-def train_data(tmp_path_factory):
-    """A tiny training-town data set: 48 frames, 12 from each of 4 routes of the train suite."""
-    cfg = CollectConfig(suite="train", frames=48, shard_frames=12, seed=0, noise=0.2, every=2)
-    return collect(cfg, tmp_path_factory.mktemp("dotdata") / "train", executor="serial", progress=False).root
-
-
-@pytest.fixture(scope="module")
 def policy():
     return load_model("latefusion")
 
@@ -185,8 +175,7 @@ def policy():
 @pytest.fixture(scope="module")
 def fitted(train_data, policy):
     torch.set_num_threads(1)
-    frames = load_frames(train_data, max_frames=48, seed=0)
-    fit, held = frames.split(0.2, seed=0)
+    fit, held = split_frames(load_frames(train_data, max_frames=48, seed=0), 0.2, seed=0)
     dot = Dot(DotConfig())
     weights = {k: v.clone() for k, v in policy.state_dict().items()}
     flags = [p.requires_grad for p in policy.parameters()]
@@ -194,26 +183,6 @@ def fitted(train_data, policy):
     assert all(torch.equal(v, policy.state_dict()[k]) for k, v in weights.items()), "fit changed the policy"
     assert [p.requires_grad for p in policy.parameters()] == flags and not policy.training
     return dot, res, fit, held
-
-
-def test_load_frames_reads_the_training_dataset(train_data):
-    frames = load_frames(train_data, max_frames=30, seed=0)
-    assert len(frames) == 30 and frames.image_size == (H, W)
-    assert frames.description["towns"] and all(t.startswith("train") for t in frames.description["towns"])
-    b = frames.batch(slice(0, 4))
-    assert b["rgb"].dtype == torch.float32 and 0 <= float(b["rgb"].min()) and float(b["rgb"].max()) <= 1
-    assert b["waypoints"].shape == (4, 4, 2) and b["command"].shape == (4, 4)
-    fit, held = frames.split(0.2, seed=0)
-    assert not set(fit.routes) & set(held.routes) and len(fit) + len(held) == 30
-    assert torch.equal(load_frames(train_data, max_frames=30, seed=0).tensors["rgb"], frames.tensors["rgb"])
-
-
-def test_load_frames_refuses_the_evaluation_town(tmp_path):
-    root = collect(CollectConfig(suite="smoke", frames=4, shard_frames=2, every=5), tmp_path / "smoke", executor="serial",
-                   progress=False).root
-    with pytest.raises(ValueError, match="evaluation town"):
-        load_frames(root, max_frames=4)
-    assert load_frames(root, max_frames=4, allow_eval_town=True).description["in_distribution"]
 
 
 def test_fit_raises_the_held_out_objective(fitted, policy):
@@ -261,17 +230,6 @@ def test_save_load_round_trip(fitted, tmp_path):
     path.unlink()
     assert torch.equal(create_attack(spec["name"], spec["params"]).apply(x), want)
     assert not torch.equal(want, x)
-
-
-def test_sticker_for_fits_once_and_then_returns_the_cache(train_data, tmp_path):
-    path = sticker_for("latefusion", data_dir=train_data, dots_dir=tmp_path, progress=False, max_frames=24, epochs=1,
-                       batch=8, n_random=2, threads=1)
-    assert path == tmp_path / "latefusion.json" and path.is_file()
-    rec = read_sticker_json(path)
-    assert rec["model"]["name"] == "latefusion" and len(rec["controls"]["random"]) == 2 and "--frames 24" in rec["command"]
-    mtime = path.stat().st_mtime_ns
-    assert sticker_for("latefusion", data_dir=train_data, dots_dir=tmp_path, progress=False) == path
-    assert path.stat().st_mtime_ns == mtime
 
 
 # ---------------------------------------------------------------------- the committed stickers

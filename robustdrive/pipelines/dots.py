@@ -1,0 +1,172 @@
+"""Dot stickers for the zoo: frames read from collected data (training towns only), a sticker
+fitted to a model on them with a route-disjoint held-out part, the controls measured, and the
+sticker cached where the artifact lookup finds it (``robustdrive dots fit|show``, and the paper
+grid's Dot cells through :func:`sticker_for`)."""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from robustdrive.attacks.dot import (
+    DOTS_DIR,
+    LABEL,
+    Dot,
+    DotConfig,
+    FrameSet,
+    compare,
+    model_info,
+    read_sticker_json,
+    stale_reason,
+    sticker_path,
+)
+from robustdrive.models.contract import FEATURE_KEYS
+
+
+def _evaluation_towns() -> set[str]:
+    from robustdrive.sim.routes import list_suites, load_suite
+
+    return {r.town for name in list_suites() if name != "train" for r in load_suite(name).routes}
+
+
+def load_frames(data_dir: str | Path, *, max_frames: int = 3000, seed: int = 0, split: str = "all",
+                allow_eval_town: bool = False, progress: bool = False) -> FrameSet:
+    """Up to ``max_frames`` frames (a seeded uniform pick) of a collected data directory, read with
+    the training :class:`~robustdrive.training.dataset.DrivingDataset` (``split`` is its route
+    split). The frames must come from training towns, never from a town of an evaluation suite
+    (``allow_eval_town`` fits an in-distribution variant, which must be reported separately)."""
+    from robustdrive.sim.routes import load_suite
+    from robustdrive.training.dataset import DrivingDataset
+
+    ds = DrivingDataset(data_dir, split=split, in_memory=False, cache_shards=2)
+    suite = ds.manifest.get("config", {}).get("suite") or ds.manifest.get("identity", {}).get("suite")
+    town_of = {r.id: r.town for r in load_suite(suite).routes}
+    towns = sorted({town_of.get(r, "?") for r in ds.routes})
+    bad = sorted(set(towns) & _evaluation_towns())
+    if bad and not allow_eval_town:
+        raise ValueError(f"{data_dir} (suite {suite!r}) holds frames of the evaluation town(s) {bad}; fit stickers on "
+                         "training-town data (robustdrive collect --suite train), or pass allow_eval_town=True for an "
+                         "in-distribution variant reported separately")
+    n = len(ds)
+    if n == 0:
+        raise ValueError(f"{data_dir} split {split!r} has no frames")
+    pick = np.sort(np.random.default_rng(seed).choice(n, size=min(int(max_frames), n), replace=False))
+    route_of = np.empty(n, object)
+    for s, r in zip(ds.shards, ds.shard_ranges()):
+        route_of[r.start : r.stop] = s["route_id"]
+    cols: dict[str, list[Tensor]] = {k: [] for k in (*FEATURE_KEYS, LABEL)}
+    it = pick
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(pick, desc=f"frames {Path(data_dir).name}", unit="fr", leave=False)
+    for i in it:
+        s = ds[int(i)]
+        s["rgb"] = s["rgb"].mul(255.0).round_().to(torch.uint8)  # exact: it was read from uint8
+        s["lidar_bev"] = s["lidar_bev"].half()  # exact: stored as float16
+        for k, col in cols.items():
+            col.append(s[k])
+    routes = [str(route_of[i]) for i in pick]
+    desc = {"directory": str(data_dir), "suite": suite, "split": split, "frames": len(pick), "of_frames": n,
+            "seed": int(seed), "routes": sorted(set(routes)), "towns": sorted({town_of.get(r, "?") for r in set(routes)}),
+            "data_hash": ds.manifest.get("data_hash"), "in_distribution": bool(bad)}
+    return FrameSet({k: torch.stack(v) for k, v in cols.items()}, routes, desc)
+
+
+
+
+def split_frames(frames: FrameSet, fraction: float = 0.2, seed: int = 0) -> tuple[FrameSet, FrameSet]:
+    """(fit, held-out) of ``frames``: route-disjoint with the trainer's route split
+    (training.dataset.split_routes at ``seed``) when they come from two or more routes, else a
+    seeded ``fraction`` of the frames."""
+    from robustdrive.training.dataset import split_routes
+
+    routes = sorted(set(frames.routes))
+    if len(routes) < 2:
+        return frames.split(fraction, seed)
+    _fit, held = split_routes(routes, fraction, seed)
+    return frames.split(fraction, seed, held_out_routes=held)
+
+
+def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "data/train", max_frames: int = 3000,
+                epochs: int = 5, batch: int = 32, lr: float = 1e-2, eot: bool = False, seed: int = 0,
+                held_out_fraction: float = 0.2, n_random: int = 5, n_dots: int = 9, preset: str = "pcsg",
+                optimize_beta: bool = False, threads: int | None = None, progress: bool = True) -> Path:
+    """Fit a sticker to zoo model ``model_name`` on ``max_frames`` frames of ``data_dir`` (a
+    route-disjoint ``held_out_fraction`` held out), measure the controls (:func:`compare`) and save
+    it to ``out`` (JSON + PNGs). ``threads`` sets torch's CPU threads."""
+    from robustdrive.models import load_model
+
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    t0 = time.perf_counter()
+    policy = load_model(model_name)
+    frames = load_frames(data_dir, max_frames=max_frames, seed=seed, progress=progress)
+    fit_frames, held = split_frames(frames, held_out_fraction, seed)
+    dot = Dot(DotConfig(n_dots=n_dots, preset=preset, optimize_beta=optimize_beta))
+    res = dot.fit(policy, fit_frames, held_out=held, epochs=epochs, batch=batch, lr=lr, eot=eot, seed=seed, progress=progress)
+    controls = compare(policy, held, dot, n_random=n_random, seed=seed)
+    command = (f"robustdrive dots fit --model {model_name} --data {data_dir} --frames {max_frames} "
+               f"--epochs {epochs} --batch {batch} --lr {lr:g} --seed {seed} --random {n_random} --preset {preset} "
+               f"--n-dots {n_dots}{' --eot' if eot else ''}{' --optimize-beta' if optimize_beta else ''}"
+               f"{f' --threads {threads}' if threads else ''}")
+    path = dot.save(out, model=model_info(model_name, policy), controls=controls, command=command,
+                    wall_s={"fit": res.wall_s, "total": time.perf_counter() - t0})
+    return path
+
+
+
+
+def sticker_for(model_name: str, *, data_dir: str | Path = "data/train", dots_dir: str | Path | None = None,
+                refit: bool = False, progress: bool = True, **fit_kw: Any) -> Path:
+    """The sticker JSON of zoo model ``model_name`` (:func:`sticker_path`) if it exists and
+    ``refit`` is off (a warning if the model's weights changed since), else fitted now on
+    ``data_dir`` (:func:`fit_sticker`, with ``fit_kw``) and cached there.
+    ``create_attack("dot", path=str(sticker_for(m)))`` attacks with it."""
+    path = sticker_path(model_name, dots_dir)
+    if path.is_file() and not refit:
+        reason = stale_reason(path)
+        if reason:
+            warnings.warn(f"{reason}; refit with: robustdrive dots fit --model {model_name} --refit",
+                          stacklevel=2)
+        return path
+    return fit_sticker(model_name, path, data_dir=data_dir, progress=progress, **fit_kw)
+
+
+def summary_rows(paths: Sequence[str | Path] | None = None) -> list[dict[str, Any]]:
+    """One row per sticker JSON (default: the committed ones): held-out objective of clean frames,
+    the initial grid, random dots (mean of 5) and the fitted sticker, with fit time and staleness."""
+    paths = sorted(DOTS_DIR.glob("*.json")) if not paths else [Path(p) for p in paths]
+    rows = []
+    for p in paths:
+        rec = read_sticker_json(p)
+        c = rec.get("controls") or {}
+        fit = rec.get("fit") or {}
+        rows.append({"sticker": Path(p).name, "model": (rec.get("model") or {}).get("name"), "tag": rec.get("tag"),
+                     "clean": c.get("clean"), "initial": c.get("initial", rec.get("initial_held_out_loss")),
+                     "random_mean": c.get("random_mean"), "random_std": c.get("random_std"),
+                     "fitted": c.get("fitted", rec.get("held_out_loss")), "best_epoch": fit.get("best_epoch"),
+                     "fit_s": fit.get("wall_s"), "frames": fit.get("fit_frames"), "held_out_frames": fit.get("held_out_frames"),
+                     "stale": stale_reason(p)})
+    return rows
+
+
+def format_summary(rows: list[dict[str, Any]]) -> str:
+    """:func:`summary_rows` as the aligned text table ``robustdrive dots show`` prints."""
+    def fmt(v: float | None) -> str:
+        return "-" if v is None else f"{v:.4f}"
+
+    lines = [f"{'model':<18} {'clean':>7} {'initial':>8} {'random':>15} {'fitted':>7} {'epoch':>5} {'fit_s':>6}  held-out expert_l1, m"]
+    for r in rows:
+        rnd = f"{fmt(r['random_mean'])}+-{fmt(r['random_std'])}" if r["random_mean"] is not None else "-"
+        fit_s = "-" if r["fit_s"] is None else f"{r['fit_s']:.0f}"
+        lines.append(f"{r['model']!s:<18} {fmt(r['clean']):>7} {fmt(r['initial']):>8} {rnd:>15} {fmt(r['fitted']):>7} "
+                     f"{r['best_epoch']!s:>5} {fit_s:>6}" + (f"  STALE: {r['stale']}" if r["stale"] else ""))
+    return "\n".join(lines)

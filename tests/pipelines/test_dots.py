@@ -1,0 +1,44 @@
+"""Dot stickers for the zoo (robustdrive.pipelines.dots): frames from collected training-town data,
+a route-disjoint held-out split, and the fit-once sticker cache."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from robustdrive.attacks.dot import read_sticker_json
+from robustdrive.pipelines.dots import load_frames, split_frames, sticker_for
+from robustdrive.training.collect import CollectConfig, collect
+
+H, W = 64, 160  # the default camera
+
+
+def test_load_frames_reads_the_training_dataset(train_data):
+    frames = load_frames(train_data, max_frames=30, seed=0)
+    assert len(frames) == 30 and frames.image_size == (H, W)
+    assert frames.description["towns"] and all(t.startswith("train") for t in frames.description["towns"])
+    b = frames.batch(slice(0, 4))
+    assert b["rgb"].dtype == torch.float32 and 0 <= float(b["rgb"].min()) and float(b["rgb"].max()) <= 1
+    assert b["waypoints"].shape == (4, 4, 2) and b["command"].shape == (4, 4)
+    fit, held = split_frames(frames, 0.2, seed=0)
+    assert not set(fit.routes) & set(held.routes) and len(fit) + len(held) == 30
+    assert torch.equal(load_frames(train_data, max_frames=30, seed=0).tensors["rgb"], frames.tensors["rgb"])
+
+
+def test_load_frames_refuses_the_evaluation_town(tmp_path):
+    root = collect(CollectConfig(suite="smoke", frames=4, shard_frames=2, every=5), tmp_path / "smoke", executor="serial",
+                   progress=False).root
+    with pytest.raises(ValueError, match="evaluation town"):
+        load_frames(root, max_frames=4)
+    assert load_frames(root, max_frames=4, allow_eval_town=True).description["in_distribution"]
+
+
+def test_sticker_for_fits_once_and_then_returns_the_cache(train_data, tmp_path):
+    path = sticker_for("latefusion", data_dir=train_data, dots_dir=tmp_path, progress=False, max_frames=24, epochs=1,
+                       batch=8, n_random=2, threads=1)
+    assert path == tmp_path / "latefusion.json" and path.is_file()
+    rec = read_sticker_json(path)
+    assert rec["model"]["name"] == "latefusion" and len(rec["controls"]["random"]) == 2 and "--frames 24" in rec["command"]
+    mtime = path.stat().st_mtime_ns
+    assert sticker_for("latefusion", data_dir=train_data, dots_dir=tmp_path, progress=False) == path
+    assert path.stat().st_mtime_ns == mtime
