@@ -131,6 +131,9 @@ def paper_tables(table: pd.DataFrame) -> list[tuple[str, Table]]:
             rows = rows[(rows.eps - paper.ATTACK_EPS[name]).abs() < 1e-9]
         for (suite, label), ours in rows.groupby(["suite", "attack"], sort=True):
             eps = f" (eps = {paper.ATTACK_EPS[name]})" if name in paper.ATTACK_EPS else ""
+            if name == "fgsm":
+                eps += (", the authors' objective" if "loss=authors_ref" in label else
+                        ", an informed attacker (the expert's plan as its target), not the paper's" if "loss=" not in label else "")
             out.append((f"{name.upper()} attack{eps}: `{label}` on suite `{suite}` vs the paper's attack table",
                         Table(header, rows_for(ours, ref), set(), "CARLA (paper): Table \"Attack Results\". Its "
                               "\"Interfuser*\" drives with P-CSG's PID controller, as `interfuser_pid` does here; "
