@@ -46,13 +46,12 @@ def read_tables(text: str) -> list[list[dict[str, str]]]:
         if i == 0 or not re.fullmatch(r"-+( {2}-+)*", rule):
             continue
         spans = [m.span() for m in re.finditer(r"-+", rule)]
-        fits = lambda ln: len(ln) <= spans[-1][1] and all(not ln[b:c].strip() for (_, b), (c, _) in zip(spans, spans[1:]))  # noqa: E731
         block = [lines[i - 1]]
         for ln in lines[i + 1:]:
-            if not ln.strip() or not fits(ln):
+            if not ln.strip() or not _fits(ln, spans):
                 break
             block.append(ln)
-        assert fits(block[0]), f"header off the columns: {block[0]!r}"
+        assert _fits(block[0], spans), f"header off the columns: {block[0]!r}"
         cells = [[ln.ljust(spans[-1][1])[a:b] for a, b in spans] for ln in block]
         for k in range(len(spans)):
             column = [row[k] for row in cells[1:] if row[k].strip()]
@@ -62,3 +61,8 @@ def read_tables(text: str) -> list[list[dict[str, str]]]:
         head = [c.strip() for c in cells[0]]
         tables.append([dict(zip(head, (c.strip() for c in row))) for row in cells[1:]])
     return tables
+
+
+def _fits(line: str, spans: list[tuple[int, int]]) -> bool:
+    """Whether ``line`` has only spaces outside the column ``spans`` (and none past the last)."""
+    return len(line) <= spans[-1][1] and all(not line[b:c].strip() for (_, b), (c, _) in zip(spans, spans[1:]))
