@@ -7,7 +7,9 @@ rebuilds the same attack in a worker process. Calling an attack is a template: i
 an :class:`AttackResult` (the image, the clean prediction when it was computed, the objective before
 and after per sample). Nothing is left as state on the attack: the random stream of an episode is an
 :class:`AttackState` the caller keeps, one per batch row, so W episodes attacked in one batch draw
-exactly what each would draw alone.
+exactly what each would draw alone. The attack's forward passes of a randomised policy (``pcsg_sampled``)
+draw the policy's randomness from the state's ``noise`` stream; a gradient attack's ``eot=N`` averages
+its gradient over N such draws (expectation over transformation, Athalye et al. 2018).
 
 Examples::
 
@@ -32,19 +34,24 @@ import torch
 from torch import Tensor, nn
 
 from robustdrive.attacks.losses import LossContext, WaypointLoss
+from robustdrive.models.driver import drawing_from, is_randomised, noise_generator
 
 
 @dataclass
 class AttackState:
     """One episode's random stream of an attack, and what the attack drew from it once per episode
-    (``memo``: e.g. random_dots' sticker). Seeded from the episode spec, never from global state."""
+    (``memo``: e.g. random_dots' sticker). Seeded from the episode spec, never from global state.
+    ``noise`` is the stream the attack's forward passes of a randomised policy draw the policy's
+    randomness from (apart from ``generator``: a random start is the same whether the policy is
+    randomised or not)."""
 
     generator: torch.Generator
     memo: dict[str, Any] = field(default_factory=dict)
+    noise: torch.Generator | None = None
 
     @classmethod
     def seeded(cls, seed: int) -> AttackState:
-        return cls(torch.Generator().manual_seed(int(seed) % (2**63)))
+        return cls(torch.Generator().manual_seed(int(seed) % (2**63)), noise=noise_generator(seed))
 
 
 @dataclass
@@ -76,14 +83,17 @@ class Attack(ABC):
     name: ClassVar[str] = ""
     Config: ClassVar[type]  # the frozen dataclass of the attack's parameters
     needs_gradient: ClassVar[bool] = False  # runs the policy's backward pass per frame
+    unlisted_defaults: ClassVar[dict[str, Any]] = {}  # parameters left out of params and repr at these values (added later:
+    # the runs made before them keep their spec, hash and records)
 
     def __init__(self, config: Any):
         self.config = config
 
     @property
     def params(self) -> dict[str, Any]:
-        """The config as JSON-able keyword arguments of ``create_attack``."""
-        return dataclasses.asdict(self.config)
+        """The config as JSON-able keyword arguments of ``create_attack`` (without the unlisted defaults)."""
+        return {k: v for k, v in dataclasses.asdict(self.config).items()
+                if k not in self.unlisted_defaults or v != self.unlisted_defaults[k]}
 
     @property
     @abstractmethod
@@ -110,7 +120,7 @@ class Attack(ABC):
         states = [self.new_state(0) for _ in range(b)] if states is None else list(states)
         if len(states) != b:
             raise ValueError(f"{len(states)} attack states for a batch of {b} frames")
-        with frozen(policy):
+        with frozen(policy), drawing_from(policy, [s.noise for s in states]):
             result = self._perturb(policy, feats, privileged, states)
         result.adv = result.adv.detach()
         return result
@@ -126,15 +136,18 @@ class Attack(ABC):
         return self(policy, feats, privileged, states).adv
 
     def __repr__(self) -> str:
-        args = ", ".join(f"{f.name}={getattr(self.config, f.name)!r}" for f in dataclasses.fields(self.config))
+        args = ", ".join(f"{f.name}={getattr(self.config, f.name)!r}" for f in dataclasses.fields(self.config)
+                         if f.name not in self.unlisted_defaults or getattr(self.config, f.name) != self.unlisted_defaults[f.name])
         return f"{type(self).__name__}({args})"
 
 
 class GradientAttack(Attack):
     """An attack that ascends a :class:`~robustdrive.attacks.losses.WaypointLoss` (the config's
-    ``loss`` and ``target``) through the policy's input gradient."""
+    ``loss`` and ``target``) through the policy's input gradient, averaged over the config's ``eot``
+    draws of a randomised policy's randomness (:func:`input_gradient`)."""
 
     needs_gradient = True
+    unlisted_defaults = {"eot": 1}  # one pass: the plain attack, as before EOT existed
 
     def __init__(self, config: Any):
         super().__init__(config)
@@ -147,6 +160,7 @@ class GradientAttack(Attack):
     @property
     def tag(self) -> str:
         suffix = "" if self.config.loss == "expert_l1" else f",loss={self.config.loss}"
+        suffix += f",eot={self.config.eot}" if self.config.eot > 1 else ""
         return f"{self.tag_prefix}@{self.config.eps:g}{suffix}"
 
 
@@ -185,15 +199,46 @@ def check_eps(eps: float, what: str = "eps") -> None:
         raise ValueError(f"{what} must be in [0, 1] (an L-inf budget in [0, 1] pixel units), got {eps!r}")
 
 
-def input_gradient(policy: nn.Module, feats: Mapping[str, Tensor], rgb: Tensor, objective: Any, ctx: Any
+def check_eot(eot: int) -> None:
+    """EOT draws: a positive integer."""
+    if isinstance(eot, bool) or not isinstance(eot, int) or eot < 1:
+        raise ValueError(f"eot must be a positive integer (draws of the model's randomness per gradient), got {eot!r}")
+
+
+def eot_draws(policy: nn.Module, eot: int) -> int:
+    """The forward passes an EOT estimate of ``eot`` draws takes: ``eot`` for a randomised policy,
+    1 for a deterministic one, whose ``eot`` passes would all equal the one: its value and gradient
+    are then the exact mean (a float mean of N copies may differ in the last bit, never in sign)."""
+    return eot if is_randomised(policy) else 1
+
+
+def input_gradient(policy: nn.Module, feats: Mapping[str, Tensor], rgb: Tensor, objective: Any, ctx: Any, eot: int = 1
                    ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-    """One forward and backward at image ``rgb``: the objective per sample (B,), its gradient with
-    respect to the image, and the detached outputs. Gradients reach the image only."""
+    """Forward and backward at image ``rgb``: the objective per sample (B,), its gradient with
+    respect to the image, and the detached outputs (of the first pass). Gradients reach the image
+    only. With ``eot`` > 1 on a randomised policy, the value and gradient are the means over ``eot``
+    passes, each with fresh draws of the policy's randomness (:func:`eot_draws`)."""
     x = rgb.detach().clone().requires_grad_(True)
-    out = policy({**feats, "rgb": x}, aux=False)
-    value = objective(out, ctx)
-    (grad,) = torch.autograd.grad(value.sum(), x)
-    return value.detach(), grad, detached(out)
+    values, grads, first = [], [], None
+    for _ in range(eot_draws(policy, eot)):
+        out = policy({**feats, "rgb": x}, aux=False)
+        value = objective(out, ctx)
+        (grad,) = torch.autograd.grad(value.sum(), x)
+        values.append(value.detach())
+        grads.append(grad)
+        if first is None:
+            first = detached(out)
+    if len(grads) == 1:
+        return values[0], grads[0], first
+    return torch.stack(values).mean(dim=0), torch.stack(grads).mean(dim=0), first
+
+
+def objective_value(policy: nn.Module, feats: Mapping[str, Tensor], rgb: Tensor, objective: Any, ctx: Any, eot: int = 1) -> Tensor:
+    """The objective per sample (B,) at image ``rgb`` without a graph: the mean over ``eot`` draws of
+    a randomised policy's randomness (:func:`eot_draws`), as :func:`input_gradient` estimates it."""
+    with torch.no_grad():
+        values = [objective(policy({**feats, "rgb": rgb}, aux=False), ctx) for _ in range(eot_draws(policy, eot))]
+    return values[0] if len(values) == 1 else torch.stack(values).mean(dim=0)
 
 
 def project_linf(x_adv: Tensor, x: Tensor, eps: float) -> Tensor:

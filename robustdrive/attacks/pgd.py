@@ -1,5 +1,7 @@
 """PGD-Linf (Madry et al. 2018), per frame: random start, ``steps`` signed-gradient steps of size
-``alpha`` projected onto the eps ball, ``restarts`` tries; the best iterate per sample is kept."""
+``alpha`` projected onto the eps ball, ``restarts`` tries; the best iterate per sample is kept. With
+``eot=N`` each step's gradient, and the value the best iterate is chosen by, are means over N draws of
+a randomised model's randomness (EOT)."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from robustdrive.attacks._registry import register_attack
-from robustdrive.attacks.base import AttackResult, AttackState, GradientAttack, check_eps, input_gradient, project_linf, rand_rows
+from robustdrive.attacks.base import AttackResult, AttackState, GradientAttack, check_eot, check_eps, input_gradient, objective_value, project_linf, rand_rows
 from robustdrive.attacks.losses import WaypointLoss
 
 
@@ -24,9 +26,11 @@ class PGDConfig:
     restarts: int = 1  # independent random starts; the best iterate over all is returned
     loss: str = "expert_l1"  # objective, see attacks.losses
     target: str = "left"  # directional loss only
+    eot: int = 1  # EOT: draws of a randomised model's randomness the gradient is averaged over (1: one pass, the plain attack)
 
     def __post_init__(self) -> None:
         check_eps(self.eps)
+        check_eot(self.eot)
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
             raise ValueError(f"pgd steps must be a positive integer, got {self.steps!r}")
         if isinstance(self.restarts, bool) or not isinstance(self.restarts, int) or self.restarts < 1:
@@ -63,10 +67,9 @@ class PGD(GradientAttack):
                 x_adv = project_linf(x + (2 * rand_rows("rand", x.shape, states, x.device) - 1) * c.eps, x, c.eps)
             for step in range(c.steps + 1):
                 if step < c.steps:
-                    value, grad, out = input_gradient(policy, feats, x_adv, self.objective, ctx)
+                    value, grad, out = input_gradient(policy, feats, x_adv, self.objective, ctx, c.eot)
                 else:
-                    with torch.no_grad():
-                        value = self.objective(policy({**feats, "rgb": x_adv}, aux=False), ctx)
+                    value = objective_value(policy, feats, x_adv, self.objective, ctx, c.eot)
                 if first_value is None:
                     first_value = value
                     clean_out = None if c.random_start else out

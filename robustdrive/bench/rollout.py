@@ -10,6 +10,11 @@ not on what the other slots hold. So the layout is fixed for a group: a :class:`
 runs its driver at width ``W``; an episode keeps its slot for its whole drive, and a slot whose
 episode has finished (or was never started) is padded with zeros. An episode's record then
 depends only on its spec and its (width, slot), whatever its companions or executor.
+
+A randomised driver (``pcsg_sampled``) draws, in each slot, from that episode's own generator
+(:func:`~robustdrive.models.driver.noise_generator` of its reset seed): one draw per frame for the
+plan it drives on, whatever the attack; the attack's passes (and the meter's clean reference) draw
+from the attack state's ``noise`` stream instead, so an eps-0 attack drives as the clean run.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from robustdrive.models.driver import Driver
+from robustdrive.models.driver import Driver, drawing_from, is_randomised, noise_generator
 
 
 def stack_rows(rows: Sequence[Mapping[str, Any] | None]) -> dict[str, np.ndarray]:
@@ -60,15 +65,18 @@ class FramePlan:
 
 
 def plan_frame(driver: Driver, obs: Sequence[Mapping[str, Any] | None], privileged: Mapping[str, np.ndarray] | None = None,
-               attack: Any = None, states: Sequence[Any] | None = None) -> FramePlan:
+               attack: Any = None, states: Sequence[Any] | None = None, noise: Sequence[Any] | None = None) -> FramePlan:
     """Preprocess the slots' observations as one batch, attack it (when ``attack``; ``privileged``
-    is the slots' ground truth stacked by :func:`stack_rows`), plan on it."""
+    is the slots' ground truth stacked by :func:`stack_rows`), plan on it; a randomised driver's
+    plan draws row ``i`` from ``noise[i]`` (its episode's generator)."""
     feats = driver.preprocess(stack_rows(obs))
     if attack is None:
-        return FramePlan(feats, driver.plan(feats))
+        with drawing_from(driver, noise):
+            return FramePlan(feats, driver.plan(feats))
     t0 = time.perf_counter()
     result = attack(driver, feats, privileged, states)
-    out = driver.plan({**feats, "rgb": result.adv})
+    with drawing_from(driver, noise):
+        out = driver.plan({**feats, "rgb": result.adv})
     return FramePlan(feats, out, result, time.perf_counter() - t0)
 
 
@@ -133,6 +141,7 @@ class Slot:
     obs: dict[str, Any]
     info: dict[str, Any]
     attack_state: Any = None
+    noise: Any = None  # the torch generator a randomised driver's plans draw from in this episode
     meter: AttackMeter | None = None
     frames: int = 0
     share_s: float = 0.0  # this episode's share of the group's wall time (a frame's time / its live slots)
@@ -164,6 +173,7 @@ class Rollout:
         self.slots: list[Slot | None] = [None] * width
         self.frame = 0
         self._pad_state = attack.new_state(0) if attack is not None else None
+        self._pad_noise = noise_generator(0) if is_randomised(driver) else None
 
     def env_config(self) -> dict[str, Any]:
         """The env settings this driver and attack need: the sensors it reads, the expert's plan
@@ -176,11 +186,14 @@ class Rollout:
         return config
 
     def start(self, slot: int, env: Any, seed: int, attack_seed: int = 0) -> Slot:
-        """Reset ``env`` with ``seed`` into ``slot`` and begin the episode."""
+        """Reset ``env`` with ``seed`` into ``slot`` and begin the episode (a randomised driver's
+        stream is seeded from ``seed`` too)."""
         if not 0 <= slot < self.width or self.slots[slot] is not None:
             raise ValueError(f"slot {slot} is outside the width {self.width} or already taken")
         obs, info = env.reset(seed=seed)
         s = Slot(env, self.driver.start(env), obs, info)
+        if self._pad_noise is not None:
+            s.noise = noise_generator(seed)
         if self.attack is not None:
             s.attack_state = self.attack.new_state(attack_seed)
             s.meter = AttackMeter()
@@ -205,16 +218,19 @@ class Rollout:
         t0 = time.perf_counter()
         rows = [self.slots[i] if i in live else None for i in range(self.width)]
         obs = [s.obs if s is not None else None for s in rows]
-        privileged = states = None
+        privileged = states = noise = None
         if self.attack is not None:
             privileged = stack_rows([s.info["privileged"] if s is not None else None for s in rows])
             states = [s.attack_state if s is not None else self._pad_state for s in rows]
-        plan = plan_frame(self.driver, obs, privileged, self.attack, states)
+        if self._pad_noise is not None:
+            noise = [s.noise if s is not None else self._pad_noise for s in rows]
+        plan = plan_frame(self.driver, obs, privileged, self.attack, states, noise)
         stats = None
         if plan.attack is not None:
             clean = None
             if plan.attack.clean_out is None and self.frame % self.reference_every == 0:
-                clean = self.driver.plan(plan.feats)
+                with drawing_from(self.driver, [st.noise for st in states]):
+                    clean = self.driver.plan(plan.feats)
             stats = attack_statistics(self.driver, plan, privileged, clean)
         t_policy = time.perf_counter() - t0
         outs = {k: v.detach().cpu().numpy() for k, v in plan.out.items() if hasattr(v, "dim") and v.dim() > 0}

@@ -39,5 +39,5 @@ def test_repr_tag_and_spec_round_trip():
     assert atk.tag == "pgd7@0.02"
     again = create_attack(**atk.to_spec())
     assert repr(again) == repr(atk)
-    assert attack_params("pgd") == ["eps", "steps", "alpha", "random_start", "restarts", "loss", "target"]
+    assert attack_params("pgd") == ["eps", "steps", "alpha", "random_start", "restarts", "loss", "target", "eot"]
     assert create_attack("fgsm", loss="authors_ref").tag == "fgsm@0.01,loss=authors_ref"
