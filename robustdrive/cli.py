@@ -139,7 +139,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return _exit_status(ev.failed)
 
 
-ATTACK_FLAGS = ("eps", "steps", "alpha", "restarts", "loss", "target", "severity", "n_dots")  # --flag -> attack parameter
+ATTACK_FLAGS = ("eps", "steps", "alpha", "restarts", "loss", "target", "eot", "severity", "n_dots")  # --flag -> attack parameter
 
 
 def cmd_attack(args: argparse.Namespace) -> int:
@@ -570,6 +570,9 @@ def _add_attack_flags(s: argparse.ArgumentParser, required: bool) -> None:
     s.add_argument("--alpha", type=float, default=None, help="pgd step size (default eps/4) or rfgsm random step (eps/2)")
     s.add_argument("--restarts", type=_positive_int, default=None, help="pgd random restarts (default 1)")
     s.add_argument("--no-random-start", action="store_true", help="pgd without its random start")
+    s.add_argument("--eot", type=_positive_int, default=None,
+                   help="fgsm, rfgsm, pgd: average each gradient over N draws of a randomised model's randomness, "
+                        "e.g. pcsg_sampled's latent (EOT; default 1)")
     s.add_argument("--loss", default=None, help="objective: expert_l1 (default), deviation, directional, authors_ref")
     s.add_argument("--target", default=None, help="directional loss: left, right, fast, stop")
     s.add_argument("--severity", type=_positive_int, default=None, help="corruption severity 1-5 (default 3)")

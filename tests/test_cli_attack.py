@@ -26,6 +26,8 @@ def error_lines(err: str) -> list[str]:
     (["--method", "fgsm", "--steps", "5"], "its parameters: eps, loss, target"),
     (["--method", "pgd", "--loss", "ce"], "valid losses: expert_l1, deviation, directional, authors_ref"),
     (["--method", "fgsm", "--model", "expert"], "privileged"),
+    (["--method", "dot", "--eot", "4"], "--eot does not apply to --method dot"),
+    (["--method", "fgsm", "--eot", "0"], "argument --eot: expected an integer >= 1"),
 ])
 def test_bad_attack_input_is_one_clear_line_and_exit_2(capsys, tmp_path, monkeypatch, args, names):
     monkeypatch.chdir(tmp_path)  # where the clean baseline's runs/ would go
@@ -35,6 +37,13 @@ def test_bad_attack_input_is_one_clear_line_and_exit_2(capsys, tmp_path, monkeyp
     assert len(lines) == 1 and names in lines[0]
     assert "Traceback" not in err
     assert list(tmp_path.iterdir()) == [], "a refused attack drives and writes nothing, clean baseline included"
+
+
+def test_eot_and_the_sampled_latent_model_reach_the_attack_command():
+    from robustdrive.cli import _attack_from_args, build_parser
+
+    args = build_parser().parse_args(["attack", "--method", "pgd", "--eot", "4", "--loss", "authors_ref", "--model", "pcsg_sampled"])
+    assert args.model == "pcsg_sampled" and _attack_from_args(args).tag == "pgd10@0.01,loss=authors_ref,eot=4"
 
 
 def test_a_corrupt_checkpoint_path_is_refused_with_exit_2(capsys, tmp_path):
