@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 import traceback
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from datetime import datetime, timezone
 from typing import Any
 
@@ -48,6 +48,20 @@ def make_attack(spec: EpisodeSpec):
     from robustdrive.attacks import create_attack
 
     return create_attack(desc["name"], desc.get("params") or {})
+
+
+def attack_eot(attack_spec: Mapping[str, Any] | None) -> int | None:
+    """The EOT draws of a gradient attack given by its ``Attack.to_spec()`` (``eot``, 1 when the
+    spec has none); None for no attack, an unknown one, or one that takes no gradient."""
+    if not attack_spec:
+        return None
+    from robustdrive.attacks import attack_class
+
+    try:
+        cls = attack_class(str(attack_spec.get("name")))
+    except ValueError:
+        return None
+    return int((attack_spec.get("params") or {}).get("eot", 1)) if cls.needs_gradient else None
 
 
 def _result(spec: EpisodeSpec, slot: Slot, width: int, index: int, attack: Any) -> EpisodeResult:

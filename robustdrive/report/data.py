@@ -146,7 +146,19 @@ def load_runs(run_dirs: list[str | os.PathLike[str]]) -> Pool:
             notes.append(f"{'/'.join(key)} mixes scoring modes {sorted(m)}; scored as {sorted(m)[0]}")
     results, left_out = _complete_repetitions([r for r, _ in by_id.values()], planned)
     return Pool(runs, results, {k: len(v) for k, v in planned.items()}, {k: sorted(v)[0] for k, v in modes.items()},
-                notes + left_out)
+                notes + left_out + masking_notes(runs))
+
+
+def masking_notes(runs: list[Run]) -> list[str]:
+    """One line per run of a randomised model (its header names its ``randomness``) under a gradient
+    attack without EOT: part of the robustness it shows may be gradient masking (Athalye et al. 2018),
+    which averaging the gradient over the model's draws (``--eot N``) removes."""
+    from robustdrive.bench.episode import attack_eot
+
+    lines = [f"{c.get('model')} under {c.get('attack')} on {c.get('suite')} was attacked without EOT: its robustness may be "
+             f"gradient masking ({c['randomness']}; attack it with --eot N)"
+             for c in (run.config for run in runs) if c.get("randomness") and attack_eot(c.get("attack_spec")) == 1]
+    return list(dict.fromkeys(lines))
 
 
 def _complete_repetitions(results: list[EpisodeResult], planned: dict[GroupKey, set[str]]) -> tuple[list[EpisodeResult], list[str]]:

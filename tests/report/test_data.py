@@ -83,3 +83,28 @@ def test_an_unfinished_repetition_is_left_out_while_a_finished_one_exists(expert
     pool = load_runs([tmp_path / "first"])
     assert len(pool.results) == 1 and "none is complete; its missing routes score 0" in pool.notes[0]
     assert summary_table(pool).iloc[0].DS == pytest.approx(rep0.scores["driving_score"] / 2), "the leaderboard's rule"
+
+
+def test_a_randomised_model_attacked_by_a_gradient_attack_without_eot_is_noted(expert_run, tmp_path):
+    from robustdrive.bench.store import ResultStore, read_run
+    from robustdrive.config import config_hash
+    from robustdrive.report.data import load_runs
+
+    from .conftest import relabel
+
+    base = read_run(expert_run).results[0]
+    sampled = "Gaussian latents sampled on every forward pass"
+    runs = [("pcsg_sampled", "fgsm@0.01", {"name": "fgsm", "params": {"eps": 0.01, "loss": "expert_l1", "target": "left"}}, sampled),
+            ("pcsg_sampled", "fgsm@0.01,eot=8", {"name": "fgsm", "params": {"eps": 0.01, "loss": "expert_l1", "target": "left", "eot": 8}}, sampled),
+            ("pcsg_sampled", "noise@0.01", {"name": "noise", "params": {"eps": 0.01}}, sampled),  # no gradient to mask
+            ("pcsg_sampled", "clean", None, sampled),
+            ("pcsg", "fgsm@0.01", {"name": "fgsm", "params": {"eps": 0.01, "loss": "expert_l1", "target": "left"}}, None)]
+    dirs = []
+    for model, label, spec, randomness in runs:
+        config = {"model": model, "attack": label, "suite": "smoke", "routes": [base.spec.route_id], "seed": 0, "scoring": "lb1",
+                  **({"randomness": randomness} if randomness else {}), **({"attack_spec": spec} if spec else {})}
+        dirs.append(tmp_path / f"{model}-{label}")
+        with ResultStore(dirs[-1], header=config) as store:
+            store.append(relabel(base, model, label, spec, [], config_hash(config)))
+    assert load_runs(dirs).notes == [f"pcsg_sampled under fgsm@0.01 on smoke was attacked without EOT: its robustness may be "
+                                     f"gradient masking ({sampled}; attack it with --eot N)"]
