@@ -352,14 +352,15 @@ def cmd_dots(args: argparse.Namespace) -> int:
         for m in args.model:
             t0 = time.perf_counter()
             try:
-                path = sticker_for(m, data_dir=args.data, dots_dir=args.out, refit=args.refit, max_frames=args.frames,
-                                   epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed, n_random=args.random,
+                path = sticker_for(m, data_dir=args.data, dots_dir=args.out, fit=args.fit, refit=args.refit,
+                                   max_frames=args.frames, epochs=args.epochs, batch=args.batch, lr=args.lr,
+                                   restarts=args.restarts, seed=args.seed, n_random=args.random,
                                    preset=args.preset, n_dots=args.n_dots, eot=args.eot, optimize_beta=args.optimize_beta,
                                    threads=args.threads, progress=not args.quiet)
             except (ValueError, FileNotFoundError) as exc:
                 raise UsageError(str(exc)) from None
             print(f"{m}: {path} ({time.perf_counter() - t0:.0f} s)", flush=True)
-        paths = [sticker_path(m, args.out) for m in args.model]
+        paths = [sticker_path(m, args.out, args.fit) for m in args.model]
     try:
         print(format_summary(summary_rows(paths)))
     except ValueError as exc:
@@ -662,9 +663,14 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--data", default="data/train", help="a collected data set (robustdrive collect --suite train)")
     f.add_argument("--out", default=None, help="sticker directory (default: $ROBUSTDRIVE_HOME/dots when set, else the shipped one)")
     f.add_argument("--frames", type=_positive_int, default=3000, help="frames read from --data (20%% of its routes held out)")
+    f.add_argument("--fit", default="robustdrive", choices=("robustdrive", "authors"),
+                   help="recipe: robustdrive (Adam on the waypoint objective, lr 1e-2, batch 32) or authors (the P-CSG "
+                        "authors': plain gradient steps on the model's whole training loss, lr 0.008 halved every 5 "
+                        "epochs, the gradient accumulated over an epoch, batch 8; saved as <model>-authors.json)")
     f.add_argument("--epochs", type=_positive_int, default=5)
-    f.add_argument("--batch", type=_positive_int, default=32)
-    f.add_argument("--lr", type=float, default=1e-2)
+    f.add_argument("--batch", type=_positive_int, default=None, help="default: the recipe's")
+    f.add_argument("--lr", type=float, default=None, help="default: the recipe's")
+    f.add_argument("--restarts", type=_positive_int, default=1, help="stickers fitted from random starts; the best is kept")
     f.add_argument("--seed", type=_non_negative_int, default=0)
     f.add_argument("--random", type=_non_negative_int, default=5, help="random-dot control stickers measured on the held-out frames")
     f.add_argument("--preset", default="pcsg", choices=("pcsg", "li2019"))

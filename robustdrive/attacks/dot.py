@@ -77,6 +77,17 @@ EOT_BRIGHTNESS = 0.1  # EOT: colour scale 1 +- this
 FORMAT = 1  # layout of the sticker JSON
 DOTS_DIR = Path(__file__).resolve().parent / "dots"  # the committed stickers of the zoo models
 LABEL = "waypoints"  # the label the policies imitate (actual future ego positions, training/collect.py)
+OBJECTIVES = ("expert_l1", "training")  # what a fit ascends: waypoint L1 to the label, or the model's whole training loss
+OPTIMIZERS = ("adam", "sgd")
+FIT_PRESETS: dict[str, dict[str, Any]] = {
+    # ours: Adam on the waypoint objective, cosine decay, a step per batch
+    "robustdrive": {"objective": "expert_l1", "optimizer": "adam", "lr": 1e-2, "batch": 32, "lr_halve_every": None,
+                    "accumulate": False, "grad_clip": 1.0},
+    # the P-CSG authors' dot_train_pcsg.py: plain gradient steps on their model's full training loss, lr 0.008 halved
+    # every 5 epochs, the gradient accumulated over an epoch (one step an epoch), norm clip 1, batch 8
+    "authors": {"objective": "training", "optimizer": "sgd", "lr": 0.008, "batch": 8, "lr_halve_every": 5,
+                "accumulate": True, "grad_clip": 1.0},
+}
 PARAM_NAMES = ("center", "color", "alpha", "radius_px", "beta")
 
 
@@ -274,8 +285,9 @@ class DotParametrisation(nn.Module):
 # ---------------------------------------------------------------------- logged frames
 @dataclass
 class FrameSet:
-    """Logged frames for fitting: the policy's features plus the waypoint label, N leading
-    (``rgb`` kept as uint8 and ``lidar_bev`` as float16, as stored; :meth:`batch` converts)."""
+    """Logged frames for fitting: the policy's features plus the waypoint label (and, for the
+    ``training`` objective, every label the training loss reads), N leading (``rgb`` kept as uint8,
+    ``lidar_bev`` and ``depth_front`` as float16, the semantics as uint8; :meth:`batch` converts)."""
 
     tensors: dict[str, Tensor]
     routes: list[str]  # route id of every frame
@@ -327,11 +339,13 @@ class FrameSet:
         return self.subset(np.flatnonzero(~mask)), self.subset(np.flatnonzero(mask))
 
     def batch(self, idx: Sequence[int] | Tensor | slice) -> dict[str, Tensor]:
-        """Float features and label of some frames, as the policies read them."""
+        """Features and labels of some frames in the dtypes the policies and their losses read."""
         out = {k: v[idx] for k, v in self.tensors.items()}
         if out["rgb"].dtype == torch.uint8:
             out["rgb"] = out["rgb"].float().div_(255.0)
-        out["lidar_bev"] = out["lidar_bev"].float()
+        for k, v in out.items():
+            if k != "rgb" and v.dtype in (torch.float16, torch.uint8):
+                out[k] = v.long() if k in ("seg_front", "seg_bev", "light_state") else v.float()
         return out
 
     def batches(self, size: int, generator: torch.Generator | None = None) -> Iterator[dict[str, Tensor]]:
@@ -437,17 +451,24 @@ def _device(policy: nn.Module) -> torch.device:
     return p.device if p is not None else torch.device("cpu")
 
 
-def _objective() -> WaypointLoss:
-    return WaypointLoss("expert_l1")
+def fit_objective(policy: nn.Module, feats: Mapping[str, Tensor], batch: Mapping[str, Tensor], objective: str) -> Tensor:
+    """The mean objective a sticker fit ascends on one batch of (stickered) ``feats``:
+    ``expert_l1`` (mean |w - w*| to the waypoint label, m) or ``training`` (the policy's own
+    ``loss(out, batch)["total"]`` with every label of ``batch``, as the P-CSG authors fit theirs)."""
+    if objective == "expert_l1":
+        return WaypointLoss("expert_l1")(policy(feats, aux=False), LossContext(batch[LABEL])).mean()
+    if objective == "training":
+        return policy.loss(policy(feats, aux=True), {**batch, **feats})["total"]
+    raise ValueError(f"unknown dot fit objective {objective!r}; valid objectives: {', '.join(OBJECTIVES)}")
 
 
 @torch.no_grad()
 def held_out_objective(policy: nn.Module, frames: FrameSet | Mapping[str, Tensor], attack: Any = None,
-                       batch: int = 64) -> float:
-    """Mean expert_l1 objective (m) of ``policy`` on ``frames`` under ``attack`` (a callable
-    rgb -> rgb, e.g. ``Dot.apply``; None = clean)."""
+                       batch: int = 64, objective: str = "expert_l1") -> float:
+    """Mean ``objective`` (:func:`fit_objective`; expert_l1 in m) of ``policy`` on ``frames`` under
+    ``attack`` (a callable rgb -> rgb, e.g. ``Dot.apply``; None = clean), weighted by batch size."""
     frames = _as_frames(frames)
-    loss, total = _objective(), 0.0
+    total = 0.0
     dev = _device(policy)
     with frozen(policy):
         for b in frames.batches(batch):
@@ -455,7 +476,7 @@ def held_out_objective(policy: nn.Module, frames: FrameSet | Mapping[str, Tensor
             feats = {k: b[k] for k in FEATURE_KEYS}
             if attack is not None:
                 feats["rgb"] = attack(feats["rgb"])
-            total += float(loss(policy(feats, aux=False), LossContext(b[LABEL])).sum())
+            total += float(fit_objective(policy, feats, b, objective)) * len(b[LABEL])
     return total / len(frames)
 
 
@@ -538,80 +559,125 @@ class Dot(Attack):
 
     def fit(self, policy: nn.Module, frames: FrameSet | Mapping[str, Tensor], *, held_out: FrameSet | Mapping[str, Tensor] | None = None,
             held_out_fraction: float = 0.2, epochs: int = 5, batch: int = 32, lr: float = 1e-2, eot: bool = False,
-            seed: int = 0, grad_clip: float = 1.0, progress: bool = False) -> FitResult:
-        """Fit one sticker for all ``frames``: Adam (``lr`` on u, cosine decay to lr/10, gradient-norm
-        clip ``grad_clip``) ascending the mean expert_l1 objective in batches of ``batch``, from the
-        current sticker (the initial grid when none). ``held_out`` (default: a route-disjoint
-        ``held_out_fraction`` of ``frames``) is evaluated before and after every epoch; the best
-        epoch's sticker is kept. ``eot`` draws per batch a centre jitter of +-2 px per dot, an
-        opacity scale U[0.8, 1], a mask blur sigma U[0, 1] px and a colour brightness 1 +- 10%.
-        The policy is frozen (eval mode, no weight gradients)."""
+            seed: int = 0, grad_clip: float = 1.0, objective: str = "expert_l1", optimizer: str = "adam",
+            lr_halve_every: int | None = None, accumulate: bool = False, restarts: int = 1,
+            progress: bool = False) -> FitResult:
+        """Fit one sticker for all ``frames``, ascending ``objective`` (:func:`fit_objective`:
+        ``expert_l1``, or ``training``, the model's whole training loss with every label) in batches
+        of ``batch`` on unconstrained u, from the current sticker (the initial grid when none).
+
+        ``optimizer`` ``adam`` (lr cosine-decayed to lr/10 over the fit) or ``sgd`` (plain gradient
+        steps); ``lr_halve_every`` E halves the lr every E epochs instead of the cosine; with
+        ``accumulate`` the gradient is summed over the epoch and one step is taken an epoch (the
+        P-CSG authors' fit: :data:`FIT_PRESETS`). Gradient-norm clip ``grad_clip``. ``restarts`` R
+        fits R stickers, the first from the current one, the others from random stickers within the
+        bounds (seeds ``seed + r``), and keeps the best. ``held_out`` (default: a seeded
+        ``held_out_fraction`` of ``frames``) is evaluated before and after every epoch, with the fit's
+        objective; the best epoch of the best restart is kept. ``eot`` draws per batch a centre
+        jitter of +-2 px per dot, an opacity scale U[0.8, 1], a mask blur sigma U[0, 1] px and a
+        colour brightness 1 +- 10%. The policy is frozen (eval mode, no weight gradients)."""
         frames = _as_frames(frames)
         if held_out is None:
             frames, held_out = frames.split(held_out_fraction, seed)
         held_out = _as_frames(held_out)
-        if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
-            raise ValueError(f"epochs must be a positive integer, got {epochs!r}")
+        for name, value in (("epochs", epochs), ("restarts", restarts)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if objective not in OBJECTIVES:
+            raise ValueError(f"unknown dot fit objective {objective!r}; valid objectives: {', '.join(OBJECTIVES)}")
+        if optimizer not in OPTIMIZERS:
+            raise ValueError(f"unknown dot fit optimizer {optimizer!r}; valid optimizers: {', '.join(OPTIMIZERS)}")
         h, w = frames.image_size
         if held_out.image_size != (h, w):
             raise ValueError(f"fit frames are {h}x{w} but held-out frames {held_out.image_size}")
         bounds = self.bounds(h)
         start = self.sticker_for_size(h, w)
-        param = DotParametrisation(start, bounds)
-        if not param.free():
+        if not DotParametrisation(start, bounds).free():
             raise ValueError(f"preset {self.config.preset!r} fixes every parameter; nothing to fit")
-        dev = _device(policy)
-        param = param.to(dev)
-        opt = torch.optim.Adam(param.parameters(), lr=lr)
-        n_batches = math.ceil(len(frames) / batch)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs * n_batches, eta_min=lr / 10)
-        gen = torch.Generator().manual_seed(int(seed))
-        objective = _objective()
         t0 = time.perf_counter()
-        initial = held_out_objective(policy, held_out, start.apply, batch=max(batch, 64))
-        curve = [{"epoch": 0, "train": None, "held_out": initial, "lr": lr, "wall_s": time.perf_counter() - t0}]
-        best, best_epoch, best_sticker = -math.inf, 0, start
+        eval_batch = max(batch, 64)
+        initial = held_out_objective(policy, held_out, start.apply, batch=eval_batch, objective=objective)
+        curve = [{"epoch": 0, "restart": 0, "train": None, "held_out": initial, "lr": lr, "wall_s": time.perf_counter() - t0}]
+        best, best_epoch, best_restart, best_sticker = -math.inf, 0, 0, start
+        n_batches = math.ceil(len(frames) / batch)
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=epochs * n_batches, desc=f"dot fit {getattr(policy, 'name', '')}".strip(), unit="batch",
+            bar = tqdm(total=restarts * epochs * n_batches, desc=f"dot fit {getattr(policy, 'name', '')}".strip(), unit="batch",
                        leave=False)
             bar.set_postfix(held_out=f"{initial:.3f}")
+        dev = _device(policy)
         with frozen(policy):
-            for epoch in range(1, epochs + 1):
-                total, count = 0.0, 0
-                for b in frames.batches(batch, generator=gen):
-                    b = {k: v.to(dev) for k, v in b.items()}
-                    feats = {k: b[k] for k in FEATURE_KEYS}
-                    p = param()
-                    feats["rgb"] = _apply_physical(feats["rgb"], p, _eot_sample(start.n_dots, gen) if eot else None)
-                    value = objective(policy(feats, aux=False), LossContext(b[LABEL])).mean()
-                    if not torch.isfinite(value):
-                        raise FloatingPointError(f"dot fit: the objective became {float(value)} at epoch {epoch}")
-                    opt.zero_grad(set_to_none=True)
-                    (-value).backward()
-                    torch.nn.utils.clip_grad_norm_(list(param.parameters()), grad_clip)
-                    opt.step()
-                    sched.step()
-                    total += float(value.detach()) * len(b[LABEL])
-                    count += len(b[LABEL])
+            for restart in range(restarts):
+                first = start
+                if restart:
+                    rnd = RandomDots(RandomDotsConfig(self.config.n_dots, self.config.preset, self.config.optimize_beta))
+                    first = rnd.sample(h, w, rnd.new_state(seed + restart))
+                    val0 = held_out_objective(policy, held_out, first.apply, batch=eval_batch, objective=objective)
+                    curve.append({"epoch": 0, "restart": restart, "train": None, "held_out": val0, "lr": lr,
+                                  "wall_s": time.perf_counter() - t0})
+                param = DotParametrisation(first, bounds).to(dev)
+                opt = (torch.optim.Adam(param.parameters(), lr=lr) if optimizer == "adam"
+                       else torch.optim.SGD(param.parameters(), lr=lr))
+                if lr_halve_every:
+                    sched, per_epoch = torch.optim.lr_scheduler.StepLR(opt, step_size=lr_halve_every, gamma=0.5), True
+                else:
+                    steps = epochs * (1 if accumulate else n_batches)
+                    sched, per_epoch = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=lr / 10), False
+                gen = torch.Generator().manual_seed(int(seed) + restart)
+                for epoch in range(1, epochs + 1):
+                    total, count = 0.0, 0
+                    if accumulate:
+                        opt.zero_grad(set_to_none=True)
+                    for b in frames.batches(batch, generator=gen):
+                        b = {k: v.to(dev) for k, v in b.items()}
+                        feats = {k: b[k] for k in FEATURE_KEYS}
+                        p = param()
+                        feats["rgb"] = _apply_physical(feats["rgb"], p, _eot_sample(first.n_dots, gen) if eot else None)
+                        value = fit_objective(policy, feats, b, objective)
+                        if not torch.isfinite(value):
+                            raise FloatingPointError(f"dot fit: the objective became {float(value)} at epoch {epoch}")
+                        n = len(b[LABEL])
+                        if accumulate:
+                            (-value * (n / len(frames))).backward()  # the epoch's mean objective
+                        else:
+                            opt.zero_grad(set_to_none=True)
+                            (-value).backward()
+                            torch.nn.utils.clip_grad_norm_(list(param.parameters()), grad_clip)
+                            opt.step()
+                            if not per_epoch:
+                                sched.step()
+                        total += float(value.detach()) * n
+                        count += n
+                        if bar is not None:
+                            bar.update(1)
+                    if accumulate:
+                        torch.nn.utils.clip_grad_norm_(list(param.parameters()), grad_clip)
+                        opt.step()
+                        if not per_epoch:
+                            sched.step()
+                    lr_now = float(opt.param_groups[0]["lr"])
+                    if per_epoch:
+                        sched.step()
+                    current = param.sticker()
+                    val = held_out_objective(policy, held_out, current.apply, batch=eval_batch, objective=objective)
+                    curve.append({"epoch": epoch, "restart": restart, "train": total / count, "held_out": val, "lr": lr_now,
+                                  "wall_s": time.perf_counter() - t0})
+                    if val > best:
+                        best, best_epoch, best_restart, best_sticker = val, epoch, restart, current
                     if bar is not None:
-                        bar.update(1)
-                current = param.sticker()
-                val = held_out_objective(policy, held_out, current.apply, batch=max(batch, 64))
-                curve.append({"epoch": epoch, "train": total / count, "held_out": val, "lr": float(opt.param_groups[0]["lr"]),
-                              "wall_s": time.perf_counter() - t0})
-                if val > best:
-                    best, best_epoch, best_sticker = val, epoch, current
-                if bar is not None:
-                    bar.set_postfix(held_out=f"{val:.3f}", best=f"{best:.3f}", init=f"{initial:.3f}")
+                        bar.set_postfix(held_out=f"{val:.3f}", best=f"{best:.3f}", init=f"{initial:.3f}")
         if bar is not None:
             bar.close()
         self._set_sticker(Sticker(best_sticker.image_size, **{k: v.cpu() for k, v in best_sticker.tensors().items()}))
-        settings = {"epochs": epochs, "batch": batch, "lr": lr, "lr_schedule": "cosine to lr/10", "optimizer": "adam",
+        schedule = (f"x0.5 every {lr_halve_every} epochs" if lr_halve_every
+                    else f"cosine to lr/10 over the {'epochs' if accumulate else 'batches'}")
+        settings = {"epochs": epochs, "batch": batch, "lr": lr, "lr_schedule": schedule, "optimizer": optimizer,
+                    "accumulate": bool(accumulate), "restarts": restarts, "best_restart": best_restart,
                     "eot": bool(eot), "seed": int(seed), "grad_clip": grad_clip, "threads": torch.get_num_threads(),
-                    "loss": "expert_l1", "label": LABEL, "fitted": param.free()}
+                    "loss": objective, "label": LABEL if objective == "expert_l1" else "every label of the training loss",
+                    "fitted": DotParametrisation(start, bounds).free()}
         self.fit_result = FitResult(curve, initial, best, best_epoch, time.perf_counter() - t0, len(frames), len(held_out), settings)
         self.data = {"fit": frames.description, "held_out": held_out.description}
         self.preview_frame = held_out.batch(slice(0, 1))["rgb"][0]
@@ -629,7 +695,8 @@ class Dot(Attack):
             "optimize_beta": self.config.optimize_beta, "image_size": [h, w], "bounds": self.bounds(h).to_dict(),
             "units": {"center": "row, col in [0, 1] of (H - 1, W - 1) px", "color": "RGB in [0, 1]", "alpha": "opacity",
                       "radius_px": "px", "beta": "exponent on the normalised squared distance"},
-            "sticker": self.sticker.to_dict(), "loss": "expert_l1", "label": LABEL,
+            "sticker": self.sticker.to_dict(), "loss": fr.settings["loss"] if fr else (self.record or {}).get("loss", "expert_l1"),
+            "label": LABEL,
             "held_out_loss": fr.held_out if fr else None, "initial_held_out_loss": fr.initial_held_out if fr else None,
             "data": self.data, "fit": fr.to_dict() if fr else None,
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -714,22 +781,23 @@ class RandomDots(Attack):
 
 # ---------------------------------------------------------------------- controls, plots, the zoo stickers
 def compare(policy: nn.Module, held_out: FrameSet | Mapping[str, Tensor], dot: Dot, *, n_random: int = 5, seed: int = 0,
-            batch: int = 64) -> dict[str, Any]:
-    """Held-out expert_l1 objective (m) of clean frames, the initial grid, the sticker and
-    ``n_random`` random-dot stickers at the same bounds (seeds ``seed .. seed + n_random - 1``)."""
+            batch: int = 64, objective: str = "expert_l1") -> dict[str, Any]:
+    """Held-out ``objective`` (:func:`fit_objective`; expert_l1 in m) of clean frames, the initial
+    grid, the sticker and ``n_random`` random-dot stickers at the same bounds (seeds ``seed ..
+    seed + n_random - 1``)."""
     held_out = _as_frames(held_out)
     init = Dot(dataclasses.replace(dot.config, sticker=None, path=None))
     rnd = RandomDots(RandomDotsConfig(dot.config.n_dots, dot.config.preset, dot.config.optimize_beta))
-    randoms = []
-    for i in range(n_random):
-        sticker_of_seed = rnd.sample(*held_out.image_size, rnd.new_state(seed + i))
-        randoms.append(held_out_objective(policy, held_out, sticker_of_seed.apply, batch))
-    return {"clean": held_out_objective(policy, held_out, None, batch),
-            "initial": held_out_objective(policy, held_out, init.apply, batch),
-            "fitted": held_out_objective(policy, held_out, dot.apply, batch),
+
+    def value(attack: Any) -> float:
+        return held_out_objective(policy, held_out, attack, batch, objective)
+
+    randoms = [value(rnd.sample(*held_out.image_size, rnd.new_state(seed + i)).apply) for i in range(n_random)]
+    return {"clean": value(None), "initial": value(init.apply), "fitted": value(dot.apply),
             "random": randoms, "random_mean": float(np.mean(randoms)) if randoms else None,
             "random_std": float(np.std(randoms)) if randoms else None, "random_seeds": [seed + i for i in range(n_random)],
-            "held_out_frames": len(held_out), "loss": "expert_l1 (mean |w - w*|, m)"}
+            "held_out_frames": len(held_out),
+            "loss": "expert_l1 (mean |w - w*|, m)" if objective == "expert_l1" else "the model's training loss (total)"}
 
 
 def _plot_preview(dot: Dot, path: Path, frame: Tensor | None) -> None:
@@ -802,12 +870,16 @@ def stale_reason(path: str | Path) -> str | None:
             f"{str(card.get('sha256'))[:12]}")
 
 
-def sticker_path(model_name: str, dots_dir: str | Path | None = None) -> Path:
-    """Where the sticker of zoo model ``model_name`` is kept: ``<dots_dir>/<model>.json``, by
-    default the first of :func:`~robustdrive.config.artifact_dirs` ``("dots")`` that has it
-    (``$ROBUSTDRIVE_HOME/dots``, then the shipped ``robustdrive/attacks/dots/``), else where a fit
-    saves it; a drive variant (``interfuser_pid``) has its owner's network, so its owner's sticker."""
+def sticker_path(model_name: str, dots_dir: str | Path | None = None, fit: str = "robustdrive") -> Path:
+    """Where the sticker of zoo model ``model_name`` fitted with recipe ``fit`` (a
+    :data:`FIT_PRESETS` key) is kept: ``<dots_dir>/<model>.json`` (``<model>-<fit>.json`` for a
+    recipe other than ``robustdrive``), by default the first of
+    :func:`~robustdrive.config.artifact_dirs` ``("dots")`` that has it (``$ROBUSTDRIVE_HOME/dots``,
+    then the shipped ``robustdrive/attacks/dots/``), else where a fit saves it; a drive variant
+    (``interfuser_pid``) has its owner's network, so its owner's sticker."""
     from robustdrive.models._zoo import weights_owner
 
-    name = f"{weights_owner(model_name)}.json"
+    if fit not in FIT_PRESETS:
+        raise ValueError(f"unknown dot fit recipe {fit!r}; valid recipes: {', '.join(FIT_PRESETS)}")
+    name = f"{weights_owner(model_name)}{'' if fit == 'robustdrive' else '-' + fit}.json"
     return Path(dots_dir) / name if dots_dir is not None else find_artifact("dots", name)

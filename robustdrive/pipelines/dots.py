@@ -17,6 +17,7 @@ from torch import Tensor
 
 from robustdrive.attacks.dot import (
     DOTS_DIR,
+    FIT_PRESETS,
     LABEL,
     Dot,
     DotConfig,
@@ -37,13 +38,15 @@ def _evaluation_towns() -> set[str]:
 
 
 def load_frames(data_dir: str | Path, *, max_frames: int = 3000, seed: int = 0, split: str = "all",
-                allow_eval_town: bool = False, progress: bool = False) -> FrameSet:
+                allow_eval_town: bool = False, labels: bool = False, progress: bool = False) -> FrameSet:
     """Up to ``max_frames`` frames (a seeded uniform pick) of a collected data directory, read with
     the training :class:`~robustdrive.training.dataset.DrivingDataset` (``split`` is its route
     split). The frames must come from training towns, never from a town of an evaluation suite
-    (``allow_eval_town`` fits an in-distribution variant, which must be reported separately)."""
+    (``allow_eval_town`` fits an in-distribution variant, which must be reported separately).
+    ``labels`` keeps every label the training loss reads (the ``training`` fit objective), not just
+    the waypoints."""
     from robustdrive.sim.routes import load_suite
-    from robustdrive.training.dataset import DrivingDataset
+    from robustdrive.training.dataset import LABEL_KEYS, DrivingDataset
 
     ds = DrivingDataset(data_dir, split=split, in_memory=False, cache_shards=2)
     suite = ds.manifest.get("config", {}).get("suite") or ds.manifest.get("identity", {}).get("suite")
@@ -61,7 +64,7 @@ def load_frames(data_dir: str | Path, *, max_frames: int = 3000, seed: int = 0, 
     route_of = np.empty(n, object)
     for s, r in zip(ds.shards, ds.shard_ranges()):
         route_of[r.start : r.stop] = s["route_id"]
-    cols: dict[str, list[Tensor]] = {k: [] for k in (*FEATURE_KEYS, LABEL)}
+    cols: dict[str, list[Tensor]] = {k: [] for k in (*FEATURE_KEYS, *(LABEL_KEYS if labels else (LABEL,)))}
     it = pick
     if progress:
         from tqdm import tqdm
@@ -71,6 +74,10 @@ def load_frames(data_dir: str | Path, *, max_frames: int = 3000, seed: int = 0, 
         s = ds[int(i)]
         s["rgb"] = s["rgb"].mul(255.0).round_().to(torch.uint8)  # exact: it was read from uint8
         s["lidar_bev"] = s["lidar_bev"].half()  # exact: stored as float16
+        if labels:  # compact and exact: semantics and light state are small integers, depth is stored as float16
+            for k in ("seg_front", "seg_bev", "light_state"):
+                s[k] = s[k].to(torch.uint8)
+            s["depth_front"] = s["depth_front"].half()
         for k, col in cols.items():
             col.append(s[k])
     routes = [str(route_of[i]) for i in pick]
@@ -96,48 +103,59 @@ def split_frames(frames: FrameSet, fraction: float = 0.2, seed: int = 0) -> tupl
 
 
 def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "data/train", max_frames: int = 3000,
-                epochs: int = 5, batch: int = 32, lr: float = 1e-2, eot: bool = False, seed: int = 0,
-                held_out_fraction: float = 0.2, n_random: int = 5, n_dots: int = 9, preset: str = "pcsg",
-                optimize_beta: bool = False, threads: int | None = None, progress: bool = True) -> Path:
+                fit: str = "robustdrive", epochs: int = 5, batch: int | None = None, lr: float | None = None,
+                restarts: int = 1, eot: bool = False, seed: int = 0, held_out_fraction: float = 0.2, n_random: int = 5,
+                n_dots: int = 9, preset: str = "pcsg", optimize_beta: bool = False, threads: int | None = None,
+                progress: bool = True) -> Path:
     """Fit a sticker to zoo model ``model_name`` on ``max_frames`` frames of ``data_dir`` (a
-    route-disjoint ``held_out_fraction`` held out), measure the controls (:func:`compare`) and save
-    it to ``out`` (JSON + PNGs). ``threads`` sets torch's CPU threads."""
+    route-disjoint ``held_out_fraction`` held out) with the fit recipe ``fit`` (a
+    :data:`~robustdrive.attacks.dot.FIT_PRESETS` key: ``robustdrive``, Adam on the waypoint
+    objective; ``authors``, the P-CSG authors' plain gradient steps on the model's whole training
+    loss; ``batch`` and ``lr`` default to the recipe's), measure the controls (:func:`compare`, on
+    the waypoint objective, and on the training loss too when the fit ascended it) and save it to
+    ``out`` (JSON + PNGs). ``threads`` sets torch's CPU threads."""
     from robustdrive.models import load_model
 
+    if fit not in FIT_PRESETS:
+        raise ValueError(f"unknown dot fit recipe {fit!r}; valid recipes: {', '.join(FIT_PRESETS)}")
+    recipe = dict(FIT_PRESETS[fit])
+    batch, lr = batch or recipe.pop("batch"), lr or recipe.pop("lr")
+    recipe.pop("batch", None), recipe.pop("lr", None)
     if threads is not None:
         torch.set_num_threads(int(threads))
     t0 = time.perf_counter()
     policy = load_model(model_name)
-    frames = load_frames(data_dir, max_frames=max_frames, seed=seed, progress=progress)
+    frames = load_frames(data_dir, max_frames=max_frames, seed=seed, labels=recipe["objective"] == "training", progress=progress)
     fit_frames, held = split_frames(frames, held_out_fraction, seed)
     dot = Dot(DotConfig(n_dots=n_dots, preset=preset, optimize_beta=optimize_beta))
-    res = dot.fit(policy, fit_frames, held_out=held, epochs=epochs, batch=batch, lr=lr, eot=eot, seed=seed, progress=progress)
+    res = dot.fit(policy, fit_frames, held_out=held, epochs=epochs, batch=batch, lr=lr, eot=eot, seed=seed, restarts=restarts,
+                  progress=progress, **recipe)
     controls = compare(policy, held, dot, n_random=n_random, seed=seed)
-    command = (f"robustdrive dots fit --model {model_name} --data {data_dir} --frames {max_frames} "
-               f"--epochs {epochs} --batch {batch} --lr {lr:g} --seed {seed} --random {n_random} --preset {preset} "
-               f"--n-dots {n_dots}{' --eot' if eot else ''}{' --optimize-beta' if optimize_beta else ''}"
+    if recipe["objective"] != "expert_l1":
+        controls["training_loss"] = compare(policy, held, dot, n_random=n_random, seed=seed, objective=recipe["objective"])
+    command = (f"robustdrive dots fit --model {model_name} --data {data_dir} --frames {max_frames} --fit {fit} "
+               f"--epochs {epochs} --batch {batch} --lr {lr:g} --restarts {restarts} --seed {seed} --random {n_random} "
+               f"--preset {preset} --n-dots {n_dots}{' --eot' if eot else ''}{' --optimize-beta' if optimize_beta else ''}"
                f"{f' --threads {threads}' if threads else ''}")
-    path = dot.save(out, model=model_info(model_name, policy), controls=controls, command=command,
+    path = dot.save(out, model=model_info(model_name, policy), controls=controls, command=command, fit_recipe=fit,
                     wall_s={"fit": res.wall_s, "total": time.perf_counter() - t0})
     return path
 
 
-
-
 def sticker_for(model_name: str, *, data_dir: str | Path = "data/train", dots_dir: str | Path | None = None,
-                refit: bool = False, progress: bool = True, **fit_kw: Any) -> Path:
-    """The sticker JSON of zoo model ``model_name`` (:func:`sticker_path`) if it exists and
-    ``refit`` is off (a warning if the model's weights changed since), else fitted now on
-    ``data_dir`` (:func:`fit_sticker`, with ``fit_kw``) and cached there.
+                fit: str = "robustdrive", refit: bool = False, progress: bool = True, **fit_kw: Any) -> Path:
+    """The sticker JSON of zoo model ``model_name`` fitted with recipe ``fit`` (:func:`sticker_path`)
+    if it exists and ``refit`` is off (a warning if the model's weights changed since), else fitted
+    now on ``data_dir`` (:func:`fit_sticker`, with ``fit_kw``) and cached there.
     ``create_attack("dot", path=str(sticker_for(m)))`` attacks with it."""
-    path = sticker_path(model_name, dots_dir)
+    path = sticker_path(model_name, dots_dir, fit)
     if path.is_file() and not refit:
         reason = stale_reason(path)
         if reason:
-            warnings.warn(f"{reason}; refit with: robustdrive dots fit --model {model_name} --refit",
+            warnings.warn(f"{reason}; refit with: robustdrive dots fit --model {model_name} --fit {fit} --refit",
                           stacklevel=2)
         return path
-    return fit_sticker(model_name, path, data_dir=data_dir, progress=progress, **fit_kw)
+    return fit_sticker(model_name, path, data_dir=data_dir, fit=fit, progress=progress, **fit_kw)
 
 
 def summary_rows(paths: Sequence[str | Path] | None = None) -> list[dict[str, Any]]:
@@ -149,7 +167,10 @@ def summary_rows(paths: Sequence[str | Path] | None = None) -> list[dict[str, An
         rec = read_sticker_json(p)
         c = rec.get("controls") or {}
         fit = rec.get("fit") or {}
-        rows.append({"sticker": Path(p).name, "model": (rec.get("model") or {}).get("name"), "tag": rec.get("tag"),
+        model = (rec.get("model") or {}).get("name")
+        recipe = rec.get("fit_recipe", "robustdrive")
+        rows.append({"sticker": Path(p).name, "model": model if recipe == "robustdrive" else f"{model} ({recipe})",
+                     "fit_recipe": recipe, "tag": rec.get("tag"),
                      "clean": c.get("clean"), "initial": c.get("initial", rec.get("initial_held_out_loss")),
                      "random_mean": c.get("random_mean"), "random_std": c.get("random_std"),
                      "fitted": c.get("fitted", rec.get("held_out_loss")), "best_epoch": fit.get("best_epoch"),
@@ -163,10 +184,10 @@ def format_summary(rows: list[dict[str, Any]]) -> str:
     def fmt(v: float | None) -> str:
         return "-" if v is None else f"{v:.4f}"
 
-    lines = [f"{'model':<18} {'clean':>7} {'initial':>8} {'random':>15} {'fitted':>7} {'epoch':>5} {'fit_s':>6}  held-out expert_l1, m"]
+    lines = [f"{'model':<26} {'clean':>7} {'initial':>8} {'random':>15} {'fitted':>7} {'epoch':>5} {'fit_s':>6}  held-out expert_l1, m"]
     for r in rows:
         rnd = f"{fmt(r['random_mean'])}+-{fmt(r['random_std'])}" if r["random_mean"] is not None else "-"
         fit_s = "-" if r["fit_s"] is None else f"{r['fit_s']:.0f}"
-        lines.append(f"{r['model']!s:<18} {fmt(r['clean']):>7} {fmt(r['initial']):>8} {rnd:>15} {fmt(r['fitted']):>7} "
+        lines.append(f"{r['model']!s:<26} {fmt(r['clean']):>7} {fmt(r['initial']):>8} {rnd:>15} {fmt(r['fitted']):>7} "
                      f"{r['best_epoch']!s:>5} {fit_s:>6}" + (f"  STALE: {r['stale']}" if r["stale"] else ""))
     return "\n".join(lines)

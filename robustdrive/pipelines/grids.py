@@ -39,9 +39,9 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
     checkpoint is trained first with the zoo's recipe when ``train_missing`` (on ``data``), and
     skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite; ``suite``,
     ``models``, ``attacks`` and ``tables`` narrow the grid (:func:`grid_cells`)."""
-    from robustdrive.pipelines.dots import sticker_for
     from robustdrive.models import load_model
     from robustdrive.models._zoo import MissingCheckpointError
+    from robustdrive.pipelines.dots import sticker_for
 
     out = Path(out)
     cells = grid_cells(name, suite=suite, models=models, attacks=attacks, tables=tables)

@@ -255,3 +255,38 @@ def test_committed_sticker_loads_and_beats_its_controls(path):
     assert 0.0 <= float(y.min()) and float(y.max()) <= 1.0
     assert path.with_suffix(".png").is_file() and path.with_name(f"{path.stem}_loss.png").is_file()
     assert np.isfinite(rec["fit"]["wall_s"]) and rec["fit"]["settings"]["loss"] == "expert_l1"
+
+
+# ---------------------------------------------------------------------- the authors' fit: the model's training loss
+def test_the_training_objective_is_the_models_own_loss_on_the_same_batch(train_data):
+    from robustdrive.attacks.dot import fit_objective
+    from robustdrive.models.contract import FEATURE_KEYS
+    from robustdrive.training.dataset import DrivingDataset
+
+    policy = load_model("pcsg")
+    frames = load_frames(train_data, max_frames=48, seed=0, labels=True)
+    b = frames.batch(slice(0, 8))
+    ds = DrivingDataset(train_data, split="all", in_memory=False)
+    pick = np.sort(np.random.default_rng(0).choice(len(ds), size=48, replace=False))[:8]
+    for k, v in torch.utils.data.default_collate([ds[int(i)] for i in pick]).items():
+        assert b[k].dtype == v.dtype and torch.equal(b[k], v), f"{k} differs from the training data set's batch"
+    feats = {k: b[k] for k in FEATURE_KEYS}
+    with torch.no_grad():
+        want = policy.loss(policy(feats, aux=True), b)["total"]
+        assert torch.equal(fit_objective(policy, feats, b, "training"), want)
+
+
+def test_the_authors_recipe_steps_once_an_epoch_halves_its_lr_and_keeps_the_best_restart(train_data):
+    from robustdrive.attacks.dot import FIT_PRESETS
+
+    policy = load_model("pcsg")
+    fit, held = split_frames(load_frames(train_data, max_frames=24, seed=0, labels=True), 0.2, seed=0)
+    recipe = {**FIT_PRESETS["authors"], "lr_halve_every": 1}
+    dot = Dot(DotConfig())
+    res = dot.fit(policy, fit, held_out=held, epochs=2, restarts=2, seed=0, **recipe)
+    assert (res.settings["loss"], res.settings["optimizer"], res.settings["accumulate"]) == ("training", "sgd", True)
+    assert [(c["restart"], c["epoch"]) for c in res.curve] == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]
+    assert [c["lr"] for c in res.curve if c["epoch"]] == [0.008, 0.004, 0.008, 0.004]
+    assert res.held_out == max(c["held_out"] for c in res.curve if c["epoch"])
+    assert held_out_objective(policy, held, dot.apply, objective="training") == pytest.approx(res.held_out, rel=1e-5)
+    dot.sticker.check(dot.bounds(H))

@@ -42,3 +42,14 @@ def test_sticker_for_fits_once_and_then_returns_the_cache(train_data, tmp_path):
     mtime = path.stat().st_mtime_ns
     assert sticker_for("latefusion", data_dir=train_data, dots_dir=tmp_path, progress=False) == path
     assert path.stat().st_mtime_ns == mtime
+
+
+def test_the_authors_recipe_is_its_own_sticker_beside_the_shipped_one(train_data, tmp_path):
+    path = sticker_for("pcsg", data_dir=train_data, dots_dir=tmp_path, fit="authors", progress=False, max_frames=16,
+                       epochs=1, n_random=1, threads=1)
+    assert path == tmp_path / "pcsg-authors.json"
+    rec = read_sticker_json(path)
+    assert rec["fit_recipe"] == "authors" and rec["loss"] == "training" and "--fit authors" in rec["command"]
+    assert rec["fit"]["settings"]["batch"] == 8 and rec["fit"]["settings"]["lr"] == 0.008
+    assert set(rec["controls"]["training_loss"]) >= {"clean", "fitted", "random_mean"}
+    assert not (tmp_path / "pcsg.json").exists()
