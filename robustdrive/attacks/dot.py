@@ -84,7 +84,8 @@ FIT_PRESETS: dict[str, dict[str, Any]] = {
     "robustdrive": {"objective": "expert_l1", "optimizer": "adam", "lr": 1e-2, "batch": 32, "lr_halve_every": None,
                     "accumulate": False, "grad_clip": 1.0},
     # the P-CSG authors' dot_train_pcsg.py: plain gradient steps on their model's full training loss, lr 0.008 halved
-    # every 5 epochs, the gradient accumulated over an epoch (one step an epoch), norm clip 1, batch 8
+    # every 5 epochs, a step every batch with the gradient accumulated since the epoch began (zeroed once an epoch,
+    # norm-clipped to 1 in place before each step), batch 8
     "authors": {"objective": "training", "optimizer": "sgd", "lr": 0.008, "batch": 8, "lr_halve_every": 5,
                 "accumulate": True, "grad_clip": 1.0},
 }
@@ -567,9 +568,10 @@ class Dot(Attack):
         of ``batch`` on unconstrained u, from the current sticker (the initial grid when none).
 
         ``optimizer`` ``adam`` (lr cosine-decayed to lr/10 over the fit) or ``sgd`` (plain gradient
-        steps); ``lr_halve_every`` E halves the lr every E epochs instead of the cosine; with
-        ``accumulate`` the gradient is summed over the epoch and one step is taken an epoch (the
-        P-CSG authors' fit: :data:`FIT_PRESETS`). Gradient-norm clip ``grad_clip``. ``restarts`` R
+        steps); ``lr_halve_every`` E halves the lr in epochs E, 2E, ... instead of the cosine; with
+        ``accumulate`` the gradient is zeroed once an epoch, so each batch's step follows the gradient
+        summed since the epoch began (the P-CSG authors' fit, :data:`FIT_PRESETS`). Every step clips
+        the gradient's norm to ``grad_clip`` first (in place, so an accumulated sum stays clipped). ``restarts`` R
         fits R stickers, the first from the current one, the others from random stickers within the
         bounds (seeds ``seed + r``), and keeps the best. ``held_out`` (default: a seeded
         ``held_out_fraction`` of ``frames``) is evaluated before and after every epoch, with the fit's
@@ -620,14 +622,14 @@ class Dot(Attack):
                 param = DotParametrisation(first, bounds).to(dev)
                 opt = (torch.optim.Adam(param.parameters(), lr=lr) if optimizer == "adam"
                        else torch.optim.SGD(param.parameters(), lr=lr))
-                if lr_halve_every:
-                    sched, per_epoch = torch.optim.lr_scheduler.StepLR(opt, step_size=lr_halve_every, gamma=0.5), True
-                else:
-                    steps = epochs * (1 if accumulate else n_batches)
-                    sched, per_epoch = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=lr / 10), False
+                sched = None if lr_halve_every else torch.optim.lr_scheduler.CosineAnnealingLR(
+                    opt, T_max=epochs * n_batches, eta_min=lr / 10)
                 gen = torch.Generator().manual_seed(int(seed) + restart)
                 for epoch in range(1, epochs + 1):
                     total, count = 0.0, 0
+                    if lr_halve_every:
+                        for group in opt.param_groups:
+                            group["lr"] = lr * 0.5 ** (epoch // lr_halve_every)
                     if accumulate:
                         opt.zero_grad(set_to_none=True)
                     for b in frames.batches(batch, generator=gen):
@@ -639,27 +641,18 @@ class Dot(Attack):
                         if not torch.isfinite(value):
                             raise FloatingPointError(f"dot fit: the objective became {float(value)} at epoch {epoch}")
                         n = len(b[LABEL])
-                        if accumulate:
-                            (-value * (n / len(frames))).backward()  # the epoch's mean objective
-                        else:
+                        if not accumulate:
                             opt.zero_grad(set_to_none=True)
-                            (-value).backward()
-                            torch.nn.utils.clip_grad_norm_(list(param.parameters()), grad_clip)
-                            opt.step()
-                            if not per_epoch:
-                                sched.step()
+                        (-value).backward()
+                        torch.nn.utils.clip_grad_norm_(list(param.parameters()), grad_clip)
+                        opt.step()
+                        if sched is not None:
+                            sched.step()
                         total += float(value.detach()) * n
                         count += n
                         if bar is not None:
                             bar.update(1)
-                    if accumulate:
-                        torch.nn.utils.clip_grad_norm_(list(param.parameters()), grad_clip)
-                        opt.step()
-                        if not per_epoch:
-                            sched.step()
                     lr_now = float(opt.param_groups[0]["lr"])
-                    if per_epoch:
-                        sched.step()
                     current = param.sticker()
                     val = held_out_objective(policy, held_out, current.apply, batch=eval_batch, objective=objective)
                     curve.append({"epoch": epoch, "restart": restart, "train": total / count, "held_out": val, "lr": lr_now,
@@ -671,8 +664,7 @@ class Dot(Attack):
         if bar is not None:
             bar.close()
         self._set_sticker(Sticker(best_sticker.image_size, **{k: v.cpu() for k, v in best_sticker.tensors().items()}))
-        schedule = (f"x0.5 every {lr_halve_every} epochs" if lr_halve_every
-                    else f"cosine to lr/10 over the {'epochs' if accumulate else 'batches'}")
+        schedule = f"x0.5 in epochs {lr_halve_every}, {2 * lr_halve_every}, ..." if lr_halve_every else "cosine to lr/10"
         settings = {"epochs": epochs, "batch": batch, "lr": lr, "lr_schedule": schedule, "optimizer": optimizer,
                     "accumulate": bool(accumulate), "restarts": restarts, "best_restart": best_restart,
                     "eot": bool(eot), "seed": int(seed), "grad_clip": grad_clip, "threads": torch.get_num_threads(),

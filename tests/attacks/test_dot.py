@@ -276,12 +276,12 @@ def test_the_training_objective_is_the_models_own_loss_on_the_same_batch(train_d
         assert torch.equal(fit_objective(policy, feats, b, "training"), want)
 
 
-def test_the_authors_recipe_steps_once_an_epoch_halves_its_lr_and_keeps_the_best_restart(train_data):
+def test_the_authors_recipe_halves_its_lr_on_schedule_and_keeps_the_best_restart(train_data):
     from robustdrive.attacks.dot import FIT_PRESETS
 
     policy = load_model("pcsg")
     fit, held = split_frames(load_frames(train_data, max_frames=24, seed=0, labels=True), 0.2, seed=0)
-    recipe = {**FIT_PRESETS["authors"], "lr_halve_every": 1}
+    recipe = {**FIT_PRESETS["authors"], "lr_halve_every": 2}  # the authors halve in epochs 5, 10, ...; here 2, 4, ...
     dot = Dot(DotConfig())
     res = dot.fit(policy, fit, held_out=held, epochs=2, restarts=2, seed=0, **recipe)
     assert (res.settings["loss"], res.settings["optimizer"], res.settings["accumulate"]) == ("training", "sgd", True)
