@@ -233,7 +233,7 @@ def test_paper_section_states_each_claim_with_numbers(report):
     assert claims["5"][4] == NOT_MEASURED and "lambda1 = 0.3 56.80" in claims["5"][2]
     assert claims["4"][4] == WITHIN_NOISE and "pcsg - pcsg_no_penalty: DS +" in claims["4"][3] and "pcsg_no_csg not measured" in claims["4"][3]
     assert "CARLA (paper)" in md and "this simulator" in md
-    assert "FGSM attack (eps = 0.01): `fgsm@0.01` on suite `smoke`" in md
+    assert "FGSM attack (eps = 0.01), an informed attacker (the expert's plan as its target), not the paper's: `fgsm@0.01` on suite `smoke`" in md
 
 
 def test_without_paper_claims_the_section_is_left_out(expert_run, tmp_path):
