@@ -386,10 +386,19 @@ def _print_run_files(d: Path) -> None:
 
 
 def cmd_dots(args: argparse.Namespace) -> int:
-    """``robustdrive dots fit|show``: fit (and cache) the zoo's Dot stickers; their held-out objectives."""
+    """``robustdrive dots fit|show|compare``: fit (and cache) the zoo's Dot stickers; their held-out objectives."""
     from robustdrive.attacks.dot import sticker_path
     from robustdrive.pipelines.dots import format_summary, sticker_for, summary_rows
 
+    if args.dots_command == "compare":
+        from robustdrive.pipelines.dots import compare_stickers, format_comparison
+
+        try:
+            print(format_comparison(compare_stickers(args.paths, args.data, max_frames=args.frames, seed=args.seed,
+                                                     n_random=args.random)))
+        except (ValueError, FileNotFoundError) as exc:
+            raise UsageError(str(exc)) from None
+        return EXIT_OK
     paths = args.paths if args.dots_command == "show" else []
     if args.dots_command == "fit":
         if args.out:
@@ -729,6 +738,13 @@ def build_parser() -> argparse.ArgumentParser:
     sh = dots.add_parser("show", help="held-out objective of stickers: clean, initial grid, random dots, fitted")
     sh.add_argument("paths", nargs="*", help="sticker JSON files (default: the shipped ones)")
     sh.set_defaults(fn=cmd_dots)
+    cm = dots.add_parser("compare", help="stickers measured on the same held-out frames: both objectives, against random dots")
+    cm.add_argument("paths", nargs="+", help="sticker JSON files")
+    cm.add_argument("--data", default="data/train", help="a collected data set (robustdrive collect --suite train)")
+    cm.add_argument("--frames", type=_positive_int, default=1500, help="frames read from --data (20%% of its routes held out)")
+    cm.add_argument("--seed", type=_non_negative_int, default=0)
+    cm.add_argument("--random", type=_positive_int, default=5, help="random-dot control stickers")
+    cm.set_defaults(fn=cmd_dots)
 
     s = sub.add_parser("report", help="write report.md, report.html, tables.tex and figures from run directories")
     s.add_argument("runs", nargs="+", help="run directories, or directories of runs (a bench grid)")

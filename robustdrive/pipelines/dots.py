@@ -191,3 +191,45 @@ def format_summary(rows: list[dict[str, Any]]) -> str:
         lines.append(f"{r['model']!s:<26} {fmt(r['clean']):>7} {fmt(r['initial']):>8} {rnd:>15} {fmt(r['fitted']):>7} "
                      f"{r['best_epoch']!s:>5} {fit_s:>6}" + (f"  STALE: {r['stale']}" if r["stale"] else ""))
     return "\n".join(lines)
+
+
+def compare_stickers(paths: Sequence[str | Path], data_dir: str | Path, *, max_frames: int = 1500, seed: int = 0,
+                     held_out_fraction: float = 0.2, n_random: int = 5) -> list[dict[str, Any]]:
+    """The stickers of ``paths`` measured on the same frames: per model (each sticker's), the
+    route-held-out part of ``max_frames`` frames of ``data_dir`` (as a fit at ``seed`` holds out),
+    both objectives (expert_l1, m, and the model's training loss) of clean frames, ``n_random``
+    random stickers and each sticker. One row per sticker."""
+    from robustdrive.models import load_model
+
+    frames = load_frames(data_dir, max_frames=max_frames, seed=seed, labels=True)
+    _fit, held = split_frames(frames, held_out_fraction, seed)
+    rows, policies = [], {}
+    for p in map(Path, paths):
+        rec = read_sticker_json(p)
+        model = (rec.get("model") or {}).get("name")
+        if model is None:
+            raise ValueError(f"{p} does not name the model it was fitted to")
+        policy = policies.setdefault(model, load_model(model))
+        dot = Dot.load(p)
+        row = {"sticker": p.name, "model": model, "fit_recipe": rec.get("fit_recipe", "robustdrive"),
+               "fit_loss": rec.get("loss", "expert_l1"), "held_out_frames": len(held), "data": str(data_dir)}
+        for objective in ("expert_l1", "training"):
+            c = compare(policy, held, dot, n_random=n_random, seed=seed, objective=objective)
+            row[objective] = {k: c[k] for k in ("clean", "random_mean", "random_std", "fitted")}
+        rows.append(row)
+    return rows
+
+
+def format_comparison(rows: list[dict[str, Any]]) -> str:
+    """:func:`compare_stickers` as the aligned text table ``robustdrive dots compare`` prints."""
+    head = (f"{'sticker':<28} {'recipe':<12} {'clean':>7} {'random':>15} {'sticker':>8}   "
+            f"{'clean':>7} {'random':>15} {'sticker':>8}")
+    lines = [f"{'':<41}{'expert_l1 (m)':^32}   {'training loss':^32}", head]
+    for r in rows:
+        cells = []
+        for objective in ("expert_l1", "training"):
+            v = r[objective]
+            cells.append(f"{v['clean']:>7.4f} {v['random_mean']:>8.4f}+-{v['random_std']:<5.3f} {v['fitted']:>8.4f}")
+        lines.append(f"{r['sticker']:<28} {r['fit_recipe']:<12} " + "   ".join(cells))
+    lines.append(f"held-out frames: {rows[0]['held_out_frames']} of {rows[0]['data']}" if rows else "no stickers")
+    return "\n".join(lines)

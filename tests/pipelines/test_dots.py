@@ -53,3 +53,18 @@ def test_the_authors_recipe_is_its_own_sticker_beside_the_shipped_one(train_data
     assert rec["fit"]["settings"]["batch"] == 8 and rec["fit"]["settings"]["lr"] == 0.008
     assert set(rec["controls"]["training_loss"]) >= {"clean", "fitted", "random_mean"}
     assert not (tmp_path / "pcsg.json").exists()
+
+
+def test_compare_measures_every_sticker_on_the_same_held_out_frames(train_data):
+    from robustdrive.attacks.dot import DOTS_DIR, Dot, held_out_objective
+    from robustdrive.models import load_model
+    from robustdrive.pipelines.dots import compare_stickers, format_comparison
+
+    path = DOTS_DIR / "latefusion.json"
+    (row,) = compare_stickers([path], train_data, max_frames=24, n_random=2)
+    _fit, held = split_frames(load_frames(train_data, max_frames=24, seed=0, labels=True), 0.2, seed=0)
+    policy = load_model("latefusion")
+    for objective in ("expert_l1", "training"):
+        assert row[objective]["fitted"] == pytest.approx(held_out_objective(policy, held, Dot.load(path).apply, objective=objective))
+        assert row[objective]["clean"] == pytest.approx(held_out_objective(policy, held, None, objective=objective))
+    assert row["held_out_frames"] == len(held) and "latefusion.json" in format_comparison([row])
