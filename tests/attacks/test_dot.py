@@ -244,9 +244,11 @@ def test_stickers_are_committed():
 def test_committed_sticker_loads_and_beats_its_controls(path):
     dot = Dot.load(path)
     rec = dot.record
-    assert rec["model"]["name"] == path.stem and rec["data"]["fit"]["in_distribution"] is False
+    recipe = rec.get("fit_recipe", "robustdrive")
+    assert path.stem == rec["model"]["name"] + ("" if recipe == "robustdrive" else f"-{recipe}")
+    assert rec["data"]["fit"]["in_distribution"] is False
     assert rec["held_out_loss"] > rec["initial_held_out_loss"]
-    c = rec["controls"]
+    c = rec["controls"] if rec["loss"] == "expert_l1" else rec["controls"]["training_loss"]  # the fit's own objective
     assert c["fitted"] == pytest.approx(rec["held_out_loss"], rel=1e-4)
     assert c["fitted"] > c["random_mean"] and len(c["random"]) >= 5
     h, w = rec["image_size"]
@@ -254,7 +256,7 @@ def test_committed_sticker_loads_and_beats_its_controls(path):
     y = dot.apply(torch.rand(1, 3, h, w))
     assert 0.0 <= float(y.min()) and float(y.max()) <= 1.0
     assert path.with_suffix(".png").is_file() and path.with_name(f"{path.stem}_loss.png").is_file()
-    assert np.isfinite(rec["fit"]["wall_s"]) and rec["fit"]["settings"]["loss"] == "expert_l1"
+    assert np.isfinite(rec["fit"]["wall_s"]) and rec["fit"]["settings"]["loss"] == rec["loss"]
 
 
 # ---------------------------------------------------------------------- the authors' fit: the model's training loss
