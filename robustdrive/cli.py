@@ -300,7 +300,6 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_leaderboard(args: argparse.Namespace) -> int:
     """Robustness cards from run directories (written to ``--cards``) and card files, ranked."""
-    from robustdrive.report.build import _version
     from robustdrive.report.cards import CardError, leaderboard, read_card, robustness_cards, write_cards
     from robustdrive.report.data import load_runs
 
@@ -321,7 +320,7 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
         _writable_file(args.out, "--out")
     if run_dirs:
         try:
-            made = robustness_cards(load_runs(run_dirs), _version())
+            made = robustness_cards(load_runs(run_dirs), __version__)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
         cards += made

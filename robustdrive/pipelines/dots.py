@@ -118,9 +118,8 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
 
     if fit not in FIT_PRESETS:
         raise ValueError(f"unknown dot fit recipe {fit!r}; valid recipes: {', '.join(FIT_PRESETS)}")
-    recipe = dict(FIT_PRESETS[fit])
-    batch, lr = batch or recipe.pop("batch"), lr or recipe.pop("lr")
-    recipe.pop("batch", None), recipe.pop("lr", None)
+    recipe = {k: v for k, v in FIT_PRESETS[fit].items() if k not in ("batch", "lr")}
+    batch, lr = batch or FIT_PRESETS[fit]["batch"], lr or FIT_PRESETS[fit]["lr"]
     if threads is not None:
         torch.set_num_threads(int(threads))
     t0 = time.perf_counter()

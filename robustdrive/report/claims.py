@@ -28,7 +28,7 @@ from robustdrive.bench.grids import (  # Table 1's models (claim 1), Table 4's F
 )
 from robustdrive.bench.spec import EpisodeResult
 from robustdrive.report import paper
-from robustdrive.report.data import GroupKey, paired_difference
+from robustdrive.report.data import GroupKey, fgsm_objective, paired_difference
 
 REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_MEASURED = "reproduced", "not reproduced", "partly reproduced", "not measured"
 WITHIN_NOISE = "within noise"  # every comparison of the claim is within noise: neither shown nor refuted
@@ -247,7 +247,7 @@ def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
         for name, rows in atk.items()) + " (FGSM eps = 0.01)"
     attacked = table[table.attack_name.isin(["fgsm", "dot"]) & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)]
     # the paper's FGSM is the authors' objective; where it ran, another FGSM (the informed attacker) is an aside
-    authors = attacked.attack.str.contains(f"loss={AUTHORS_FGSM_LOSS}", regex=False)
+    authors = attacked.attack.map(fgsm_objective) == AUTHORS_FGSM_LOSS
     with_authors = set(attacked[authors].suite)
     informed = (attacked.attack_name == "fgsm") & ~authors & attacked.suite.isin(with_authors)
     asides = [f"{label} on {suite} is not the authors' FGSM, so not counted"

@@ -102,6 +102,13 @@ def parse_label(label: str) -> tuple[str, dict[str, Any]]:
     return name, params
 
 
+def fgsm_objective(label: str) -> str | None:
+    """The objective of an FGSM label (``"fgsm@0.01,loss=authors_ref"`` -> ``authors_ref``; the
+    default ``expert_l1`` when the label names none); None for any other attack."""
+    name, params = parse_label(label)
+    return str(params.get("loss", "expert_l1")) if name == "fgsm" else None
+
+
 def family_of(name: str, params: dict[str, Any]) -> str:
     """The attack with its eps left out: the curve a row belongs to (``"pgd(steps=10)"``)."""
     extras = {k: v for k, v in sorted(params.items()) if k not in ("eps", "seed") and isinstance(v, (str, int, float, bool))}

@@ -18,7 +18,7 @@ import pandas as pd
 from robustdrive.bench.aggregate import INFRACTION_HEADERS
 from robustdrive.config import find_artifact
 from robustdrive.report import paper
-from robustdrive.report.data import INFRACTION_KEYS, INFRACTION_LABELS, METRICS
+from robustdrive.report.data import INFRACTION_KEYS, INFRACTION_LABELS, METRICS, fgsm_objective
 from robustdrive.report.document import Table
 
 DIGITS = {"DS": 2, "RC": 2, "IS": 3}
@@ -132,8 +132,9 @@ def paper_tables(table: pd.DataFrame) -> list[tuple[str, Table]]:
         for (suite, label), ours in rows.groupby(["suite", "attack"], sort=True):
             eps = f" (eps = {paper.ATTACK_EPS[name]})" if name in paper.ATTACK_EPS else ""
             if name == "fgsm":
-                eps += (", the authors' objective" if "loss=authors_ref" in label else
-                        ", an informed attacker (the expert's plan as its target), not the paper's" if "loss=" not in label else "")
+                objective = fgsm_objective(label)
+                eps += (", the authors' objective" if objective == "authors_ref" else
+                        ", an informed attacker (the expert's plan as its target), not the paper's" if objective == "expert_l1" else "")
             out.append((f"{name.upper()} attack{eps}: `{label}` on suite `{suite}` vs the paper's attack table",
                         Table(header, rows_for(ours, ref), set(), "CARLA (paper): Table \"Attack Results\". Its "
                               "\"Interfuser*\" drives with P-CSG's PID controller, as `interfuser_pid` does here; "
@@ -168,11 +169,8 @@ def penalty_weights_table(table: pd.DataFrame, suite: str = "long") -> Table | N
     cfg = _card_config("pcsg")
     if "pcsg" not in clean.index or cfg is None:
         return None
-    changed = {}
-    for m in clean.index:
-        other = _card_config(m) if m != "pcsg" else None
-        if other is not None:
-            changed[m] = {k for k in cfg.keys() | other.keys() if cfg.get(k) != other.get(k)}
+    configs = {m: c for m in clean.index if m != "pcsg" and (c := _card_config(m)) is not None}
+    changed = {m: {k for k in cfg.keys() | c.keys() if cfg.get(k) != c.get(k)} for m, c in configs.items()}
 
     def row(penalty: str, weight: str, model: str) -> list[str]:
         r = clean.loc[model]
@@ -181,7 +179,7 @@ def penalty_weights_table(table: pd.DataFrame, suite: str = "long") -> Table | N
 
     rows = []
     for field_name, label in PENALTIES.items():
-        varied = {m: _card_config(m)[field_name] for m, keys in changed.items() if keys == {field_name}}
+        varied = {m: configs[m][field_name] for m, keys in changed.items() if keys == {field_name}}
         if varied:
             weights = sorted({**varied, "pcsg": cfg[field_name]}.items(), key=lambda kv: kv[1])
             rows += [row(label, f"{w:g}" + (" (paper)" if m == "pcsg" else ""), m) for m, w in weights]
