@@ -40,7 +40,8 @@ from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.config import config_hash, strict_json
 from robustdrive.models._zoo import file_sha256
 from robustdrive.models.contract import N_WAYPOINTS, WAYPOINT_DT_S
-from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
+from robustdrive.sim.env import BOX_CLASSES
+from robustdrive.sim.geometry import ego_to_world, world_to_ego, yaw_world_to_ego
 from robustdrive.sim.sensors import SensorConfig
 from robustdrive.training.shards import (
     FORMAT,
@@ -217,6 +218,40 @@ def future_labels(poses: np.ndarray, k: int, step: int) -> tuple[np.ndarray, np.
     return waypoints, headings
 
 
+BOX_MATCH_M = 0.05  # a box row is the NPC vehicle whose world position is this close, m
+MAX_STEP_M = 10.0  # a vehicle that moves farther between two waypoint times (20 m/s) was relocated: no label, m
+
+
+def box_futures(boxes: np.ndarray, mask: np.ndarray, pose: np.ndarray, fleet: list[np.ndarray], k: int, step: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The future of every vehicle box of frame ``k`` (LAV's labels: it learns its planner from the
+    trajectories of all the vehicles it sees): positions (MAX_BOXES, T, 2) ``step, 2 step, ...``
+    policy frames later in the ego frame of ``k`` (the ego's ``pose`` then), and a validity mask
+    (MAX_BOXES, T). ``fleet[i]`` holds the world positions (N_i, 2) of the NPC vehicles at policy
+    frame i, indexed by vehicle (the traffic keeps its indices). A box is matched to the vehicle
+    at its position; pedestrians, obstacles, padding, times past the episode and relocated
+    vehicles (a jump over ``MAX_STEP_M``) are invalid."""
+    futures = np.zeros((MAX_BOXES, N_WAYPOINTS, 2), np.float32)
+    valid = np.zeros((MAX_BOXES, N_WAYPOINTS), np.bool_)
+    rows = np.where(mask & (boxes[:, 0] == BOX_CLASSES["vehicle"]))[0]
+    if not len(rows) or not len(fleet[k]):
+        return futures, valid
+    world = ego_to_world(boxes[rows, 1:3].astype(np.float64), pose[:2], pose[2])
+    dist = np.linalg.norm(fleet[k][None] - world[:, None], axis=-1)
+    for row, j, d in zip(rows, dist.argmin(1), dist.min(1)):
+        if d > BOX_MATCH_M:
+            continue
+        prev = fleet[k][j]
+        for t in range(N_WAYPOINTS):
+            i = k + step * (t + 1)
+            if i >= len(fleet) or j >= len(fleet[i]) or np.hypot(*(fleet[i][j] - prev)) > MAX_STEP_M:
+                break
+            prev = fleet[i][j]
+            futures[row, t] = world_to_ego(prev[None], pose[:2], pose[2])[0]
+            valid[row, t] = True
+    return futures, valid
+
+
 def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
     """Drive one (route, repetition) with the noisy expert, or with the driver ``spec.model``, and
     label its frames.
@@ -241,11 +276,13 @@ def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
     cap, every = int(p["cap"]), int(p["every"])
     last_needed = (cap - 1) * every + step * N_WAYPOINTS
     poses: list[tuple[float, float, float]] = []
+    fleet: list[np.ndarray] = []  # NPC vehicle world positions per policy frame (box_futures)
     kept: dict[int, dict[str, np.ndarray]] = {}
     complete = False
     for k in count():
         obs, info = slot.obs, slot.info
         poses.append(info["privileged"]["ego_pose"])
+        fleet.append(env.world.traffic.vehicles.xy.copy())
         if k % every == 0 and len(kept) < cap:
             kept[k] = _frame(obs, info)
             if learner:
@@ -260,6 +297,7 @@ def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
             complete = True
             if slot.info["frame"] == (k + 1) * hold:  # not when the episode ended inside a control hold (off the grid)
                 poses.append(slot.info["privileged"]["ego_pose"])
+                fleet.append(env.world.traffic.vehicles.xy.copy())
             break
     pose_arr = np.array(poses, np.float64)
     frames = []
@@ -267,6 +305,7 @@ def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
         if k + step * N_WAYPOINTS < len(pose_arr):
             if not learner:
                 fr["waypoints"], fr["headings"] = future_labels(pose_arr, k, step)
+            fr["box_futures"], fr["box_futures_mask"] = box_futures(fr["boxes"], fr["boxes_mask"], pose_arr[k], fleet, k, step)
             frames.append(fr)
     if not frames:
         return empty_arrays(env.sensor_cfg.to_dict()), complete

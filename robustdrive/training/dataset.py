@@ -26,7 +26,7 @@ from robustdrive.models.contract import N_COMMANDS
 from robustdrive.training.shards import FRAME_KEYS, DataDirError, frame_shapes, read_manifest, read_shard
 
 LABEL_KEYS = ("waypoints", "expert_waypoints", "seg_front", "seg_bev", "depth_front", "light_state", "stop_line_x",
-              "stop_sign", "headings", "boxes", "boxes_mask")
+              "stop_sign", "headings", "boxes", "boxes_mask", "box_futures", "box_futures_mask")
 SPLITS = ("train", "val", "all")
 PULLAWAY_MAX_SPEED = 0.5  # m/s: a pull-away frame starts (nearly) at standstill ...
 PULLAWAY_MIN_AHEAD_M = 1.0  # ... and the expert's last waypoint (2 s ahead) is more than this far forward, m
@@ -70,6 +70,8 @@ def to_sample(raw: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         "headings": t["headings"].float(),
         "boxes": t["boxes"].float(),
         "boxes_mask": t["boxes_mask"].bool(),
+        "box_futures": t["box_futures"].float(),
+        "box_futures_mask": t["box_futures_mask"].bool(),
     }
 
 

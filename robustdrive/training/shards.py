@@ -24,7 +24,7 @@ from robustdrive.models.contract import MAX_BOXES
 NO_STOP_LINE = 1000.0  # stop_line_x when no light governs the ego's lane, m
 MANIFEST = "manifest.json"
 SHARD_DIR = "shards"
-FORMAT = 1
+FORMAT = 2  # 2: + box_futures, box_futures_mask (the future of every vehicle box, for LAV)
 
 # key -> (dtype, per-frame shape); "H", "W" are the camera size, "Hb", "Wb" the BEV size.
 FRAME_KEYS: dict[str, tuple[np.dtype, tuple[int | str, ...]]] = {
@@ -45,6 +45,8 @@ FRAME_KEYS: dict[str, tuple[np.dtype, tuple[int | str, ...]]] = {
     "headings": (np.dtype(np.float32), (5,)),
     "boxes": (np.dtype(np.float32), (MAX_BOXES, 7)),
     "boxes_mask": (np.dtype(np.bool_), (MAX_BOXES,)),
+    "box_futures": (np.dtype(np.float32), (MAX_BOXES, 4, 2)),
+    "box_futures_mask": (np.dtype(np.bool_), (MAX_BOXES, 4)),
 }
 
 

@@ -16,6 +16,7 @@ from robustdrive.training.collect import (
     CollectConfig,
     CollectConfigMismatch,
     _boxes,
+    box_futures,
     check_shards,
     collect,
 )
@@ -30,12 +31,13 @@ SHAPES = {
     "rgb": (H, W, 3), "lidar_bev": (2, HB, WB), "speed": (), "target_point": (2,), "command": (), "prev_control": (3,),
     "waypoints": (4, 2), "expert_waypoints": (4, 2), "seg_front": (H, W), "seg_bev": (HB, WB), "depth_front": (H, W),
     "light_state": (), "stop_line_x": (), "stop_sign": (), "headings": (5,), "boxes": (MAX_BOXES, 7), "boxes_mask": (MAX_BOXES,),
+    "box_futures": (MAX_BOXES, 4, 2), "box_futures_mask": (MAX_BOXES, 4),
 }
 DTYPES = {
     "rgb": np.uint8, "lidar_bev": np.float16, "speed": np.float32, "target_point": np.float32, "command": np.int8,
     "prev_control": np.float32, "waypoints": np.float32, "expert_waypoints": np.float32, "seg_front": np.uint8,
     "seg_bev": np.uint8, "depth_front": np.float16, "light_state": np.int8, "stop_line_x": np.float32, "stop_sign": np.bool_,
-    "headings": np.float32, "boxes": np.float32, "boxes_mask": np.bool_,
+    "headings": np.float32, "boxes": np.float32, "boxes_mask": np.bool_, "box_futures": np.float32, "box_futures_mask": np.bool_,
 }
 
 
@@ -92,6 +94,43 @@ def test_boxes_keep_the_nearest_sixteen_in_order():
     boxes, mask = _boxes(rows[:3])
     assert mask.sum() == 3 and np.all(boxes[3:] == 0) and set(boxes[:3, 0]) == {0, 1, 2}
     assert np.all(np.diff(np.hypot(boxes[:3, 1], boxes[:3, 2])) >= 0)
+
+
+def test_box_futures_follow_the_matched_vehicle_and_stop_at_a_relocation():
+    """The ego at world (10, 0) heading along world +y (screen down; world +x is then its left).
+    Vehicle 0 starts 5 m ahead and is relocated after policy frame 4; vehicle 1 starts 2 m ahead,
+    3 m left, and drives on; a pedestrian box gets no future."""
+    pose = np.array([10.0, 0.0, np.pi / 2])
+    fleet = [np.array([[10.0, 5.0 + i], [13.0, 2.0 + 0.5 * i]]) for i in range(11)]
+    for i in range(5, 11):
+        fleet[i][0] = [500.0, 500.0]
+    boxes = np.zeros((MAX_BOXES, 7), np.float32)
+    boxes[0, :3] = [0, 5.0, 0.0]
+    boxes[1, :3] = [1, 4.0, -1.0]
+    boxes[2, :3] = [0, 2.0, 3.0]
+    mask = np.arange(MAX_BOXES) < 3
+    fut, valid = box_futures(boxes, mask, pose, fleet, 0, 2)  # times: policy frames 2, 4, 6, 8
+    np.testing.assert_allclose(fut[0, :2], [[7.0, 0.0], [9.0, 0.0]], atol=1e-5)
+    assert valid[0].tolist() == [True, True, False, False]
+    np.testing.assert_allclose(fut[2], [[3.0, 3.0], [4.0, 3.0], [5.0, 3.0], [6.0, 3.0]], atol=1e-5)
+    assert valid[2].all() and not valid[1].any() and not valid[3:].any() and np.all(fut[~valid] == 0)
+    _fut, valid = box_futures(boxes, mask, pose, fleet[:5], 0, 2)  # the episode ends after frame 4
+    assert valid[2].tolist() == [True, True, False, False]
+
+
+def test_box_futures_continue_each_vehicle_at_its_speed(smoke_data):
+    """Independent of the matching: 0.5 s after a frame, a vehicle box is about its speed x 0.5 s
+    along its heading (IDM accelerations move it by at most a few decimetres more)."""
+    err = []
+    for path in sorted((smoke_data / "shards").glob("*.npz")):
+        z = load(path)
+        b, valid = z["boxes"], z["box_futures_mask"]
+        assert not valid[~z["boxes_mask"]].any() and not valid[z["boxes"][..., 0] != 0].any()
+        assert np.all(valid[..., 1:] <= valid[..., :-1])  # a prefix of the times
+        sel = valid[..., 0]
+        step = b[sel][:, 6:7] * 0.5 * np.stack([np.cos(b[sel][:, 3]), np.sin(b[sel][:, 3])], -1)
+        err.extend(np.linalg.norm(z["box_futures"][sel][:, 0] - (b[sel][:, 1:3] + step), axis=-1))
+    assert len(err) >= 5 and np.median(err) < 0.2 and np.max(err) < 1.0
 
 
 def test_a_shard_sees_other_actors(smoke_data):

@@ -24,6 +24,7 @@ CONTRACT = {  # key -> (dtype, shape of one sample)
     "seg_bev": (torch.int64, (64, 64)), "depth_front": (torch.float32, (64, 160)), "light_state": (torch.int64, ()),
     "stop_line_x": (torch.float32, ()), "stop_sign": (torch.float32, ()), "headings": (torch.float32, (5,)),
     "boxes": (torch.float32, (16, 7)), "boxes_mask": (torch.bool, (16,)),
+    "box_futures": (torch.float32, (16, 4, 2)), "box_futures_mask": (torch.bool, (16, 4)),
 }
 
 
