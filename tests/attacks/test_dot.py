@@ -232,6 +232,19 @@ def test_save_load_round_trip(fitted, tmp_path):
     assert not torch.equal(want, x)
 
 
+def test_the_config_is_pure_and_the_attack_reads_its_sticker_file(tmp_path):
+    """DotConfig reads no file (a path is data); Dot reads it, and a wrong or contradicting one is one clear error."""
+    missing = tmp_path / "none.json"
+    assert DotConfig(path=str(missing)).sticker is None  # no file read while building the config
+    with pytest.raises(ValueError, match=f"dot sticker {missing} does not exist"):
+        Dot(DotConfig(path=str(missing)))
+    shipped = DOTS_DIR / "latefusion.json"
+    dot = Dot(DotConfig(path=str(shipped)))
+    assert dot.config.sticker == json.loads(shipped.read_text())["sticker"] and dot.record["attack"] == "dot"
+    with pytest.raises(ValueError, match="dot n_dots=4 contradicts the sticker"):
+        Dot(DotConfig(n_dots=4, path=str(shipped)))
+
+
 # ---------------------------------------------------------------------- the committed stickers
 COMMITTED = sorted(DOTS_DIR.glob("*.json"))
 
