@@ -139,9 +139,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return _exit_status(ev.failed)
 
 
-ATTACK_FLAGS = ("eps", "steps", "alpha", "restarts", "loss", "target", "eot", "severity", "n_dots")  # --flag -> attack parameter
-
-
 def cmd_attack(args: argparse.Namespace) -> int:
     """Drive the attacked run, then (unless --no-clean) the clean baseline of the same model,
     routes, reps, seed, scoring and lockstep width in its default run directory (reused when it
@@ -173,22 +170,21 @@ def cmd_attack(args: argparse.Namespace) -> int:
 
 def _attack_from_args(args: argparse.Namespace):
     """The attack of ``--method`` and its flags (only the flags given; the rest are its defaults)."""
-    from robustdrive.attacks import attack_params, create_attack, list_attacks
+    from robustdrive.attacks.catalog import attack_names, flag_of, flags
 
-    if args.method not in list_attacks():
-        raise UsageError(f"unknown attack method {args.method!r}; valid methods: {', '.join(list_attacks())}")
+    if args.method not in attack_names():
+        raise UsageError(f"unknown attack method {args.method!r}; valid methods: {', '.join(attack_names())}")
+    from robustdrive.attacks import attack_params, create_attack
+
     valid = attack_params(args.method)
-    params = {k: getattr(args, k) for k in ATTACK_FLAGS if getattr(args, k) is not None}
-    if args.no_random_start:
-        params["random_start"] = False
-    wrong = [k for k in params if k not in valid]
+    given = {name: takers[0][1] for name, takers in flags().items() if getattr(args, name) is not None}
+    wrong = [name for name in given if name not in valid]
     if wrong:
-        flags = ", ".join("--" + k.replace("_", "-") for k in wrong)
-        raise UsageError(f"{flags} does not apply to --method {args.method}; its parameters: {', '.join(valid)}")
+        raise UsageError(f"{', '.join(flag_of(k, given[k]) for k in wrong)} does not apply to --method {args.method}; "
+                         f"its parameters: {', '.join(valid)}")
+    params = {name: getattr(args, name) for name in given}
     if args.method == "dot":
         params["path"] = str(_sticker(args))
-    elif args.sticker:
-        raise UsageError(f"--sticker applies to --method dot only, not {args.method}")
     try:
         return create_attack(args.method, **params)
     except (ValueError, TypeError) as exc:
@@ -199,10 +195,10 @@ def _sticker(args: argparse.Namespace) -> Path:
     """The Dot sticker for ``--model``: ``--sticker FILE``, the committed one, or a fresh fit."""
     from robustdrive.pipelines.dots import sticker_for
 
-    if args.sticker:
-        if not Path(args.sticker).is_file():
-            raise UsageError(f"--sticker {args.sticker} does not exist")
-        return Path(args.sticker)
+    if args.path:
+        if not Path(args.path).is_file():
+            raise UsageError(f"--sticker {args.path} does not exist")
+        return Path(args.path)
     try:
         return sticker_for(args.model, progress=not args.quiet)
     except (ValueError, FileNotFoundError) as exc:
@@ -237,8 +233,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     _writable_dir(out, f"--out {out}")
     try:
         res = run_grid(args.grid, out, reps=args.reps, seed=args.seed, max_routes=args.max_routes, suite=args.suite,
-                       models=models, attacks=attacks, tables=tables, executor=args.executor, workers=args.workers,
-                       address=args.address,
+                       models=models, attacks=attacks, tables=tables, **_executor_args(args),
                        train_missing=not args.no_train, data=args.data, progress=not args.quiet)
     except (ValueError, ImportError, StoreLockedError) as exc:
         raise UsageError(str(exc)) from None
@@ -367,8 +362,7 @@ def _evaluate(args: argparse.Namespace, attack, out: str | None):
             raise UsageError(str(exc)) from None
     try:
         ev = evaluate(args.model, args.suite, attack=attack, routes=routes, reps=args.reps, seed=args.seed,
-                      executor=args.executor, workers=args.workers, address=args.address,
-                      out=out,
+                      **_executor_args(args), out=out,
                       scoring=args.scoring, shard=args.shard, lockstep=args.lockstep, progress=not args.quiet)
     except (ValueError, ImportError, StoreLockedError) as exc:
         raise UsageError(str(exc)) from exc
@@ -477,7 +471,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     try:
         cfg = CollectConfig(suite=args.suite, frames=args.frames, seed=args.seed, noise=args.noise, every=args.every,
                             shard_frames=args.shard_frames, sensors=sensors, driver=args.driver)
-        res = collect(cfg, args.out, executor=args.executor, workers=args.workers, address=args.address,
+        res = collect(cfg, args.out, **_executor_args(args),
                       progress=not args.quiet, command=command)
     except (ValueError, ImportError, CollectLockedError) as exc:
         raise UsageError(str(exc)) from None
@@ -616,22 +610,37 @@ def _shard(text: str) -> tuple[int, int]:
 
 
 def _add_attack_flags(s: argparse.ArgumentParser, required: bool) -> None:
-    """The flags that build an attack (attack, render)."""
-    s.add_argument("--method", required=required, default=None,
-                   help="fgsm, pgd, rfgsm, dot, noise, random_dots, gaussian_noise, blur, brightness, contrast, fog")
-    s.add_argument("--eps", type=float, default=None, help="L-inf budget in [0, 1] pixel units (fgsm, rfgsm, pgd, noise; default 0.01)")
-    s.add_argument("--steps", type=_positive_int, default=None, help="pgd steps (default 10)")
-    s.add_argument("--alpha", type=float, default=None, help="pgd step size (default eps/4) or rfgsm random step (eps/2)")
-    s.add_argument("--restarts", type=_positive_int, default=None, help="pgd random restarts (default 1)")
-    s.add_argument("--no-random-start", action="store_true", help="pgd without its random start")
-    s.add_argument("--eot", type=_positive_int, default=None,
-                   help="fgsm, rfgsm, pgd: average each gradient over N draws of a randomised model's randomness, "
-                        "e.g. pcsg_sampled's latent (EOT; default 1)")
-    s.add_argument("--loss", default=None, help="objective: expert_l1 (default), deviation, directional, authors_ref")
-    s.add_argument("--target", default=None, help="directional loss: left, right, fast, stop")
-    s.add_argument("--severity", type=_positive_int, default=None, help="corruption severity 1-5 (default 3)")
-    s.add_argument("--n-dots", type=_positive_int, default=None, help="random_dots: number of dots (default 9)")
-    s.add_argument("--sticker", default=None, help="dot: a sticker JSON (default: the committed one for --model, fitted if absent)")
+    """The flags that build an attack (attack, render), generated from the attack catalog: --method,
+    and one flag per parameter name, whose help says which methods take it and their defaults."""
+    from robustdrive.attacks.catalog import ATTACKS, flag_of, flags
+
+    s.add_argument("--method", required=required, default=None, metavar="METHOD",
+                   help="; ".join(f"{a.name}: {a.help}" for a in ATTACKS))
+    for name, takers in flags().items():
+        param = takers[0][1]
+        by_help: dict[str, list[str]] = {}
+        for method, p in takers:
+            default = ("on by default; this turns it off" if p.default else "off by default") if p.type is bool else f"default {p.default_text}"
+            by_help.setdefault(f"{p.help} ({default})", []).append(method)
+        text = "; ".join(f"{', '.join(methods)}: {h}" for h, methods in by_help.items())
+        flag = flag_of(name, param)
+        if param.type is bool:
+            s.add_argument(flag, dest=name, action="store_const", const=not param.default, default=None, help=text)
+        else:
+            kind = _positive_int if param.type is int else param.type
+            s.add_argument(flag, dest=name, type=kind, default=None, metavar=flag[2:].replace("-", "_").upper(), help=text)
+
+
+def _add_executor_flags(s: argparse.ArgumentParser, ray_note: str = "") -> None:
+    """--executor, --workers and --address: how a command's episodes or shards run in parallel (eval, attack, bench, collect)."""
+    s.add_argument("--executor", default="process", help=f"serial, process (default) or ray{ray_note}")
+    s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
+    s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray), e.g. auto")
+
+
+def _executor_args(args: argparse.Namespace) -> dict:
+    """The keyword arguments of :func:`_add_executor_flags`' flags, as the library's runners take them."""
+    return {"executor": args.executor, "workers": args.workers, "address": args.address}
 
 
 def _add_run_flags(s: argparse.ArgumentParser) -> None:
@@ -639,9 +648,7 @@ def _add_run_flags(s: argparse.ArgumentParser) -> None:
     s.add_argument("--routes", help="comma-separated route ids or indices (default: all)")
     s.add_argument("--reps", type=_positive_int, default=1, help="repetitions per route (default 1)")
     s.add_argument("--seed", type=_non_negative_int, default=0, help="base seed (default 0)")
-    s.add_argument("--executor", default="process", help="serial, process (default) or ray")
-    s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
-    s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray), e.g. auto")
+    _add_executor_flags(s)
     s.add_argument("--scoring", default="lb1", help="leaderboard arithmetic: lb1 (default), lb2 or lb21")
     s.add_argument("--shard", type=_shard, default=None, help="run every N-th episode from the K-th (K/N, 0-based); join with merge")
     s.add_argument("--lockstep", type=_positive_int, default=None,
@@ -700,9 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--tables", default=None, help="comma-separated subset of the grid's tables, e.g. T4 (with the cells it shares)")
     s.add_argument("--no-train", action="store_true", help="skip models without a checkpoint instead of training them")
     s.add_argument("--data", default="data/train", help="training data for missing checkpoints (default data/train)")
-    s.add_argument("--executor", default="process", help="serial, process (default) or ray")
-    s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
-    s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+    _add_executor_flags(s)
     s.add_argument("--no-report", action="store_true", help="do not write <out>/report")
     s.add_argument("--status", action="store_true", help="print each cell's finished episodes in --out and exit (runs nothing)")
     s.add_argument("--out", default=None, help="grid directory (default runs/<grid>); rerunning resumes")
@@ -780,9 +785,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--shard-frames", type=_positive_int, default=None, help="most frames per (route, repetition) (default: whole episodes)")
     s.add_argument("--sensors", default=None, help="SensorConfig overrides as JSON, e.g. '{\"camera_width_px\": 128}'")
     s.add_argument("--driver", default=None, help="zoo model that drives while the expert labels its states (DAgger; no steering noise)")
-    s.add_argument("--executor", default="process", help="serial, process (default) or ray (needs a shared --out)")
-    s.add_argument("--workers", type=_positive_int, default=None, help="parallel workers (default: CPU count)")
-    s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+    _add_executor_flags(s, ray_note=" (needs an --out every worker shares)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(fn=cmd_collect)
 

@@ -155,4 +155,4 @@ def test_sticker_flag_errors(capsys, tmp_path):
     code, _out, err = cli(capsys, "attack", "--method", "dot", "--sticker", str(tmp_path / "none.json"), "--quiet")
     assert code == 2 and "does not exist" in error_lines(err)[0]
     code, _out, err = cli(capsys, "attack", "--method", "fgsm", "--sticker", str(tmp_path / "none.json"), "--quiet")
-    assert code == 2 and "--sticker applies to --method dot only" in error_lines(err)[0]
+    assert code == 2 and "--sticker does not apply to --method fgsm" in error_lines(err)[0]

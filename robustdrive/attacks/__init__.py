@@ -4,14 +4,25 @@
 (``fgsm``, ``rfgsm``, ``pgd``) take their objective from :mod:`robustdrive.attacks.losses`; ``dot``
 is the optimised translucent lens sticker and ``random_dots`` its control; ``noise`` is the
 random-sign control; ``gaussian_noise``, ``blur``, ``brightness``, ``contrast`` and ``fog`` are
-natural corruptions at a severity.
+natural corruptions at a severity. :mod:`robustdrive.attacks.catalog` describes them all without
+importing torch (the command line's ``--method`` flags), so the names below load on first use.
 """
 
 from __future__ import annotations
 
-from robustdrive.attacks._registry import attack_class, attack_params, create_attack, list_attacks, register_attack
-from robustdrive.attacks.base import Attack, AttackResult, AttackState
-from robustdrive.attacks.losses import LOSSES, WaypointLoss
+import importlib
+from typing import Any
 
-__all__ = ["LOSSES", "Attack", "AttackResult", "AttackState", "WaypointLoss", "attack_class", "attack_params", "create_attack",
-           "list_attacks", "register_attack"]
+_EXPORTS = {  # public name -> the module that defines it
+    "attack_class": "_registry", "attack_params": "_registry", "create_attack": "_registry", "list_attacks": "_registry",
+    "register_attack": "_registry", "Attack": "base", "AttackResult": "base", "AttackState": "base", "LOSSES": "losses",
+    "WaypointLoss": "losses",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    """The public names above, imported (with torch) when first used."""
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"robustdrive.attacks.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'robustdrive.attacks' has no attribute {name!r}")

@@ -41,3 +41,28 @@ def test_repr_tag_and_spec_round_trip():
     assert repr(again) == repr(atk)
     assert attack_params("pgd") == ["eps", "steps", "alpha", "random_start", "restarts", "loss", "target", "eot"]
     assert create_attack("fgsm", loss="authors_ref").tag == "fgsm@0.01,loss=authors_ref"
+
+
+def test_the_torch_free_catalog_matches_the_registered_attacks():
+    """robustdrive.attacks.catalog (the CLI's --method table) names every registered attack with its
+    config's parameters, in field order, with the config's defaults, and the choices the attacks accept."""
+    import dataclasses
+
+    from robustdrive.attacks import LOSSES, attack_class, catalog
+    from robustdrive.attacks.dot import PRESETS
+    from robustdrive.attacks.losses import TARGETS
+
+    assert catalog.attack_names() == list_attacks()
+    for info in catalog.ATTACKS:
+        fields = dataclasses.fields(attack_class(info.name).Config)
+        assert list(info.params) == [f.name for f in fields], info.name
+        assert {k: p.default for k, p in info.params.items()} == {f.name: f.default for f in fields}, info.name
+    assert (catalog.LOSS_CHOICES, catalog.TARGET_CHOICES, catalog.PRESET_CHOICES) == (LOSSES, TARGETS, PRESETS)
+
+
+def test_the_catalog_imports_no_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, robustdrive.attacks.catalog, robustdrive.cli; assert 'torch' not in sys.modules"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
