@@ -1,6 +1,7 @@
 """The configuration leaf (DESIGN §1): canonical JSON and the config hash every record and run
-directory is named by, and where the shipped artifacts are found (:func:`artifact_dirs`). It
-imports nothing of robustdrive, so every layer may use it."""
+directory is named by, the one way a frozen dataclass config is built from a dict
+(:func:`from_dict`) or changed by name (:func:`with_overrides`), and where the shipped artifacts
+are found (:func:`artifact_dirs`). It imports nothing of robustdrive, so every layer may use it."""
 
 from __future__ import annotations
 
@@ -10,11 +11,13 @@ import hashlib
 import json
 import math
 import os
+from collections.abc import Mapping
 from pathlib import Path, PurePath
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
+T = TypeVar("T")
 HOME_ENV = "ROBUSTDRIVE_HOME"  # a user directory of artifacts: <dir>/models, <dir>/dots (robustdrive --home DIR sets it)
 ZOO_ENV = "ROBUSTDRIVE_ZOO"  # a whole zoo in one directory, replacing the lookup of models (isolated zoos, tests)
 _PACKAGE = Path(__file__).resolve().parent
@@ -107,4 +110,50 @@ def _finite(value: Any) -> Any:
         return {k: _finite(v) for k, v in value.items()}
     if isinstance(value, list):
         return [_finite(v) for v in value]
+    return value
+
+
+def with_overrides(cfg: T, overrides: Mapping[str, Any], what: str | None = None) -> T:
+    """``cfg`` (a frozen dataclass) with the fields in ``overrides`` replaced, the values coerced
+    back from JSON (a list where the field holds a tuple becomes a tuple, a mapping where it holds
+    a dataclass overrides that one's fields). An unknown name is a ValueError naming the valid
+    fields (``what`` names the config in it; default its class name)."""
+    _field_names(type(cfg), overrides, what)
+    return dataclasses.replace(cfg, **{k: _coerced(getattr(cfg, k), v) for k, v in overrides.items()})
+
+
+def from_dict(cls: type[T], data: Mapping[str, Any], what: str | None = None) -> T:
+    """An instance of the dataclass ``cls`` from a JSON-like mapping (the inverse of
+    :func:`dataclasses.asdict`), values coerced as :func:`with_overrides` does against the field's
+    default. An unknown name, or a missing field that has no default, is a ValueError naming the
+    valid fields."""
+    fields = _field_names(cls, data, what)
+    missing = [f.name for f in fields if f.name not in data and f.default is dataclasses.MISSING
+               and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise ValueError(f"{what or cls.__name__} needs the fields {missing}; valid: {', '.join(f.name for f in fields)}")
+    return cls(**{f.name: _coerced(_default(f), data[f.name]) for f in fields if f.name in data})
+
+
+def _field_names(cls: type, data: Mapping[str, Any], what: str | None) -> tuple[dataclasses.Field, ...]:
+    """The init fields of ``cls``; a ValueError naming them when ``data`` has a key that is none of them."""
+    fields = tuple(f for f in dataclasses.fields(cls) if f.init)
+    unknown = sorted(set(data) - {f.name for f in fields})
+    if unknown:
+        raise ValueError(f"unknown {what or cls.__name__} fields {unknown}; valid: {', '.join(f.name for f in fields)}")
+    return fields
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+
+
+def _coerced(current: Any, value: Any) -> Any:
+    """``value`` (parsed JSON) in the shape of the field's ``current`` value."""
+    if dataclasses.is_dataclass(current) and not isinstance(current, type) and isinstance(value, Mapping):
+        return with_overrides(current, value)
+    if isinstance(current, tuple) and isinstance(value, list):
+        return tuple(tuple(x) if isinstance(x, list) else x for x in value)
     return value

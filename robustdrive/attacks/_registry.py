@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from robustdrive.attacks.base import Attack
+from robustdrive.config import from_dict
 
 _ATTACKS: dict[str, type[Attack]] = {}
 _MODULES = ("fgsm", "pgd", "rfgsm", "noise", "corruptions", "dot")  # robustdrive.attacks.<module> register on import
@@ -50,9 +51,4 @@ def create_attack(name: str, params: Mapping[str, Any] | None = None, **kwargs: 
     ``Attack.to_spec()``) and keyword arguments are merged. Unknown names or parameters and
     out-of-range values raise a ValueError that names the valid choices."""
     cls = attack_class(name)
-    values = {**dict(params or {}), **kwargs}
-    valid = attack_params(name)
-    unknown = sorted(set(values) - set(valid))
-    if unknown:
-        raise ValueError(f"attack {name!r} takes no parameter {', '.join(unknown)}; valid: {', '.join(valid)}")
-    return cls(cls.Config(**values))
+    return cls(from_dict(cls.Config, {**dict(params or {}), **kwargs}, what=f"attack {name!r}"))

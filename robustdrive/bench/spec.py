@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from robustdrive.config import to_jsonable
+from robustdrive.config import from_dict, to_jsonable
 
 EPISODE_STATUSES = ("ok", "failed")
 
@@ -85,11 +85,7 @@ class EpisodeSpec:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> EpisodeSpec:
         """Inverse of :meth:`to_dict`; unknown keys are rejected so that format drift is noticed."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ValueError(f"unknown EpisodeSpec keys: {sorted(unknown)}")
-        return cls(**dict(data))
+        return from_dict(cls, data)
 
 
 @dataclass(frozen=True)

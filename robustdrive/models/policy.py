@@ -49,13 +49,14 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
-from dataclasses import asdict, fields, is_dataclass, replace
+from dataclasses import asdict, fields
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from robustdrive.config import with_overrides
 from robustdrive.models.contract import FEATURE_KEYS, N_COMMANDS
 from robustdrive.models.controllers import Controller
 from robustdrive.sim.sensors import SensorConfig
@@ -208,29 +209,11 @@ def preset_config(cfg: Any, preset: str, paper: Mapping[str, Any], overrides: Ma
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     if preset == "paper":
-        cfg = apply_overrides(cfg, paper)
-    cfg = apply_overrides(cfg, overrides)
+        cfg = with_overrides(cfg, paper)
+    cfg = with_overrides(cfg, overrides)
     if isinstance(sensors, Mapping):
         sensors = SensorConfig.from_dict(dict(sensors))
     return cfg, sensors or (SensorConfig() if preset == "cpu" else paper_sensors)
-
-
-def apply_overrides(cfg: Any, overrides: Mapping[str, Any]) -> Any:
-    """``cfg`` (a frozen dataclass) with fields replaced; JSON values are coerced back (lists to
-    tuples, dicts to nested config dataclasses). Unknown fields raise a ValueError naming the valid ones."""
-    names = {f.name: f for f in fields(cfg)}
-    unknown = sorted(set(overrides) - set(names))
-    if unknown:
-        raise ValueError(f"unknown {type(cfg).__name__} fields {unknown}; valid: {', '.join(names)}")
-    values = {}
-    for k, v in overrides.items():
-        current = getattr(cfg, k)
-        if is_dataclass(current) and isinstance(v, Mapping):
-            v = apply_overrides(current, v)
-        elif isinstance(current, tuple) and isinstance(v, list):
-            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
-        values[k] = v
-    return replace(cfg, **values)
 
 
 def _jsonable(x: Any) -> Any:

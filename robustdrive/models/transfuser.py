@@ -23,12 +23,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from robustdrive.config import with_overrides
 from robustdrive.models import losses as L
 from robustdrive.models._registry import register_model
 from robustdrive.models.controllers import PIDConfig, PIDController
 from robustdrive.models.encoders import make_encoder
 from robustdrive.models.heads import MLP, ConvHead, DenseDecoder, GRUWaypointDecoder
-from robustdrive.models.policy import DrivingPolicy, apply_overrides, preset_config
+from robustdrive.models.policy import DrivingPolicy, preset_config
 from robustdrive.sim.sensors import SensorConfig
 
 N_SEG_CLASSES = 4  # drivable, non-drivable, objects, other
@@ -261,7 +262,7 @@ def centernet_targets(boxes: Tensor, mask: Tensor, grid: tuple[int, int], sensor
 
 def _build(name: str, preset: str, sensors: SensorConfig | Mapping[str, Any] | None, base: dict[str, Any], paper: dict[str, Any],
            paper_sensors: SensorConfig, overrides: dict[str, Any], original_frame: str) -> TransFuser:
-    cfg, sensors = preset_config(apply_overrides(TransFuserConfig(), base), preset, paper, overrides, sensors, paper_sensors)
+    cfg, sensors = preset_config(with_overrides(TransFuserConfig(), base), preset, paper, overrides, sensors, paper_sensors)
     return TransFuser(name, cfg, sensors, preset, original_frame)
 
 

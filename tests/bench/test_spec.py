@@ -108,7 +108,7 @@ def test_spec_round_trip_and_hashable():
     assert back == SPEC
     assert back.params == {"eps": 0.01, "steps": [3, 4]}
     assert hash(back) == hash(SPEC)
-    with pytest.raises(ValueError, match="unknown EpisodeSpec keys"):
+    with pytest.raises(ValueError, match=r"unknown EpisodeSpec fields \['extra'\]; valid: model, attack"):
         EpisodeSpec.from_dict({**SPEC.to_dict(), "extra": 1})
 
 
