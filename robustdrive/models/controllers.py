@@ -7,6 +7,10 @@
   predicted density map are swept forward in time, the ego box is walked along the predicted path
   to find the free distance, which caps the speed; red lights and stop signs come from the
   traffic-state heads.
+* :class:`LAVController` is LAV's (reference/lav_wor.md §1, inference): a PID on the plan (aim at
+  one waypoint, target speed from the mean waypoint spacing) with LAV's gains, a full brake when
+  the camera's brake classifier fires or when a forecast of a detected vehicle comes within 2 m of
+  the ego's plan at the same time, and a throttle cut above 35 km/h.
 
 Frames and signs (DESIGN §2): waypoints in the ego frame (x forward, y left, metres, 0.5 s apart);
 steer in [-1, 1] positive LEFT, throttle and brake in [0, 1]. TransFuser's steering angle
@@ -417,3 +421,75 @@ class SafetyController(Controller):
         self.debug = {"d0": d0, "d05": d05, "d1": d1, "desired_speed": desired, "reason": reason}
         return np.array([steer, throttle, float(brake)], dtype=np.float32)
 
+
+
+@dataclass(frozen=True)
+class LAVControllerConfig:
+    """LAV's controller (lav_agent.py, pid.py, config.yaml; reference/lav_wor.md §1). Its windows of
+    40 samples at 20 Hz are 2 s, 20 policy steps at 10 Hz; its 10 waypoints 0.25 s apart are 4 at
+    0.5 s here, so its aim at waypoint 4 (1.25 s ahead) is waypoint index 1 (1 s)."""
+
+    turn_kp: float = 1.0  # lateral PID gains on the normalised angle (LAV v1: 1.0, 0.5, 0.2)
+    turn_ki: float = 0.5
+    turn_kd: float = 0.2
+    turn_n: int = 20  # lateral integral window, policy steps (2 s)
+    speed_kp: float = 5.0  # longitudinal PID gains on the clipped speed error (5.0, 0.5, 1.0)
+    speed_ki: float = 0.5
+    speed_kd: float = 1.0
+    speed_n: int = 20  # longitudinal integral window, policy steps (2 s)
+    max_throttle: float = 0.8  # throttle clip
+    clip_delta: float = 0.25  # speed error fed to the PID is clipped to [0, this], m/s
+    brake_speed: float = 0.8  # brake when the target speed is below this, m/s
+    aim_index: int = 1  # waypoint the steering aims at
+    waypoint_dt: float = 0.5  # waypoint spacing, s: target speed = mean spacing / this
+    brake_prob: float = 0.3  # full brake when the brake classifier's probability exceeds this (v2: 0.1)
+    forecast_prob: float = 0.2  # a forecast branch counts when its command probability is at least this
+    collide_m: float = 2.0  # full brake when a counted forecast comes this close to the plan at the same time, m
+    behind_m: float = 0.5  # vehicles whose forecast starts this far behind the ego centre are ignored, m
+    max_speed: float = 35.0 / 3.6  # no throttle above this, m/s (35 km/h)
+
+
+class LAVController(Controller):
+    """LAV's control law. Reads ``out`` keys ``waypoints`` (T, 2), ``p_brake`` (a probability) and the
+    forecasts of the detected vehicles: ``forecast`` (N, K, T, 2) ego frame m, ``forecast_p`` (N, K)
+    command probabilities and ``detections`` (N, 4) rows ``(score, x, y, yaw)``, score 0 for a row
+    that holds no detection."""
+
+    def __init__(self, cfg: LAVControllerConfig | None = None, dt: float = 0.1):
+        cfg = cfg or LAVControllerConfig()
+        self.cfg, self.dt = cfg, dt
+        self.turn = PID(cfg.turn_kp, cfg.turn_ki, cfg.turn_kd, cfg.turn_n)
+        self.speed = PID(cfg.speed_kp, cfg.speed_ki, cfg.speed_kd, cfg.speed_n)
+        self.debug: dict[str, float | str] = {}
+
+    def plan_collides(self, waypoints: np.ndarray, forecast: np.ndarray, forecast_p: np.ndarray, detections: np.ndarray) -> bool:
+        """Whether a likely branch of a detected vehicle ahead comes within ``collide_m`` of the ego's
+        plan at the same time step (LAV's ``plan_collide``)."""
+        c = self.cfg
+        for traj, probs, det in zip(forecast, forecast_p, detections):
+            if det[0] <= 0 or traj[0, 0, 0] < -c.behind_m:
+                continue
+            likely = probs >= c.forecast_prob
+            if likely.any() and np.linalg.norm(traj[likely] - waypoints[None], axis=-1).min() < c.collide_m:
+                return True
+        return False
+
+    def step(self, out: Mapping[str, np.ndarray], speed: float, lidar_bev: np.ndarray | None = None) -> np.ndarray:
+        c = self.cfg
+        wp = np.asarray(out["waypoints"], dtype=np.float64)
+        speed = float(speed)
+        desired = float(np.linalg.norm(np.diff(wp, axis=0), axis=1).mean()) / c.waypoint_dt
+        aim = wp[c.aim_index]
+        steer = float(np.clip(self.turn.step(math.degrees(math.atan2(float(aim[1]), float(aim[0]))) / 90.0), -1.0, 1.0))
+        brake = desired < c.brake_speed
+        throttle = float(np.clip(self.speed.step(float(np.clip(desired - speed, 0.0, c.clip_delta))), 0.0, c.max_throttle))
+        throttle = 0.0 if brake else throttle
+        reason = "plan" if brake else "free"
+        if float(out["p_brake"]) > c.brake_prob:
+            throttle, brake, reason = 0.0, True, "brake_head"
+        elif self.plan_collides(wp, np.asarray(out["forecast"]), np.asarray(out["forecast_p"]), np.asarray(out["detections"])):
+            throttle, brake, reason = 0.0, True, "forecast"
+        if speed > c.max_speed:
+            throttle = 0.0
+        self.debug = {"desired_speed": desired, "reason": reason}
+        return np.array([steer, throttle, float(brake)], dtype=np.float32)

@@ -41,6 +41,8 @@ def random_batch(model, b: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
         "headings": torch.randn(b, 5, generator=g) * 0.3,
         "boxes": boxes,
         "boxes_mask": r(b, 16) < 0.5,
+        "box_futures": boxes[..., None, 1:3] + torch.cumsum(r(b, 16, 4, 2) * 3, dim=2),
+        "box_futures_mask": r(b, 16, 4) < 0.8,
     }
 
 
