@@ -21,7 +21,7 @@ import torch
 import robustdrive as rd
 from robustdrive.attacks import create_attack
 from robustdrive.bench.grids import ZOO
-from robustdrive.models._zoo import checkpoint_paths
+from robustdrive.models.zoo import checkpoint_paths
 
 
 def dot_attack(model: str):

@@ -25,7 +25,7 @@ import torch
 
 from robustdrive.attacks import create_attack
 from robustdrive.models import create_model
-from robustdrive.models._registry import FAMILY_MODELS
+from robustdrive.models.zoo import learned_models
 
 
 def random_batch(model, b: int) -> dict[str, torch.Tensor]:
@@ -107,7 +107,7 @@ def bench(name: str, preset: str, batch: int, steps: int) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    default = [n for names in FAMILY_MODELS.values() for n in names if "lambda" not in n]
+    default = [n for n in learned_models() if "lambda" not in n]
     p.add_argument("--models", default=",".join(default))
     p.add_argument("--preset", default="cpu")
     p.add_argument("--threads", type=int, default=2)

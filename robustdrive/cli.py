@@ -348,7 +348,7 @@ def _evaluate(args: argparse.Namespace, attack, out: str | None):
     directory under runs/); bad input, checked before anything drives, is a UsageError."""
     from robustdrive.bench.evaluate import evaluate
     from robustdrive.bench.store import StoreLockedError
-    from robustdrive.models._zoo import require_own_checkpoint
+    from robustdrive.models.zoo import require_own_checkpoint
 
     _check_run_out(out)
     routes = [r.strip() for r in args.routes.split(",") if r.strip()] if args.routes else None

@@ -13,7 +13,7 @@ from cli_runner import cli
 from robustdrive import config
 from robustdrive.config import HOME_ENV, ZOO_ENV, artifact_dir, artifact_dirs, find_artifact
 from robustdrive.models import load_model
-from robustdrive.models._zoo import checkpoint_paths
+from robustdrive.models.zoo import checkpoint_paths
 
 ROOT = Path(__file__).resolve().parents[1]
 

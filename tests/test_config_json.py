@@ -13,7 +13,7 @@ import pytest
 
 from robustdrive.bench import EpisodeResult, EpisodeSpec, ResultStore, read_run
 from robustdrive.config import strict_json
-from robustdrive.models._zoo import write_card
+from robustdrive.models.zoo import write_card
 
 ROOT = Path(__file__).resolve().parents[1]
 # every committed JSON file of cards, stickers, suites and reports' runs; paper_t4_lockstep's runs are

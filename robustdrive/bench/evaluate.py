@@ -77,7 +77,7 @@ def run_config(model: str, suite: str, route_ids: list[str], seed: int, scoring:
 
 def default_run_dir(config: Mapping[str, Any], root: str | Path = "runs") -> Path:
     """``<root>/<model>-<attack>-<suite>-<hash8>`` (a checkpoint path's model is its file stem)."""
-    from robustdrive.models._registry import is_checkpoint_path
+    from robustdrive.models.zoo import is_checkpoint_path
 
     model = str(config["model"])
     if is_checkpoint_path(model):

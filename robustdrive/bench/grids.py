@@ -146,7 +146,7 @@ def cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
     """(attack or None, the routes to drive (None: every route of the suite), run directory) of
     ``cell``; ``dot_sticker(model)`` gives the sticker of a Dot cell that names none."""
     from robustdrive.attacks import create_attack
-    from robustdrive.models._zoo import model_identity, read_card
+    from robustdrive.models.zoo import model_identity, read_card
     from robustdrive.sim.routes import load_suite
 
     attack = None
@@ -180,7 +180,7 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
     without running, training or fitting anything."""
     from robustdrive.attacks.dot import sticker_path
     from robustdrive.bench.store import read_run
-    from robustdrive.models._zoo import read_card
+    from robustdrive.models.zoo import read_card
 
     def committed_sticker(model: str) -> Path:
         path = sticker_path(model)

@@ -1,7 +1,8 @@
 """Driving policies (one family a file), their registry, controllers and the model zoo.
 
 ``list_models()`` names every registered model; ``create_model(name, preset="cpu"|"paper", **cfg)``
-builds one with fresh weights; ``load_model(name)`` loads the trained zoo entry (eval mode).
+builds one with fresh weights; ``load_model(name)`` loads the trained zoo entry (eval mode);
+:mod:`robustdrive.models.zoo` is the public API of the zoo's cards and checkpoint files.
 The learned families (``pcsg*``, ``transfuser``, ``transfuser_plus``, ``interfuser``,
 ``latefusion``) import torch when first used; ``expert`` does not.
 """

@@ -40,7 +40,7 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
     skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite; ``suite``,
     ``models``, ``attacks`` and ``tables`` narrow the grid (:func:`grid_cells`)."""
     from robustdrive.models import load_model
-    from robustdrive.models._zoo import MissingCheckpointError
+    from robustdrive.models.zoo import MissingCheckpointError
     from robustdrive.pipelines.dots import sticker_for
 
     out = Path(out)
@@ -71,7 +71,7 @@ def train_like_zoo(model: str, data: str, *, progress: bool = True, log: Callabl
     """Train ``model`` into the zoo with the recipe of the shipped ``pcsg`` card (same data, with
     its aggregated DAgger directories, epochs, batch, learning rate and seed), as the paper trains
     its ablation rows."""
-    from robustdrive.models._zoo import read_card
+    from robustdrive.models.zoo import read_card
     from robustdrive.training.trainer import TrainConfig, train
 
     if not (Path(data) / "manifest.json").exists():

@@ -72,7 +72,7 @@ def calibrate_density_threshold(name: str, frames: int = 2000, write: bool = Fal
     the card (``config.controller``, a ``calibration`` record, and the now stale ``closed_loop``
     dropped). ValueError for a model without a density map or without validation routes."""
     from robustdrive.models import load_model
-    from robustdrive.models._zoo import checkpoint_paths, read_card, write_card
+    from robustdrive.models.zoo import checkpoint_paths, read_card, write_card
     from robustdrive.training.dataset import DrivingDataset
 
     model = load_model(name)

@@ -6,7 +6,7 @@ with their sum ``"total"``. AdamW, one validation pass per epoch on held-out rou
 checkpoint ``<out>/<name>.ckpt.pt`` after every epoch (weights, optimizer, epoch, RNG state,
 history): rerunning the same command continues after the last finished epoch, and gives the same
 weights as an uninterrupted run. The result is ``<out>/<name>.safetensors`` and the model card
-``<out>/<name>.json``, written by ``robustdrive.models._zoo.save_checkpoint`` so ``load_model``
+``<out>/<name>.json``, written by ``robustdrive.models.zoo.save_checkpoint`` so ``load_model``
 reads them (architecture from ``describe()``, plus data, command, timings and validation metrics;
 ``closed_loop`` is left null for the evaluation to fill).
 
@@ -50,8 +50,8 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from robustdrive.models._zoo import file_sha256, require_own_checkpoint, save_checkpoint
 from robustdrive.models.contract import FEATURE_KEYS
+from robustdrive.models.zoo import file_sha256, require_own_checkpoint, save_checkpoint
 from robustdrive.training.dataset import PULLAWAY_MAX_SPEED, PULLAWAY_MIN_AHEAD_M, DrivingDataset, ShardGroupedSampler, is_pullaway
 from robustdrive.training.shards import MANIFEST
 

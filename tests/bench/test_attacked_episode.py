@@ -104,7 +104,7 @@ def test_the_run_header_names_the_model_so_a_retrained_or_retuned_model_gets_a_n
     import json
 
     from robustdrive.bench.evaluate import default_run_dir, run_config
-    from robustdrive.models._zoo import model_identity, read_card
+    from robustdrive.models.zoo import model_identity, read_card
 
     header = json.loads((runs["clean"].run_dir / "episodes.jsonl").read_text().splitlines()[0])
     card = read_card(MODEL)

@@ -11,7 +11,7 @@ from robustdrive.pipelines.grids import run_grid
 
 def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path, monkeypatch):
     from robustdrive.config import ZOO_ENV
-    from robustdrive.models._zoo import checkpoint_paths
+    from robustdrive.models.zoo import checkpoint_paths
 
     zoo = tmp_path / "zoo"  # a zoo holding pcsg alone, so the lambda row has no checkpoint
     zoo.mkdir()

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from robustdrive.config import ZOO_ENV
 from robustdrive.models import load_model
-from robustdrive.models._zoo import ZOO_ENV, model_identity, read_card
+from robustdrive.models.zoo import model_identity, read_card
 from robustdrive.training.calibrate import THRESHOLDS, calibrate_density_threshold
 from robustdrive.training.trainer import TrainConfig, train
 

@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from robustdrive.models._zoo import file_sha256
+from robustdrive.models.zoo import file_sha256
 from robustdrive.sim.env import TownEnv
 from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
 from robustdrive.training.collect import (

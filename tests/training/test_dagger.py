@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from robustdrive.models._zoo import checkpoint_paths, file_sha256
+from robustdrive.models.zoo import checkpoint_paths, file_sha256
 from robustdrive.sim.env import TownEnv
 from robustdrive.training.collect import collect, future_labels
 from robustdrive.training.dataset import DrivingDataset

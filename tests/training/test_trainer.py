@@ -10,7 +10,7 @@ import torch
 from safetensors.torch import load_file
 from torch.utils.data import DataLoader
 
-from robustdrive.models._zoo import file_sha256
+from robustdrive.models.zoo import file_sha256
 from robustdrive.training.dataset import DrivingDataset
 from robustdrive.training.shards import DataDirError
 from robustdrive.training.trainer import (

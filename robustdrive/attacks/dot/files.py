@@ -31,9 +31,9 @@ def read_sticker_json(path: str | Path) -> dict[str, Any]:
 
 def model_info(model_name: str, policy: Any = None) -> dict[str, Any]:
     """What a sticker records of the zoo model it was fitted to: name, weights' sha256, preset, parameters."""
-    from robustdrive.models import _zoo
+    from robustdrive.models import zoo
 
-    card = _zoo.read_card(model_name) or {}
+    card = zoo.read_card(model_name) or {}
     return {"name": model_name, "sha256": card.get("sha256"), "preset": card.get("preset"),
             "parameters": card.get("parameters", getattr(policy, "num_parameters", lambda: None)())}
 
@@ -45,9 +45,9 @@ def stale_reason(path: str | Path) -> str | None:
     model = rec.get("model") or {}
     if not model.get("name"):
         return None
-    from robustdrive.models import _zoo
+    from robustdrive.models import zoo
 
-    card = _zoo.read_card(model["name"])
+    card = zoo.read_card(model["name"])
     if card is None or card.get("sha256") == model.get("sha256"):
         return None
     return (f"{path} was fitted to {model['name']} weights {str(model.get('sha256'))[:12]}, the zoo now holds "
@@ -61,7 +61,7 @@ def sticker_path(model_name: str, dots_dir: str | Path | None = None, fit: str =
     :func:`~robustdrive.config.artifact_dirs` ``("dots")`` that has it (``$ROBUSTDRIVE_HOME/dots``,
     then the shipped ``robustdrive/attacks/dots/``), else where a fit saves it; a drive variant
     (``interfuser_pid``) has its owner's network, so its owner's sticker."""
-    from robustdrive.models._zoo import weights_owner
+    from robustdrive.models.zoo import weights_owner
 
     if fit not in FIT_PRESETS:
         raise ValueError(f"unknown dot fit recipe {fit!r}; valid recipes: {', '.join(FIT_PRESETS)}")
