@@ -1,7 +1,8 @@
 """Named benchmark grids (``robustdrive bench --grid NAME``): sets of (model, attack, suite) cells
 run through :func:`~robustdrive.bench.evaluate.evaluate`, one resumable run directory a cell.
 
-* ``paper``: the analogues of the paper's four tables — T1 every zoo model clean on ``long``;
+* ``paper``: the analogues of the paper's four tables — T1 every zoo model (``lav`` standing for
+  the paper's LAV) clean on ``long``;
   T2 the same on ``dense``; T3 the ``pcsg`` ablations (No CSG, No Penalty, the six lambda rows)
   on ``long``; T4 ``pcsg``, ``transfuser_plus``, ``interfuser_pid`` (the paper's "Interfuser*":
   InterFuser's network with P-CSG's PID controller) clean, under FGSM eps 0.01 with the authors'
@@ -27,7 +28,7 @@ from typing import Any
 
 from robustdrive.bench.evaluate import locate_run, run_config
 
-ZOO = ("pcsg", "transfuser", "transfuser_plus", "interfuser", "latefusion", "pcsg_no_csg", "pcsg_no_penalty")
+ZOO = ("pcsg", "transfuser", "transfuser_plus", "interfuser", "latefusion", "lav", "pcsg_no_csg", "pcsg_no_penalty")
 LAMBDA_ROWS = ("pcsg_lambda1_0.3", "pcsg_lambda1_0.7", "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7")
 ABLATION = ("pcsg", "pcsg_no_csg", "pcsg_no_penalty", *LAMBDA_ROWS)
 TABLE4_MODELS = ("pcsg", "transfuser_plus", "interfuser_pid")  # the paper's Interfuser* drives with P-CSG's PID

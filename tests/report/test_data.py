@@ -34,7 +34,7 @@ def test_paper_grid_cost_sums_each_table_and_projects_the_whole_one():
     t4 = cost["T4"]
     assert (t4.cells, t4.cells_run, t4.episodes, t4.planned) == (12, 2, 3, 360)
     assert t4.seconds == 240.0 and math.isnan(t4.projected_s), "eps 0.03 is not Table 4's FGSM; 10 cells not run"
-    assert (cost["T1"].cells, cost["T1"].cells_run, cost["T1"].seconds) == (7, 1, 120.0), "the clean pcsg cell is T1's too"
+    assert (cost["T1"].cells, cost["T1"].cells_run, cost["T1"].seconds) == (len(ZOO), 1, 120.0), "the clean pcsg cell is T1's too"
     assert cost["T2"].cells_run == 0 and cost["T2"].seconds == 0.0
 
     every = [_episode(m, label, atk, 0, 10.0 * (k + 1)) for m in TABLE4_MODELS

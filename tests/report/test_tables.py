@@ -23,7 +23,7 @@ def test_each_run_lands_in_the_paper_row_of_its_model():
     assert rows["lambda1 = 0.3 (`pcsg_lambda1_0.3`)"][1:3] == ["56.80 ± 2.22", "55.00 ± 1.50"], "the paper's lambda_1 = 0.3 row"
     assert rows["P-CSG (Ours) (`pcsg`)"][1:3] == ["59.10 ± 4.07", "60.00 ± 1.50"]
     assert rows["lambda3 = 0.7 (`pcsg_lambda3_0.7`)"][2] == "not run"
-    assert rows["LAV"][1:3] == ["45.20 ± 6.36", "not run"], "a model robustdrive does not implement"
+    assert rows["LAV (`lav`)"][1:3] == ["45.20 ± 6.36", "not run"], "the LAV-like family's row, not run here"
     assert rows["Late Fusion (`latefusion`)"][1:3] == ["—", "30.00 ± 1.50"], "the paper has no Town05 Long late fusion row"
     assert len(rows) == len(table.rows), "one row a model"
 
