@@ -38,8 +38,8 @@ from robustdrive.bench.executors import Each, Executor, make_executor
 from robustdrive.bench.rollout import Rollout
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.config import config_hash, strict_json
-from robustdrive.models._zoo import file_sha256
 from robustdrive.models.contract import N_WAYPOINTS, WAYPOINT_DT_S
+from robustdrive.models.zoo import file_sha256
 from robustdrive.sim.env import BOX_CLASSES
 from robustdrive.sim.geometry import ego_to_world, world_to_ego, yaw_world_to_ego
 from robustdrive.sim.sensors import SensorConfig
@@ -142,7 +142,7 @@ class CollectConfig:
 def driver_weights(driver: str) -> Path:
     """The weights file of a zoo model or ``.safetensors`` path; ValueError naming the zoo when
     there is no such model, or when it is the (privileged) expert."""
-    from robustdrive.models._zoo import checkpoint_paths, zoo_dir
+    from robustdrive.models.zoo import checkpoint_paths, zoo_dir
 
     if driver == "expert":
         raise ValueError("driver 'expert' is the default (leave driver out); a driver is a learned zoo model")

@@ -12,9 +12,9 @@ import torch
 import torch.nn.functional as F
 
 from robustdrive.models import create_model, load_model
-from robustdrive.models._zoo import save_checkpoint
 from robustdrive.models.controllers import LAVController, LAVControllerConfig
 from robustdrive.models.lav import LAV, paint_grid, rotate
+from robustdrive.models.zoo import save_checkpoint
 from robustdrive.sim.env import TownEnv
 from robustdrive.sim.sensors import SensorConfig
 
