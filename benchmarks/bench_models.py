@@ -41,7 +41,8 @@ def random_batch(model, b: int) -> dict[str, torch.Tensor]:
             "seg_front": torch.randint(0, 4, (b, h, w)), "seg_bev": torch.randint(0, 4, (b, hb, wb)), "depth_front": torch.rand(b, h, w) * 60,
             "light_state": light, "stop_line_x": torch.where(light > 0, torch.rand(b) * 10, torch.full((b,), 1000.0)),
             "stop_sign": (torch.rand(b) < 0.2).float(), "headings": torch.randn(b, 5) * 0.3, "boxes": boxes,
-            "boxes_mask": torch.rand(b, 16) < 0.4}
+            "boxes_mask": torch.rand(b, 16) < 0.4, "box_futures": boxes[..., None, 1:3] + torch.cumsum(torch.rand(b, 16, 4, 2) * 3, dim=2),
+            "box_futures_mask": torch.rand(b, 16, 4) < 0.8}
 
 
 def _per_frame_ms(fn, frames: int, repeats: int) -> float:
