@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-LOSS_CHOICES = ("expert_l1", "deviation", "directional", "authors_ref")  # robustdrive.attacks.losses.LOSSES
+LOSS_CHOICES = ("expert_l1", "deviation", "directional", "authors_ref", "action_kl", "action_expert", "action_ref")  # losses.LOSSES
 TARGET_CHOICES = ("left", "right", "fast", "stop")  # the directional loss's targets (losses.TARGETS)
 PRESET_CHOICES = ("pcsg", "li2019")  # Dot bounds presets (robustdrive.attacks.dot.PRESETS)
 

@@ -3,14 +3,15 @@ run through :func:`~robustdrive.bench.evaluate.evaluate`, one resumable run dire
 
 * ``paper``: the analogues of the paper's four tables — T1 every zoo model (``lav`` standing for
   the paper's LAV) clean on ``long``;
-  T2 the same on ``dense``; T3 the ``pcsg`` ablations (No CSG, No Penalty, the six lambda rows)
+  T2 the same on ``dense``, with ``wor`` (standing for the paper's WOR, which has a Longest6 row
+  only) beside them; T3 the ``pcsg`` ablations (No CSG, No Penalty, the six lambda rows)
   on ``long``; T4 ``pcsg``, ``transfuser_plus``, ``interfuser_pid`` (the paper's "Interfuser*":
   InterFuser's network with P-CSG's PID controller) clean, under FGSM eps 0.01 with the authors'
   objective (``loss=authors_ref``: away from their fixed reference trajectory, no label), under
   FGSM eps 0.01 as an informed attacker (``expert_l1``: away from the privileged expert's plan,
   its own row) and under the Dot sticker on ``long``.
 * ``curve``: ``pcsg`` under FGSM, PGD-10 and random-sign noise at eps 0, 0.002 .. 0.05 on ``long``.
-* ``attacks``: every zoo model under every attack and control on ``long``.
+* ``attacks``: every zoo model (``wor`` included) under every attack and control on ``long``.
 * ``ablation``: table 3 alone.
 
 A cell's directory is ``<out>/<model>-<attack>-<suite>-<hash8>``, the name ``robustdrive eval``
@@ -29,6 +30,7 @@ from typing import Any
 from robustdrive.bench.evaluate import locate_run, run_config
 
 ZOO = ("pcsg", "transfuser", "transfuser_plus", "interfuser", "latefusion", "lav", "pcsg_no_csg", "pcsg_no_penalty")
+LONGEST6_ONLY = ("wor",)  # zoo models whose original the paper reports on Longest6 (Table 2) alone
 LAMBDA_ROWS = ("pcsg_lambda1_0.3", "pcsg_lambda1_0.7", "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7")
 ABLATION = ("pcsg", "pcsg_no_csg", "pcsg_no_penalty", *LAMBDA_ROWS)
 TABLE4_MODELS = ("pcsg", "transfuser_plus", "interfuser_pid")  # the paper's Interfuser* drives with P-CSG's PID
@@ -58,7 +60,7 @@ class Cell:
 
 
 def _paper() -> list[Cell]:
-    cells = [Cell("T1", m, "long") for m in ZOO] + [Cell("T2", m, "dense") for m in ZOO]
+    cells = [Cell("T1", m, "long") for m in ZOO] + [Cell("T2", m, "dense") for m in (*ZOO, *LONGEST6_ONLY)]
     cells += [Cell("T3", m, "long") for m in ABLATION]
     cells += [Cell("T4", m, "long", a) for m in TABLE4_MODELS for a in (None, FGSM, FGSM_INFORMED, DOT)]
     return cells
@@ -70,7 +72,7 @@ def _curve() -> list[Cell]:
 
 
 def _attacks() -> list[Cell]:
-    return [Cell("attacks", m, "long", a) for m in ZOO for a in (None, *ATTACKS)]
+    return [Cell("attacks", m, "long", a) for m in (*ZOO, *LONGEST6_ONLY) for a in (None, *ATTACKS)]
 
 
 def _ablation() -> list[Cell]:

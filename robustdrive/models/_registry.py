@@ -23,6 +23,7 @@ FAMILY_MODELS: dict[str, tuple[str, ...]] = {
     "robustdrive.models.interfuser": ("interfuser", "interfuser_pid"),
     "robustdrive.models.latefusion": ("latefusion",),
     "robustdrive.models.lav": ("lav",),
+    "robustdrive.models.wor": ("wor",),
 }  # module -> the model names it registers
 _MODULE_OF = {name: module for module, names in FAMILY_MODELS.items() for name in names}
 

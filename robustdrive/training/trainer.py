@@ -300,6 +300,14 @@ def train(cfg: TrainConfig, *, progress: bool = True, command: str | None = None
         from robustdrive.models import create_model
 
         model_fn = create_model
+    return train_datasets(cfg, train_ds, val_ds, model_fn=model_fn, progress=progress, command=command)
+
+
+def train_datasets(cfg: TrainConfig, train_ds: DrivingDataset, val_ds: DrivingDataset | None, *,
+                   model_fn: Callable[[str], nn.Module], progress: bool = True, command: str | None = None) -> TrainResult:
+    """:func:`train` on data sets the caller built: a family whose labels are not in the collected
+    frames brings a :class:`DrivingDataset` subclass that adds them (``wor``'s action values,
+    robustdrive.training.rails). ``cfg.data`` names the first directory, as in the card."""
     threads_before = torch.get_num_threads()
     torch.set_num_threads(_threads(cfg))
     try:

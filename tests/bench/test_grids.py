@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import pytest
 
-from robustdrive.bench.grids import ABLATION, TABLE4_MODELS, ZOO, grid_cells, list_grids
+from robustdrive.bench.grids import ABLATION, LONGEST6_ONLY, TABLE4_MODELS, ZOO, grid_cells, list_grids
 
 
 def test_paper_grid_has_the_four_tables():
     cells = grid_cells("paper")
     by_table = {t: [c for c in cells if c.table == t] for t in ("T1", "T2", "T3", "T4")}
     assert [c.model for c in by_table["T1"]] == list(ZOO) and {c.suite for c in by_table["T1"]} == {"long"}
-    assert [c.model for c in by_table["T2"]] == list(ZOO) and {c.suite for c in by_table["T2"]} == {"dense"}
+    assert [c.model for c in by_table["T2"]] == [*ZOO, *LONGEST6_ONLY] and {c.suite for c in by_table["T2"]} == {"dense"}
     # T3 shares pcsg, No CSG and No Penalty with T1 (run once); the lambda rows are its own
     assert [c.model for c in by_table["T3"]] == [m for m in ABLATION if m not in ZOO]
     t4 = {(c.model, c.attack_name, (c.attack or {}).get("params", {}).get("loss")) for c in by_table["T4"]}

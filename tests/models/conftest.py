@@ -24,7 +24,7 @@ def random_batch(model, b: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
     boxes[..., 5] = 2.0
     boxes[..., 6] = r(b, 16) * 6
     light = torch.randint(0, 4, (b,), generator=g)
-    return {
+    batch = {
         "rgb": r(b, 3, h, w),
         "lidar_bev": r(b, 2, hb, wb),
         "speed": r(b) * 6,
@@ -44,6 +44,9 @@ def random_batch(model, b: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
         "box_futures": boxes[..., None, 1:3] + torch.cumsum(r(b, 16, 4, 2) * 3, dim=2),
         "box_futures_mask": r(b, 16, 4) < 0.8,
     }
+    if hasattr(model, "q_shape"):  # wor's action values (robustdrive.training.rails)
+        batch["q_values"] = torch.randn(b, *model.q_shape, generator=g)
+    return batch
 
 
 @pytest.fixture

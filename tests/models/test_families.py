@@ -14,7 +14,7 @@ from robustdrive.models.pcsg import ABLATIONS
 from robustdrive.models.policy import DrivingPolicy
 
 LEARNED = [n for names in FAMILY_MODELS.values() for n in names]
-ARCHITECTURES = ["pcsg", "pcsg_no_csg", "transfuser", "transfuser_plus", "interfuser", "latefusion"]  # distinct networks
+ARCHITECTURES = ["pcsg", "pcsg_no_csg", "transfuser", "transfuser_plus", "interfuser", "latefusion", "wor"]  # distinct networks
 
 
 def test_registry_lists_every_family_and_the_expert():
