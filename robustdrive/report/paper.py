@@ -2,8 +2,8 @@
 
 Every value is (mean, std) over the paper's repetitions; DS and RC in %, IS in [0, 1] (the paper's
 header says "%" for IS too, but prints it as a fraction). Rows are keyed by the robustdrive model
-name where robustdrive has the family (``lav`` is the LAV-like family); rows of models robustdrive
-does not implement (WOR) keep the paper's name. ``PAPER_NAMES`` gives the label the paper prints for each key.
+name (``lav`` and ``wor`` are the LAV- and WOR-like families). ``PAPER_NAMES`` gives the label the
+paper prints for each key.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ TOWN05_LONG: dict[str, Row] = {
 # Table "CARLA Leaderboard - Longest6 Benchmark" (label tab:longest6_benchmark).
 LONGEST6: dict[str, Row] = {
     "pcsg": {"DS": (49.21, 2.93), "RC": (86.24, 2.46), "IS": (0.56, 0.04)},
-    "WOR": {"DS": (20.53, 3.12), "RC": (48.47, 3.86), "IS": (0.56, 0.03)},
+    "wor": {"DS": (20.53, 3.12), "RC": (48.47, 3.86), "IS": (0.56, 0.03)},
     "lav": {"DS": (32.74, 1.45), "RC": (70.36, 3.14), "IS": (0.51, 0.02)},
     "latefusion": {"DS": (22.47, 3.71), "RC": (83.30, 3.04), "IS": (0.27, 0.04)},
     "transfuser_plus": {"DS": (47.30, 5.72), "RC": (93.38, 1.20), "IS": (0.50, 0.06)},
@@ -64,7 +64,7 @@ ATTACK_EPS = {"fgsm": 0.01}  # the paper's FGSM budget (L-inf, [0, 1] pixels)
 
 PAPER_NAMES = {
     "pcsg": "P-CSG (Ours)", "transfuser": "TransFuser", "transfuser_plus": "TransFuser+", "interfuser": "InterFuser",
-    "interfuser_pid": "Interfuser*", "lav": "LAV",
+    "interfuser_pid": "Interfuser*", "lav": "LAV", "wor": "WOR",
     "latefusion": "Late Fusion", "pcsg_no_csg": "No CSG", "pcsg_no_penalty": "No Penalty",
     "pcsg_lambda1_0.7": "lambda1 = 0.7", "pcsg_lambda1_0.3": "lambda1 = 0.3", "pcsg_lambda2_0.07": "lambda2 = 0.07",
     "pcsg_lambda2_0.03": "lambda2 = 0.03", "pcsg_lambda3_0.7": "lambda3 = 0.7", "pcsg_lambda3_0.3": "lambda3 = 0.3",

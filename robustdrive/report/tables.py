@@ -123,8 +123,8 @@ def paper_tables(table: pd.DataFrame) -> list[tuple[str, Table]]:
             out.append((f"Clean, suite `{suite}` vs the paper's {name} (+ ablation)" if suite == "long" else
                         f"Clean, suite `{suite}` vs the paper's {name}",
                         Table(header, rows_for(ours, ref), set(), f"CARLA (paper): the paper's {name} table. "
-                              f"This simulator: suite `{suite}`. Models we do not implement (WOR) and models or ablations "
-                              "we did not run read \"not run\"; models the paper did not report read \"—\".")))
+                              f"This simulator: suite `{suite}`. Models or ablations we did not run read \"not run\"; "
+                              "models the paper did not report read \"—\".")))
     for name, ref in paper.ATTACKS.items():
         rows = table[table.attack_name == name]
         if name in paper.ATTACK_EPS:
