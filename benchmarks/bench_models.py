@@ -35,7 +35,8 @@ def random_batch(model, b: int) -> dict[str, torch.Tensor]:
     boxes = torch.rand(b, 16, 7) * torch.tensor([3, 30, 30, 6, 5, 2, 6]) - torch.tensor([0, 0, 15, 3, 0, 0, 0])
     boxes[..., 0] = boxes[..., 0].floor()
     light = torch.randint(0, 4, (b,))
-    return {"rgb": torch.rand(b, 3, h, w), "lidar_bev": torch.rand(b, 2, hb, wb), "speed": torch.rand(b) * 6,
+    extra = {"q_values": torch.randn(b, *model.q_shape)} if hasattr(model, "q_shape") else {}  # wor's action values
+    return {**extra, "rgb": torch.rand(b, 3, h, w), "lidar_bev": torch.rand(b, 2, hb, wb), "speed": torch.rand(b) * 6,
             "target_point": torch.randn(b, 2) * 5, "command": torch.nn.functional.one_hot(torch.randint(0, 4, (b,)), 4).float(),
             "prev_control": torch.rand(b, 3), "waypoints": torch.cumsum(torch.rand(b, 4, 2) * 3, dim=1),
             "seg_front": torch.randint(0, 4, (b, h, w)), "seg_bev": torch.randint(0, 4, (b, hb, wb)), "depth_front": torch.rand(b, h, w) * 60,
