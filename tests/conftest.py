@@ -1,10 +1,16 @@
 """Fixtures of every test: torch on one thread (the machine is shared; small models run fastest
-on one thread of a busy 2-core machine), restored afterwards."""
+on one thread of a busy 2-core machine), restored afterwards; the small data sets collected once a
+session (training-town frames for stickers; ``smoke_data``, 40 frames at 2 Hz, 20 from each smoke
+route with traffic on, for the data, training and command-line tests)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
+
+from robustdrive.training.collect import CollectConfig, Collection, collect
 
 
 @pytest.fixture(autouse=True)
@@ -18,8 +24,19 @@ def _one_thread():
 @pytest.fixture(scope="session")
 def train_data(tmp_path_factory):
     """A tiny training-town data set: 48 frames, 12 from each of 4 routes of the train suite."""
-    from robustdrive.training.collect import CollectConfig, collect
-
     cfg = CollectConfig(suite="train", frames=48, shard_frames=12, seed=0, noise=0.2, every=2)
     return collect(cfg, tmp_path_factory.mktemp("dotdata") / "train", executor="serial", progress=False).root
 
+
+SMOKE = CollectConfig(suite="smoke", frames=40, shard_frames=20, seed=0, noise=0.2, every=5)
+
+
+@pytest.fixture(scope="session")
+def smoke_collection(tmp_path_factory) -> Collection:
+    return collect(SMOKE, tmp_path_factory.mktemp("data") / "smoke", executor="serial", progress=False)
+
+
+@pytest.fixture(scope="session")
+def smoke_data(smoke_collection) -> Path:
+    """The data directory (treat as read-only: copy it for tests that write)."""
+    return smoke_collection.root

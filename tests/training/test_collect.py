@@ -8,6 +8,7 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import SMOKE
 
 from robustdrive.models.zoo import file_sha256
 from robustdrive.sim.env import TownEnv
@@ -21,8 +22,6 @@ from robustdrive.training.collect import (
     collect,
 )
 from robustdrive.training.shards import FRAME_KEYS, MAX_BOXES, NO_STOP_LINE
-
-from .conftest import SMOKE
 
 H, W, HB, WB = 64, 160, 64, 64
 EVERY = SMOKE.every  # policy frames (0.1 s) between kept frames

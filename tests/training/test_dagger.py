@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import SMOKE
 
 from robustdrive.models.zoo import checkpoint_paths, file_sha256
 from robustdrive.sim.env import TownEnv
@@ -15,7 +16,6 @@ from robustdrive.training.dataset import DrivingDataset
 from robustdrive.training.trainer import TrainConfig, train
 
 from ._tiny import make_tiny
-from .conftest import SMOKE
 
 DAGGER = dataclasses.replace(SMOKE, frames=20, shard_frames=10, driver="latefusion")
 

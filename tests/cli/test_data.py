@@ -7,10 +7,9 @@ import shutil
 
 import pytest
 from cli_runner import cli
+from training._tiny import TinyPolicy
 
 from robustdrive.models import _registry
-
-from ._tiny import TinyPolicy
 
 
 def collect_args(out) -> list[str]:

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from cli_runner import cli
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 COMMITTED_RUN = next((ROOT / "reports" / "paper_t4" / "runs").glob("pcsg-clean-long-*"))
 
 # each command that writes, with its output path (a run directory, or a file in ``out`` for render and zoo)

@@ -1,0 +1,101 @@
+"""``robustdrive report`` and ``robustdrive leaderboard``: reports and robustness cards from run directories."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from robustdrive import __version__
+from robustdrive.cli.common import EXIT_OK, UsageError, writable_dir, writable_file
+
+
+def run_dirs_in(d: Path) -> list[Path]:
+    """``d`` if it is a run directory (episodes.jsonl), the runs directly under it if it holds some, else []."""
+    if (d / "episodes.jsonl").exists():
+        return [d]
+    return [p.parent for p in sorted(d.glob("*/episodes.jsonl"))] if d.is_dir() else []
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    run_dirs = []
+    for d in map(Path, args.runs):
+        found = run_dirs_in(d)
+        if not found:
+            raise UsageError(f"{d} is neither a run directory (episodes.jsonl) nor a directory of runs")
+        run_dirs += found
+    out = Path(args.out) if args.out else (Path(args.runs[0]) / "report")
+    writable_dir(out, f"--out {out}")
+    files = write_report_files(run_dirs, out, title=args.title, frames=not args.no_frames, notes=args.note)
+    for note in files.notes:
+        print(f"note: {note}")
+    print(f"wrote {files.markdown}, {files.html}, {files.latex} and {len(files.figures)} figures from {len(run_dirs)} runs")
+    return EXIT_OK
+
+
+def cmd_leaderboard(args: argparse.Namespace) -> int:
+    """Robustness cards from run directories (written to ``--cards``) and card files, ranked."""
+    from robustdrive.report.cards import CardError, leaderboard, read_card, robustness_cards, write_cards
+    from robustdrive.report.data import load_runs
+
+    cards, run_dirs = [], []
+    try:
+        for p in map(Path, args.inputs):
+            found = run_dirs_in(p)
+            files = [p] if p.is_file() else sorted(p.glob("*.json")) if p.is_dir() and not found else []
+            if not found and not files:
+                raise UsageError(f"{p} is neither a run directory, a directory of runs, a robustness card nor a directory of cards")
+            run_dirs += found
+            cards += [read_card(f) for f in files]
+    except CardError as exc:
+        raise UsageError(str(exc)) from None
+    if args.cards:
+        writable_dir(Path(args.cards), f"--cards {args.cards}")
+    if args.out:
+        writable_file(args.out, "--out")
+    if run_dirs:
+        try:
+            made = robustness_cards(load_runs(run_dirs), __version__)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        cards += made
+        if args.cards:
+            print(f"wrote {len(write_cards(made, Path(args.cards)))} robustness cards into {args.cards}", file=sys.stderr)
+    if not cards:
+        raise UsageError("no attacked model with its clean run beside it in the inputs: nothing to rank")
+    text = leaderboard(cards)
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    else:
+        print(text, end="")
+    return EXIT_OK
+
+
+def write_report_files(run_dirs: list[Path], out: Path, title: str | None = None, frames: bool = True,
+                  notes: list[str] | None = None):
+    from robustdrive.pipelines.report import write_report
+
+    try:
+        return write_report(run_dirs, out, title=title, command=" ".join(["robustdrive", *map(shlex.quote, sys.argv[1:])]),
+                            frames=frames, notes=notes)
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from None
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """The report commands."""
+    s = sub.add_parser("report", help="write report.md, report.html, tables.tex and figures from run directories")
+    s.add_argument("runs", nargs="+", help="run directories, or directories of runs (a bench grid)")
+    s.add_argument("--out", default=None, help="report directory (default <first run>/report)")
+    s.add_argument("--title", default=None, help="report title")
+    s.add_argument("--no-frames", action="store_true", help="no example-frame figure (it loads a model and drives the simulator)")
+    s.add_argument("--note", action="append", default=None, help="a line for the report's notes (e.g. the command that made the runs); repeatable")
+    s.set_defaults(fn=cmd_report)
+
+    s = sub.add_parser("leaderboard", help="robustness cards (one JSON per model, threat model and suite) and their ranked table")
+    s.add_argument("inputs", nargs="+", help="run directories, directories of runs, robustness cards or directories of cards")
+    s.add_argument("--cards", default=None, help="write the cards made from run directories into this directory")
+    s.add_argument("--out", default=None, help="write the Markdown table here (default: print it)")
+    s.set_defaults(fn=cmd_leaderboard)
