@@ -11,12 +11,13 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "robustdrive"
 ALLOWED: dict[str, set[str] | None] = {  # part -> the parts it may import (None: any)
     "cli": None, "__init__": None, "__main__": None,
-    "pipelines": {"report", "bench", "training", "attacks", "models", "sim", "scoring", "config"},
+    "pipelines": {"report", "bench", "training", "attacks", "models", "sim", "scoring", "parallel", "config"},
     "report": {"bench", "scoring", "config"},
-    "bench": {"sim", "models", "attacks", "scoring", "config"},
-    "training": {"bench", "sim", "models", "config"},
+    "bench": {"parallel", "sim", "models", "attacks", "scoring", "config"},
+    "training": {"bench", "parallel", "sim", "models", "config"},
     "attacks": {"models", "config"},
     "models": {"sim", "config"},
+    "parallel": {"config"},
     "sim": {"scoring", "config"},
     "scoring": set(),
     "config": set(),
@@ -81,3 +82,12 @@ def test_a_planted_arrow_against_the_layering_is_caught(tmp_path, source):
     (pkg / "sim").mkdir()
     (pkg / "sim" / "town.py").write_text("from robustdrive.scoring import x\n")  # allowed
     assert len(against_layering(pkg)) == 1 and "robustdrive/report/bad.py: report -> " in against_layering(pkg)[0]
+
+
+def test_the_executors_stay_generic(tmp_path):
+    """parallel runs any picklable task: importing the harness whose episodes it runs is caught."""
+    pkg = tmp_path / "robustdrive"
+    (pkg / "parallel").mkdir(parents=True)
+    (pkg / "parallel" / "executors.py").write_text("from robustdrive.config import config_hash\n")  # allowed
+    (pkg / "parallel" / "bad.py").write_text("from robustdrive.bench.spec import EpisodeResult\n")
+    assert against_layering(pkg) == ["robustdrive/parallel/bad.py: parallel -> bench"]

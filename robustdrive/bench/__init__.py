@@ -1,20 +1,9 @@
-"""Closed-loop benchmark harness: episode specs and results, executors, result store, run loop."""
+"""Closed-loop benchmark harness: episode specs and results, result store, run loop (on the
+executors of :mod:`robustdrive.parallel`)."""
 
 from __future__ import annotations
 
 from robustdrive.bench.episode import run_episode, run_group
-from robustdrive.bench.executors import (
-    EXECUTORS,
-    Each,
-    Executor,
-    ProcessExecutor,
-    Progress,
-    RayExecutor,
-    SerialExecutor,
-    WorkerInitError,
-    default_workers,
-    make_executor,
-)
 from robustdrive.bench.rollout import FramePlan, Rollout, plan_frame
 from robustdrive.bench.runner import pack_groups, run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
@@ -29,27 +18,17 @@ from robustdrive.bench.store import (
 from robustdrive.config import canonical_json, config_hash
 
 __all__ = [
-    "EXECUTORS",
-    "Each",
     "EpisodeResult",
     "EpisodeSpec",
-    "Executor",
     "FramePlan",
-    "ProcessExecutor",
-    "Progress",
-    "RayExecutor",
     "ResultStore",
     "Rollout",
     "RunConfigMismatch",
     "RunContents",
-    "SerialExecutor",
     "StoreCorruptError",
     "StoreLockedError",
-    "WorkerInitError",
     "canonical_json",
     "config_hash",
-    "default_workers",
-    "make_executor",
     "pack_groups",
     "plan_frame",
     "read_run",

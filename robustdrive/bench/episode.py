@@ -13,12 +13,12 @@ from collections.abc import Iterator, Mapping, Sequence
 from datetime import datetime, timezone
 from typing import Any
 
-from robustdrive.bench.executors import Progress
 from robustdrive.bench.host import host_info
 from robustdrive.bench.rollout import Rollout, Slot
 from robustdrive.bench.runner import lockstep_layout
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.config import canonical_json
+from robustdrive.parallel import Progress
 from robustdrive.scoring import score_route
 
 _POLICIES: dict[str, object] = {}

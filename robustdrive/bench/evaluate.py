@@ -12,11 +12,11 @@ import pandas as pd
 
 from robustdrive.bench.aggregate import format_table, route_records, summarize
 from robustdrive.bench.episode import run_group
-from robustdrive.bench.executors import make_executor
 from robustdrive.bench.runner import run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.bench.store import EPISODES_FILE, ResultStore, read_header, read_run
 from robustdrive.config import config_hash
+from robustdrive.parallel import make_executor
 from robustdrive.scoring import MODES, RouteRecord, leaderboard_route_id, write_leaderboard_json
 
 RUN_FORMAT = 3  # 2: the repetition count left the run identity; 3: episodes drive in lockstep groups

@@ -8,9 +8,9 @@ from collections.abc import Iterable
 
 from tqdm import tqdm
 
-from robustdrive.bench.executors import Executor, Group, GroupFn, Progress
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.bench.store import ResultStore, RunConfigMismatch
+from robustdrive.parallel import Executor, Group, GroupFn, Progress
 
 
 def lockstep_layout(spec: EpisodeSpec) -> tuple[int, int]:

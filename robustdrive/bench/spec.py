@@ -57,6 +57,15 @@ class EpisodeSpec:
         return f"{self.model}/{self.attack}/{self.suite}/{self.route_id}/rep{self.repetition}"
 
     @property
+    def task_id(self) -> str:
+        """Its name to the executors (:mod:`robustdrive.parallel`): the episode id."""
+        return self.episode_id
+
+    def failed(self, reason: str, timings: Mapping[str, Any] | None = None) -> EpisodeResult:
+        """This episode's result when it could not run (an executor records ``reason``, a traceback)."""
+        return EpisodeResult.failed(self, reason, timings)
+
+    @property
     def seed_sequence(self) -> np.random.SeedSequence:
         """Root of the episode's random streams, from (seed, repetition, route id).
 
@@ -111,6 +120,11 @@ class EpisodeResult:
     @property
     def episode_id(self) -> str:
         """The spec's episode id."""
+        return self.spec.episode_id
+
+    @property
+    def task_id(self) -> str:
+        """The id of its task to the executors (:mod:`robustdrive.parallel`): the episode id."""
         return self.spec.episode_id
 
     @property

@@ -6,7 +6,8 @@ import sys
 
 from _dummy import make_specs, run_ok
 
-from robustdrive.bench import Each, ResultStore, SerialExecutor, run_specs
+from robustdrive.bench import ResultStore, run_specs
+from robustdrive.parallel import Each, SerialExecutor
 
 ROUTES = [f"r{i}" for i in range(10)]
 REPS = 3

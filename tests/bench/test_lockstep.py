@@ -14,9 +14,10 @@ import pytest
 import torch
 
 from robustdrive.attacks import create_attack
-from robustdrive.bench import Each, ProcessExecutor, ResultStore, pack_groups, run_specs
+from robustdrive.bench import ResultStore, pack_groups, run_specs
 from robustdrive.bench.evaluate import default_lockstep, evaluate
 from robustdrive.config import to_jsonable
+from robustdrive.parallel import Each, ProcessExecutor
 from robustdrive.sim.env import TownEnv
 
 from . import _dummy
@@ -181,7 +182,8 @@ def test_a_refilled_slot_drives_the_same_episode_as_a_fresh_one(whole, tmp_path)
 
 
 def test_a_group_reports_its_frames_as_it_drives(whole):
-    from robustdrive.bench import Progress, run_group
+    from robustdrive.bench import run_group
+    from robustdrive.parallel import Progress
 
     _, res = whole
     spec = res["smoke_01"].spec

@@ -10,14 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from robustdrive.bench import (
-    Each,
-    EpisodeResult,
-    ResultStore,
-    RunConfigMismatch,
-    SerialExecutor,
-    run_specs,
-)
+from robustdrive.bench import EpisodeResult, ResultStore, RunConfigMismatch, run_specs
+from robustdrive.parallel import Each, SerialExecutor
 
 from . import _dummy
 from ._dummy import RAISE_ROUTE, make_specs

@@ -4,22 +4,11 @@ import sys
 import types
 
 import pytest
+from bench import _dummy
+from bench._dummy import EXIT_ROUTE, RAISE_ROUTE, make_specs
 
-from robustdrive.bench import (
-    EXECUTORS,
-    Each,
-    ProcessExecutor,
-    RayExecutor,
-    ResultStore,
-    SerialExecutor,
-    WorkerInitError,
-    executors,
-    make_executor,
-    run_specs,
-)
-
-from . import _dummy
-from ._dummy import EXIT_ROUTE, RAISE_ROUTE, make_specs
+from robustdrive.bench import ResultStore, run_specs
+from robustdrive.parallel import EXECUTORS, Each, ProcessExecutor, RayExecutor, SerialExecutor, WorkerInitError, executors, make_executor
 
 SPECS = make_specs(["r0", "r1", "r2", "r3"], 2) + make_specs([RAISE_ROUTE, EXIT_ROUTE], 1)
 SERIAL_SAFE = [s for s in SPECS if s.route_id != EXIT_ROUTE]
