@@ -11,16 +11,17 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "robustdrive"
 ALLOWED: dict[str, set[str] | None] = {  # part -> the parts it may import (None: any)
     "cli": None, "__init__": None, "__main__": None,
-    "pipelines": {"report", "bench", "training", "attacks", "models", "sim", "scoring", "parallel", "config"},
+    "pipelines": {"report", "bench", "training", "attacks", "models", "sim", "scoring", "parallel", "config", "numerics"},
     "report": {"bench", "scoring", "config"},
-    "bench": {"parallel", "sim", "models", "attacks", "scoring", "config"},
+    "bench": {"parallel", "sim", "models", "attacks", "scoring", "config", "numerics"},
     "training": {"bench", "parallel", "sim", "models", "config"},
     "attacks": {"models", "config"},
     "models": {"sim", "config"},
-    "parallel": {"config"},
+    "parallel": {"config", "numerics"},
     "sim": {"scoring", "config"},
     "scoring": set(),
     "config": set(),
+    "numerics": set(),
 }
 
 

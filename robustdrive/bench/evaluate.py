@@ -16,6 +16,7 @@ from robustdrive.bench.runner import run_specs
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.bench.store import EPISODES_FILE, ResultStore, read_header, read_run
 from robustdrive.config import config_hash
+from robustdrive.numerics import active_profile
 from robustdrive.parallel import make_executor
 from robustdrive.scoring import MODES, RouteRecord, leaderboard_route_id, write_leaderboard_json
 
@@ -64,10 +65,14 @@ def run_config(model: str, suite: str, route_ids: list[str], seed: int, scoring:
     the old model's episodes. The repetition count is not: an episode's seed depends on its route
     and repetition index only, so asking for more repetitions extends a run instead of starting
     a new one. The lockstep width (default :func:`default_lockstep`) and the torch thread count
-    are, since an episode's numerics depend on its batch width and slot."""
+    are, since an episode's numerics depend on its batch width and slot, and so is the numeric
+    profile a portable process runs under (:mod:`robustdrive.numerics`; absent when native)."""
     config = {"model": model, "attack": attack.tag if attack is not None else CLEAN, "suite": suite, "routes": route_ids,
               "seed": seed, "scoring": scoring, "format": RUN_FORMAT,
               "lockstep": lockstep or default_lockstep(route_ids), "threads": TORCH_THREADS}
+    profile = active_profile()
+    if profile != "native":
+        config["numerics"] = profile
     if model_identity is not None:
         config.update(model_identity)
     if attack is not None:

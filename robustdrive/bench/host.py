@@ -3,8 +3,10 @@ threads.
 
 A policy's float outputs differ at the 1e-7 level between SIMD levels (oneDNN, MKL and ATen pick
 their kernels by the CPU's instruction set), and a closed-loop episode of thousands of frames
-amplifies that into a different drive. Episodes are reproducible on one kind of machine, not
-across kinds, so every episode records the machine that drove it and the report shows it.
+amplifies that into a different drive. Natively, episodes are reproducible on one kind of machine,
+not across kinds, so every episode records the machine that drove it, and the numeric profile it
+ran under (:mod:`robustdrive.numerics`: a portable profile pins the libraries' SIMD paths), and the
+report shows both.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ import platform
 from functools import cache
 from pathlib import Path
 from typing import Any
+
+from robustdrive.numerics import active_profile
 
 
 @cache
@@ -27,7 +31,8 @@ def cpu_name() -> str:
 
 
 def host_info() -> dict[str, Any]:
-    """This process's machine as stored with an episode: cpu, cpu_capability, torch, threads."""
+    """This process's machine as stored with an episode: cpu, cpu_capability, torch, threads and
+    the numeric profile."""
     import torch
 
     return {
@@ -35,4 +40,5 @@ def host_info() -> dict[str, Any]:
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
+        "numerics": active_profile(),
     }

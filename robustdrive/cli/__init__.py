@@ -16,6 +16,7 @@ from robustdrive import __version__
 from robustdrive.cli import data, dots, grids, listings, reports, runs
 from robustdrive.cli.common import EXIT_INTERRUPTED, EXIT_USAGE, RESUMABLE, Parser, UsageError
 from robustdrive.config import HOME_ENV
+from robustdrive.numerics import active_profile, reexec
 
 GROUPS = (listings, runs, grids, dots, reports, data)  # the order of the commands in --help
 
@@ -37,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     args = argparse.Namespace(command=None)
     try:
         args = build_parser().parse_args(argv)
+        if getattr(args, "portable", None) and active_profile() != args.portable:
+            reexec(args.portable, sys.argv[1:] if argv is None else argv)  # the libraries read the profile when they load
         if args.home:
             os.environ[HOME_ENV] = str(Path(args.home).resolve())  # worker processes inherit it
         return args.fn(args)

@@ -9,6 +9,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from robustdrive.numerics import PORTABLE
+
 EXIT_OK, EXIT_FAILED_EPISODES, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 RESUMABLE = ("eval", "attack", "bench", "collect", "train")  # commands whose rerun picks up where an interrupt left them
 
@@ -130,10 +132,14 @@ def shard(text: str) -> tuple[int, int]:
 
 
 def add_executor_flags(s: argparse.ArgumentParser, ray_note: str = "") -> None:
-    """--executor, --workers and --address: how a command's episodes or shards run in parallel (eval, attack, bench, collect)."""
+    """--executor, --workers, --address and --portable: how a command's episodes or shards run (eval, attack, bench, collect)."""
     s.add_argument("--executor", default="process", help=f"serial, process (default) or ray{ray_note}")
     s.add_argument("--workers", type=positive_int, default=None, help="parallel workers (default: CPU count)")
     s.add_argument("--address", default=None, help="Ray cluster address (with --executor ray), e.g. auto")
+    s.add_argument("--portable", nargs="?", const="baseline", choices=PORTABLE, default=None, metavar="LEVEL",
+                   help="pin every library's SIMD paths so the episodes are the same on every x86-64 CPU: baseline "
+                        "(default: any x86-64 CPU, slower) or avx2 (any CPU with AVX2 and FMA); the run header names it "
+                        "(robustdrive.numerics)")
 
 
 def executor_args(args: argparse.Namespace) -> dict:

@@ -35,6 +35,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from robustdrive.numerics import active_profile, profile_vars
+
 EXECUTORS = ("serial", "process", "ray")
 
 @dataclass(frozen=True)
@@ -481,7 +483,9 @@ class RayExecutor(Executor):
         if not ray.is_initialized():
             ray.init(address=self.address, ignore_reinit_error=True)
         limit = self.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        task = ray.remote(_ray_task).options(num_cpus=1, max_retries=0)
+        # Ray's workers do not inherit this process's environment: a numeric profile travels in theirs
+        env = profile_vars(active_profile())
+        task = ray.remote(_ray_task).options(num_cpus=1, max_retries=0, **({"runtime_env": {"env_vars": env}} if env else {}))
         in_flight: dict[Any, tuple[Group, float]] = {}
         try:
             while pending or in_flight:
