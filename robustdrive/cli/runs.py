@@ -27,7 +27,12 @@ from robustdrive.cli.common import (
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    ev = _evaluate(args, None, args.out)
+    if args.ci_width is not None:
+        if args.record:
+            raise UsageError("--record takes a fixed --reps, not --ci-width")
+        ev, _ = _until_tight(args, None)
+    else:
+        ev = _evaluate(args, None, args.out)
     print(ev)
     if args.record:
         from robustdrive.models.zoo_table import record_closed_loop
@@ -47,6 +52,13 @@ def cmd_attack(args: argparse.Namespace) -> int:
         _check_run_out(None)
     attack = attack_from_args(args)
     print(f"attack: {attack!r}")
+    if args.ci_width is not None:
+        if args.no_clean:
+            raise UsageError("--ci-width pairs the attacked run with its clean baseline; drop --no-clean")
+        ev, clean = _until_tight(args, attack)
+        print(dataclasses.replace(ev, clean=clean.table, clean_dir=clean.run_dir))
+        _print_run_files(ev.run_dir)
+        return exit_status([*ev.failed, *clean.failed])
     ev = _evaluate(args, attack, args.out)
     failed = list(ev.failed)
     if not args.no_clean:
@@ -173,6 +185,37 @@ def _evaluate(args: argparse.Namespace, attack, out: str | None):
     return ev
 
 
+def _until_tight(args: argparse.Namespace, attack):
+    """``--ci-width``: drive (or resume) the run, and for an attack its clean baseline, one repetition
+    more at a time from ``--reps`` (at least 2) until the 95% interval of ΔDS (paired) or of DS is
+    narrower than the width, or ``--max-reps``; the looks go to the run's stopping.json. Returns the
+    last (run, clean baseline or None) evaluations."""
+    from robustdrive.pipelines.sequential import StoppingRule, drive_until
+
+    try:
+        rule = StoppingRule(args.ci_width, min_reps=max(2, args.reps), max_reps=args.max_reps)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    last: dict = {}
+
+    def drive(reps: int):
+        at = argparse.Namespace(**{**vars(args), "reps": reps})
+        last["run"] = _evaluate(at, attack, args.out)
+        last["clean"] = _evaluate(at, None, None) if attack is not None else None
+        return last["run"].results, last["clean"].results if attack is not None else None
+
+    def show(look) -> None:
+        stat = "ΔDS" if attack is not None else "DS"
+        print(f"{look.reps} reps: {stat} {look.estimate:+.2f} [{look.lo:+.2f}, {look.hi:+.2f}], "
+              f"width {look.width:.2f} (target < {rule.width:g})")
+
+    stopped = drive_until(rule, drive, report=show)
+    path = stopped.write(last["run"].run_dir)
+    why = "the interval is narrow enough" if stopped.reason == "width" else f"the cap, --max-reps {rule.max_reps}"
+    print(f"stopped at {stopped.reps} repetitions: {why} (every look in {path})")
+    return last["run"], last["clean"]
+
+
 def _check_run_out(out: str | None) -> None:
     """A run's ``--out`` (None: its default directory under runs/) must be a writable directory."""
     writable_dir(out or "runs", f"--out {out}" if out else "the default run directory runs")
@@ -207,7 +250,11 @@ def add_attack_flags(s: argparse.ArgumentParser, required: bool) -> None:
 def add_run_flags(s: argparse.ArgumentParser) -> None:
     """The flags every closed-loop run (eval, attack) takes."""
     s.add_argument("--routes", help="comma-separated route ids or indices (default: all)")
-    s.add_argument("--reps", type=positive_int, default=1, help="repetitions per route (default 1)")
+    s.add_argument("--reps", type=positive_int, default=1, help="repetitions per route (default 1; with --ci-width the first look, at least 2)")
+    s.add_argument("--ci-width", type=positive_float, default=None, metavar="W",
+                   help="add repetitions until the 95%% interval of ΔDS (attack: paired with the clean run) or DS (eval) is "
+                        "narrower than W DS points, up to --max-reps; every look goes to the run's stopping.json and the report")
+    s.add_argument("--max-reps", type=positive_int, default=10, help="the cap of --ci-width (default 10)")
     s.add_argument("--seed", type=non_negative_int, default=0, help="base seed (default 0)")
     add_executor_flags(s)
     s.add_argument("--scoring", default="lb1", help="leaderboard arithmetic: lb1 (default), lb2 or lb21")

@@ -7,6 +7,7 @@ a report needs beside them: the attack's name and eps, and deltas to the clean r
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import warnings
@@ -34,6 +35,9 @@ INFRACTION_LABELS = {
 }
 
 
+STOPPING_FILE = "stopping.json"  # a run's sequential stopping rule and its looks (pipelines.sequential)
+
+
 @dataclass
 class Run:
     """One run directory as read."""
@@ -42,6 +46,7 @@ class Run:
     config: dict[str, Any]
     config_hash: str
     results: list[EpisodeResult]
+    stopping: dict[str, Any] | None = None  # STOPPING_FILE, where repetitions were added until the interval was tight
 
 
 @dataclass
@@ -128,7 +133,8 @@ def load_runs(run_dirs: list[str | os.PathLike[str]]) -> Pool:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             contents = read_run(path)
-        runs.append(Run(path, dict(contents.config), contents.config_hash, list(contents.results)))
+        stopping = json.loads((path / STOPPING_FILE).read_text()) if (path / STOPPING_FILE).is_file() else None
+        runs.append(Run(path, dict(contents.config), contents.config_hash, list(contents.results), stopping))
         notes += [str(w.message) for w in caught]
     by_id: dict[str, tuple[EpisodeResult, Path]] = {}
     planned: dict[GroupKey, set[str]] = {}
@@ -198,9 +204,15 @@ def episode_cost(results: list[EpisodeResult]) -> tuple[float, int]:
 
 
 def episode_cpus(results: list[EpisodeResult]) -> list[str]:
-    """The SIMD levels (``host.cpu_capability``) the finished episodes ran at, in first-seen order;
-    "unrecorded" for episodes stored before robustdrive recorded it."""
-    return list(dict.fromkeys(str(r.host.get("cpu_capability", "unrecorded")) for r in results if r.ok))
+    """The SIMD levels (``host.cpu_capability``) the finished episodes ran at, in first-seen order,
+    with the portable numeric profile where one pinned them (``host.numerics``); "unrecorded" for
+    episodes stored before robustdrive recorded it."""
+    def level(host: dict[str, Any]) -> str:
+        profile = host.get("numerics", "native")
+        cap = str(host.get("cpu_capability", "unrecorded"))
+        return cap if profile == "native" else f"{cap} ({profile} profile)"
+
+    return list(dict.fromkeys(level(r.host) for r in results if r.ok))
 
 
 @dataclass(frozen=True)
@@ -297,6 +309,25 @@ def paired_difference(a: list[EpisodeResult], b: list[EpisodeResult], score: str
     means = np.random.default_rng(0).choice(diffs, size=(resamples, len(diffs))).mean(axis=1)
     lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
     return float(diffs.mean()), float(lo), float(hi)
+
+
+def score_interval(results: list[EpisodeResult], score: str = "driving_score", level: float = 0.95,
+                   resamples: int = 4000) -> tuple[float, float, float]:
+    """Mean route ``score`` of the finished episodes and its percentile-bootstrap interval, the
+    repetitions resampled within each route (the routes are the suite's, fixed; what varies from
+    one sample of the suite to the next is each route's drive). All NaN with fewer than two
+    repetitions of some route. Seeded, as :func:`paired_difference`."""
+    by_route: dict[str, list[float]] = {}
+    for r in results:
+        if r.ok and r.scores:
+            by_route.setdefault(r.spec.route_id, []).append(r.scores[score])
+    if not by_route or min(map(len, by_route.values())) < 2:
+        return math.nan, math.nan, math.nan
+    rng = np.random.default_rng(0)
+    n = sum(map(len, by_route.values()))
+    totals = sum(rng.choice(np.array(v), size=(resamples, len(v))).sum(axis=1) for _, v in sorted(by_route.items()))
+    lo, hi = np.quantile(totals / n, [(1 - level) / 2, (1 + level) / 2])
+    return float(np.mean([x for v in by_route.values() for x in v])), float(lo), float(hi)
 
 
 INFRACTION_KEYS = LB1_INFRACTION_KEYS
