@@ -22,22 +22,32 @@ HOME_ENV = "ROBUSTDRIVE_HOME"  # a user directory of artifacts: <dir>/models, <d
 ZOO_ENV = "ROBUSTDRIVE_ZOO"  # a whole zoo in one directory, replacing the lookup of models (isolated zoos, tests)
 _PACKAGE = Path(__file__).resolve().parent
 # kind -> (the installed package's copy, the source checkout's); the wheel maps the checkout's
-# top-level models/ to robustdrive/zoo (pyproject's package-dir), the stickers live in the package
-_SHIPPED = {"models": (_PACKAGE / "zoo", _PACKAGE.parent / "models"), "dots": (_PACKAGE / "attacks" / "dots",)}
+# top-level models/ to robustdrive/zoo and attacks/dots/ to robustdrive/dots (pyproject's package-dir)
+_SHIPPED = {"models": (_PACKAGE / "zoo", _PACKAGE.parent / "models"), "dots": (_PACKAGE / "dots", _PACKAGE.parent / "attacks" / "dots")}
 
 
 def artifact_dirs(kind: str) -> list[Path]:
     """Where artifacts of ``kind`` are looked up, first match wins: ``$ROBUSTDRIVE_HOME/<kind>``
-    when set, then the installed package's copy, then the source checkout's (``models/`` beside
-    ``pyproject.toml``). ``kind``: ``models`` (checkpoints and cards) or ``dots`` (Dot stickers).
+    when set, then the installed package's copy, then the source checkout's (``models/`` and
+    ``attacks/dots/`` beside ``pyproject.toml``; :func:`shipped_dirs`). ``kind``: ``models``
+    (checkpoints and cards) or ``dots`` (Dot stickers).
     ``$ROBUSTDRIVE_ZOO``, when set, is the only place models are looked up."""
+    if kind == "models" and os.environ.get(ZOO_ENV):
+        shipped_dirs(kind)  # the kind is checked all the same
+        return [Path(os.environ[ZOO_ENV])]
+    home = os.environ.get(HOME_ENV)
+    return ([Path(home) / kind] if home else []) + shipped_dirs(kind)
+
+
+def shipped_dirs(kind: str) -> list[Path]:
+    """The copies of the artifacts of ``kind`` that ship with robustdrive and exist here: the
+    installed package's, then the source checkout's (a top-level directory counts only beside the
+    checkout's ``pyproject.toml``, so another project's ``models/`` in site-packages is not the zoo)."""
     if kind not in _SHIPPED:
         raise ValueError(f"unknown artifact kind {kind!r}; valid kinds: {', '.join(_SHIPPED)}")
-    if kind == "models" and os.environ.get(ZOO_ENV):
-        return [Path(os.environ[ZOO_ENV])]
-    shipped = [d for d in _SHIPPED[kind] if d.is_dir() and (d.parent != _PACKAGE.parent or (d.parent / "pyproject.toml").is_file())]
-    home = os.environ.get(HOME_ENV)
-    return ([Path(home) / kind] if home else []) + shipped
+    checkout = _PACKAGE.parent
+    return [d for d in _SHIPPED[kind] if d.is_dir()
+            and (checkout not in d.parents or _PACKAGE in d.parents or (checkout / "pyproject.toml").is_file())]
 
 
 def artifact_dir(kind: str) -> Path:

@@ -3,8 +3,10 @@ beats the installed package's copy, which beats the source checkout's; and the w
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -82,17 +84,19 @@ def test_zoo_names_where_it_looks_and_home_puts_a_directory_first(capsys, tmp_pa
 
 
 def test_the_wheel_carries_the_zoo_and_every_package():
-    """pyproject maps the checkout's models/ into the package as robustdrive/zoo, with its weights
-    and cards, and lists every committed package (setuptools would drop one silently)."""
+    """pyproject maps the checkout's models/ and attacks/dots/ into the package as robustdrive/zoo
+    and robustdrive/dots, with the weights, cards and stickers, and lists every committed package
+    (setuptools would drop one silently)."""
     tomllib = pytest.importorskip("tomllib")  # Python 3.11+
     tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-    assert tool["package-dir"] == {"robustdrive.zoo": "models"}
+    assert tool["package-dir"] == {"robustdrive.zoo": "models", "robustdrive.dots": "attacks/dots"}
     assert {"*.safetensors", "*.json"} <= set(tool["package-data"]["robustdrive.zoo"])
+    assert {"*.json", "*.png"} <= set(tool["package-data"]["robustdrive.dots"])
     tracked = subprocess.run(["git", "ls-files", "robustdrive"], cwd=ROOT, capture_output=True, text=True)
     if tracked.returncode != 0:
         pytest.skip("not a git checkout")
     committed = {".".join(Path(f).parent.parts) for f in tracked.stdout.split() if f.endswith("__init__.py")}
-    data_dirs = {"robustdrive.attacks.dots", "robustdrive.sim.suites", "robustdrive.zoo"}
+    data_dirs = {"robustdrive.dots", "robustdrive.sim.suites", "robustdrive.zoo"}
     assert set(tool["packages"]) == committed | data_dirs
 
 
@@ -101,3 +105,26 @@ def test_robustdrive_zoo_is_the_whole_zoo(layout, monkeypatch):
     monkeypatch.setenv(HOME_ENV, str(tmp_path / "home"))
     monkeypatch.setenv(ZOO_ENV, str(tmp_path / "isolated"))
     assert artifact_dirs("models") == [tmp_path / "isolated"] and find_artifact("models", "b.json") == tmp_path / "isolated" / "b.json"
+
+
+def test_a_wheel_install_finds_the_zoo_and_the_stickers_from_any_directory(tmp_path):
+    """A non-editable install (the wheel built from a copy of this checkout, installed into a
+    directory of its own) run from elsewhere reads the checkpoints and the stickers it carries."""
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(ROOT / name, src / name)
+    for name in ("robustdrive", "models", "attacks"):
+        shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    subprocess.run([*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "wheel"), str(src)], check=True)
+    (wheel,) = (tmp_path / "wheel").glob("robustdrive-*.whl")
+    subprocess.run([*pip, "install", "--no-deps", "--target", str(tmp_path / "site"), str(wheel)], check=True)
+    probe = ("import robustdrive; from robustdrive.attacks.dot import sticker_path, Dot; from robustdrive.models import load_model; "
+             "from robustdrive.models.zoo import checkpoint_paths; "
+             "print(robustdrive.__file__, sticker_path('pcsg'), checkpoint_paths('latefusion')[0], Dot.load(sticker_path('pcsg')).sticker.n_dots, "
+             "load_model('latefusion').name)")
+    env = {k: v for k, v in os.environ.items() if k not in (HOME_ENV, ZOO_ENV)} | {"PYTHONPATH": str(tmp_path / "site")}
+    out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, env=env, capture_output=True, text=True, check=True).stdout.split()
+    site = tmp_path / "site" / "robustdrive"
+    assert out == [str(site / "__init__.py"), str(site / "dots" / "pcsg.json"), str(site / "zoo" / "latefusion.safetensors"), "9", "latefusion"]

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # every committed JSON file of cards, stickers, suites and reports' runs; paper_t4_lockstep's runs are
 # left out: a background job is appending to them
 COMMITTED = sorted(
-    [*ROOT.glob("models/*.json"), *ROOT.glob("robustdrive/attacks/dots/*.json"), *ROOT.glob("robustdrive/sim/suites/*.json"),
+    [*ROOT.glob("models/*.json"), *ROOT.glob("attacks/dots/*.json"), *ROOT.glob("robustdrive/sim/suites/*.json"),
      *(p for p in ROOT.glob("reports/*/runs/*/*.json*") if "paper_t4_lockstep" not in p.parts)])
 
 

@@ -22,7 +22,7 @@ a convex combination, so the image stays in [0, 1] and zero opacity returns it u
 * ``random_dots`` (:class:`RandomDots`): the control, K dots with parameters uniform within the same
   bounds, drawn once per episode from its random stream (:class:`~robustdrive.attacks.base.AttackState`).
 
-Stickers for the zoo live in ``robustdrive/attacks/dots/<model>.json`` (with a preview PNG and the
+Stickers for the zoo live in the top-level ``attacks/dots/<model>.json`` (with a preview PNG and the
 loss curve beside it). :func:`robustdrive.pipelines.dots.sticker_for` returns the committed one or
 fits and caches it (fitting reads collected data, so it sits in the pipelines layer); fit them all
 (one CPU thread, about 1-3 min each) with::

@@ -9,10 +9,11 @@ from pathlib import Path
 from typing import Any
 
 from robustdrive.attacks.dot.fit import FIT_PRESETS
-from robustdrive.config import find_artifact
+from robustdrive.config import find_artifact, shipped_dirs
 
 FORMAT = 1  # layout of the sticker JSON
-DOTS_DIR = Path(__file__).resolve().parents[1] / "dots"  # the committed stickers of the zoo models
+# the committed stickers of the zoo models: the installed package's robustdrive/dots, else the checkout's attacks/dots
+DOTS_DIR = next(iter(shipped_dirs("dots")), Path(__file__).resolve().parents[3] / "attacks" / "dots")
 
 
 def read_sticker_json(path: str | Path) -> dict[str, Any]:
@@ -59,7 +60,7 @@ def sticker_path(model_name: str, dots_dir: str | Path | None = None, fit: str =
     :data:`FIT_PRESETS` key) is kept: ``<dots_dir>/<model>.json`` (``<model>-<fit>.json`` for a
     recipe other than ``robustdrive``), by default the first of
     :func:`~robustdrive.config.artifact_dirs` ``("dots")`` that has it (``$ROBUSTDRIVE_HOME/dots``,
-    then the shipped ``robustdrive/attacks/dots/``), else where a fit saves it; a drive variant
+    then the shipped :data:`DOTS_DIR`), else where a fit saves it; a drive variant
     (``interfuser_pid``) has its owner's network, so its owner's sticker."""
     from robustdrive.models.zoo import weights_owner
 
