@@ -5,6 +5,7 @@ frame and random stream only — not on the frames and streams of the other rows
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -61,3 +62,15 @@ def test_a_zero_budget_returns_the_clean_image(name):
     params = {"eps": 0.0} if name != "pgd" else {"eps": 0.0, "steps": 2}
     adv = create_attack(name, **params).perturb(policy, feats, privileged)
     assert torch.equal(adv, feats["rgb"])
+
+
+@pytest.mark.parametrize("name", list_attacks())
+def test_the_spec_rebuilds_the_attack_and_a_seeded_stream_repeats_it_within_its_budget(name):
+    policy, feats, privileged = real_frame()
+    atk = create_attack(name)
+    again = create_attack(**json.loads(json.dumps(atk.to_spec())))  # the spec survives JSON, as run headers store it
+    assert repr(again) == repr(atk) and again.tag == atk.tag
+    first = atk(policy, feats, privileged, [atk.new_state(11)]).adv
+    assert torch.equal(again(policy, feats, privileged, [again.new_state(11)]).adv, first), "same spec, same seed: same image"
+    if "eps" in attack_params(name):
+        assert float((first - feats["rgb"]).abs().max()) <= atk.config.eps + 1e-6, "the L-inf budget holds"
