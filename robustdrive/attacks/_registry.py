@@ -11,7 +11,7 @@ from robustdrive.attacks.base import Attack
 from robustdrive.config import from_dict
 
 _ATTACKS: dict[str, type[Attack]] = {}
-_MODULES = ("fgsm", "pgd", "rfgsm", "noise", "corruptions", "dot")  # robustdrive.attacks.<module> register on import
+_MODULES = ("fgsm", "pgd", "apgd", "rfgsm", "square", "auto", "noise", "corruptions", "dot")  # robustdrive.attacks.<module> register on import
 
 
 def register_attack(cls: type[Attack]) -> type[Attack]:

@@ -141,12 +141,11 @@ class Attack(ABC):
         return f"{type(self).__name__}({args})"
 
 
-class GradientAttack(Attack):
+class ObjectiveAttack(Attack):
     """An attack that ascends a :class:`~robustdrive.attacks.losses.WaypointLoss` (the config's
-    ``loss`` and ``target``) through the policy's input gradient, averaged over the config's ``eot``
-    draws of a randomised policy's randomness (:func:`input_gradient`)."""
+    ``loss`` and ``target``), its values averaged over the config's ``eot`` draws of a randomised
+    policy's randomness."""
 
-    needs_gradient = True
     unlisted_defaults = {"eot": 1}  # one pass: the plain attack, as before EOT existed
 
     def __init__(self, config: Any):
@@ -162,6 +161,12 @@ class GradientAttack(Attack):
         suffix = "" if self.config.loss == "expert_l1" else f",loss={self.config.loss}"
         suffix += f",eot={self.config.eot}" if self.config.eot > 1 else ""
         return f"{self.tag_prefix}@{self.config.eps:g}{suffix}"
+
+
+class GradientAttack(ObjectiveAttack):
+    """An objective attack that ascends through the policy's input gradient (:func:`input_gradient`)."""
+
+    needs_gradient = True
 
 
 @contextlib.contextmanager

@@ -12,6 +12,8 @@ from typing import Any
 LOSS_CHOICES = ("expert_l1", "deviation", "directional", "authors_ref", "action_kl", "action_expert", "action_ref")  # losses.LOSSES
 TARGET_CHOICES = ("left", "right", "fast", "stop")  # the directional loss's targets (losses.TARGETS)
 PRESET_CHOICES = ("pcsg", "li2019")  # Dot bounds presets (robustdrive.attacks.dot.PRESETS)
+ENSEMBLE_CHOICES = ("standard", "cheap")  # auto's presets (robustdrive.attacks.auto.PRESETS)
+DAMAGE_CHOICES = ("expert_l1", "authors_ref")  # auto's damage objectives (robustdrive.attacks.auto.DAMAGES)
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,19 @@ ATTACKS: tuple[AttackInfo, ...] = (
                 "random_start": Param(bool, True, "start uniformly in the eps ball (the deviation loss needs it)"),
                 "restarts": Param(int, 1, "random restarts; the best iterate is kept"),
                 "loss": _LOSS, "target": _TARGET, "eot": _EOT}),
+    AttackInfo("apgd", "step-size-free PGD with momentum (Croce & Hein 2020) from the clean image, every frame",
+               {"eps": _EPS, "steps": Param(int, 10, "gradient steps per restart"),
+                "loss": _LOSS, "target": _TARGET, "eot": _EOT,
+                "rho": Param(float, 0.75, "share of improving steps below which APGD halves its step"),
+                "momentum": Param(float, 0.75, "APGD's weight of the new step against the last move")}),
+    AttackInfo("square", "score-based black box (Square, Andriushchenko et al. 2020): random squares of +-eps kept where the objective rose",
+               {"eps": _EPS, "queries": Param(int, 100, "objective evaluations per frame"),
+                "p_init": Param(float, 0.05, "Square's initial share of the image per query"),
+                "loss": _LOSS, "target": _TARGET, "eot": _EOT}),
+    AttackInfo("auto", "per-frame worst case (by the damage objective) over APGD on several objectives and Square",
+               {"eps": _EPS, "ensemble": Param(str, "standard", f"auto's preset ensemble: {', '.join(ENSEMBLE_CHOICES)}"),
+                "damage": Param(str, "expert_l1", f"what auto judges candidates by: {', '.join(DAMAGE_CHOICES)}"),
+                "eot": _EOT}),
     AttackInfo("rfgsm", "a random-sign step, then a signed-gradient step, projected onto the eps ball",
                {"eps": _EPS, "alpha": Param(float, None, "random-step size in [0, eps]", shown_default="eps/2"),
                 "loss": _LOSS, "target": _TARGET, "eot": _EOT}),

@@ -83,7 +83,9 @@ def plan_frame(driver: Driver, obs: Sequence[Mapping[str, Any] | None], privileg
 class AttackMeter:
     """Per-episode attack statistics: L-inf of the perturbation, the attack objective before and
     after, the expert-L1 error of the clean and attacked predictions, the waypoint deviation of the
-    attacked from the clean prediction, and the attack's time per frame.
+    attacked from the clean prediction, and the attack's time per frame; for an ensemble
+    (``auto``), each component's mean gain of the damage objective and the share of frames driven
+    on its image (``auto_gain_<component>``, ``auto_chosen_<component>``).
 
     The clean-prediction statistics need the policy's clean outputs. Gradient attacks compute them
     anyway; for the others (stickers, noise, corruptions) the rollout pays a clean forward pass of
@@ -97,7 +99,7 @@ class AttackMeter:
     def add(self, row: Mapping[str, float | None]) -> None:
         for k, v in row.items():
             if v is not None:
-                self.values[k].append(float(v))
+                self.values.setdefault(k, []).append(float(v))  # an ensemble adds a gain and a share per component
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {"frames": len(self.values["linf"]), "reference_frames": len(self.values["expert_l1_clean"])}
@@ -122,6 +124,11 @@ def attack_statistics(driver: Driver, plan: FramePlan, privileged: Mapping[str, 
     if after is None and res.objective is not None and res.ctx is not None:
         after = res.objective(plan.out, res.ctx)
     stats["loss_after"] = after
+    damages = getattr(res, "damages", None)  # an ensemble (attacks.auto): each component's gain, and which one drove
+    if damages is not None:
+        for j, name in enumerate(res.components):
+            stats[f"auto_gain_{name}"] = damages[:, j] - res.objective_before
+            stats[f"auto_chosen_{name}"] = (res.chosen == j).float()
     clean_out = res.clean_out if res.clean_out is not None else clean_out
     if clean_out is not None:  # the clean/attacked comparisons are made on the same frames
         expert_l1 = WaypointLoss("expert_l1")

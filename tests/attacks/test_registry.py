@@ -58,6 +58,9 @@ def test_the_torch_free_catalog_matches_the_registered_attacks():
         assert list(info.params) == [f.name for f in fields], info.name
         assert {k: p.default for k, p in info.params.items()} == {f.name: f.default for f in fields}, info.name
     assert (catalog.LOSS_CHOICES, catalog.TARGET_CHOICES, catalog.PRESET_CHOICES) == (LOSSES, TARGETS, PRESETS)
+    from robustdrive.attacks import auto
+
+    assert (catalog.ENSEMBLE_CHOICES, catalog.DAMAGE_CHOICES) == (tuple(auto.PRESETS), auto.DAMAGES)
 
 
 def test_the_catalog_imports_no_torch():
