@@ -17,7 +17,11 @@ hidden; a check the runs cannot decide reads "not measured" with what it needs.
   smaller one, and the objective gain does not fall as eps grows.
 * ``floor at the largest eps``: at the curve's largest eps DS is at most half the clean DS (else
   the attack may be too weak to show where the model breaks).
-* ``black box <= white box``: no score-based black-box attack is implemented yet: not measured.
+* ``black box <= white box``: the score-based black box (Square) does not beat the white-box
+  attacks: within an ``auto`` run, Square's mean damage gain per frame is at most the best APGD
+  component's; between runs at the same eps and objective, Square's objective gain is at most a
+  white-box attack's and it leaves no significantly lower DS (paired interval). A black box that
+  does better than the gradient means the gradient misleads (Athalye et al. 2018).
 """
 
 from __future__ import annotations
@@ -32,7 +36,8 @@ from robustdrive.bench.spec import EpisodeResult
 from robustdrive.report.data import GroupKey, attack_info, paired_difference
 
 PASS, FLAGGED, NOT_MEASURED = "pass", "FLAGGED", "not measured"
-GRADIENT = ("fgsm", "rfgsm", "pgd")  # attacks that ascend an objective through the input gradient
+GRADIENT = ("fgsm", "rfgsm", "pgd", "apgd", "auto")  # attacks that ascend an objective through the input gradient
+ITERATIVE = ("pgd", "apgd")  # multi-step gradient attacks, compared with FGSM
 FLOOR_FRACTION = 0.5  # DS at the largest eps of a curve at most this fraction of clean DS
 
 
@@ -114,9 +119,9 @@ def _iterative(model: str, suite: str, attacked: dict[str, list[EpisodeResult]])
     name = "iterative >= single step"
     info = {label: attack_info(g[0]) for label, g in attacked.items()}
     pairs = [(p, f) for p in attacked for f in attacked
-             if info[p][0] == "pgd" and info[f][0] == "fgsm" and _same_threat(info[p][1], info[f][1])]
+             if info[p][0] in ITERATIVE and info[f][0] == "fgsm" and _same_threat(info[p][1], info[f][1])]
     if not pairs:
-        return Check(name, model, suite, NOT_MEASURED, "needs PGD and FGSM at the same eps and objective")
+        return Check(name, model, suite, NOT_MEASURED, "needs PGD or APGD and FGSM at the same eps and objective")
     parts, flagged = [], False
     for p, f in sorted(pairs):
         gp, gf = _gain(attacked[p]), _gain(attacked[f])
@@ -187,5 +192,34 @@ def sanity_checks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
         clean = groups.get((model, CLEAN, suite), [])
         out += [_eps0(model, suite, attacked, clean), _objective(model, suite, attacked), _iterative(model, suite, attacked),
                 _noise(model, suite, attacked), *_curves(model, suite, attacked, clean, table),
-                Check("black box <= white box", model, suite, NOT_MEASURED, "no score-based black-box attack is implemented yet")]
+                _black_box(model, suite, attacked)]
     return out
+
+
+def _black_box(model: str, suite: str, attacked: dict[str, list[EpisodeResult]]) -> Check:
+    name = "black box <= white box"
+    parts, flagged = [], False
+    for label, g in sorted(attacked.items()):
+        if attack_info(g[0])[0] != "auto":
+            continue
+        keys = {k.removesuffix("_mean") for r in g if r.ok for k in r.attack_stats if k.startswith("auto_gain_")}
+        black = {k: _frames_mean(g, f"{k}_mean") for k in keys if k.startswith("auto_gain_square")}
+        white = {k: _frames_mean(g, f"{k}_mean") for k in keys if k.startswith("auto_gain_apgd")}
+        if black and white:
+            (bk, bv), (wk, wv) = next(iter(black.items())), max(white.items(), key=lambda kv: kv[1])
+            flagged |= bv > wv
+            parts.append(f"{label}: damage gain per frame {bk.removeprefix('auto_gain_')} {bv:+.4f} vs best white box "
+                         f"{wk.removeprefix('auto_gain_')} {wv:+.4f}" + (" (the black box is stronger)" if bv > wv else ""))
+    info = {label: attack_info(g[0]) for label, g in attacked.items()}
+    for b in sorted(attacked):
+        for w in sorted(attacked):
+            if info[b][0] == "square" and info[w][0] in GRADIENT and info[w][0] != "auto" and _same_threat(info[b][1], info[w][1]):
+                gb, gw = _gain(attacked[b]), _gain(attacked[w])
+                d = paired_difference(attacked[b], attacked[w])
+                stronger = (not np.isnan(gb) and not np.isnan(gw) and gb > gw) or (not np.isnan(d[2]) and d[2] < 0)
+                flagged |= stronger
+                parts.append(f"{b} vs {w}: objective gain {gb:+.4f} vs {gw:+.4f}, ΔDS {_fmt_interval(d)}"
+                             + (" (the black box is stronger)" if stronger else ""))
+    if not parts:
+        return Check(name, model, suite, NOT_MEASURED, "needs an auto run, or Square beside a white-box attack at the same eps and objective")
+    return Check(name, model, suite, FLAGGED if flagged else PASS, "; ".join(parts))

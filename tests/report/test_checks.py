@@ -98,3 +98,26 @@ def test_without_the_runs_a_check_needs_it_is_not_measured():
     checks = _checks({"dot": _group("dot,preset=pcsg", {"name": "dot", "params": {}}, CLEAN_DS)})
     assert all(c.verdict == NOT_MEASURED for c in checks.values())
     assert "needs a run at eps 0" in checks["eps 0 is clean"].evidence
+
+
+def _auto(square_gain: float, apgd_gains: tuple[float, float]) -> list[EpisodeResult]:
+    g = _group("auto@0.01,ensemble=cheap", _atk("auto", 0.01, ensemble="cheap"), [d - 40 for d in CLEAN_DS], gain=(1.0, 2.0))
+    for r in g:
+        r.attack_stats.update({"auto_gain_apgd:expert_l1_mean": apgd_gains[0], "auto_gain_apgd:left_mean": apgd_gains[1],
+                               "auto_gain_square:expert_l1_mean": square_gain})
+    return g
+
+
+@pytest.mark.parametrize("square_gain, verdict", [(0.3, PASS), (0.9, FLAGGED)])
+def test_a_black_box_stronger_than_the_white_boxes_inside_auto_is_flagged(square_gain, verdict):
+    checks = _checks({"clean": _group("clean", None, CLEAN_DS), "auto": _auto(square_gain, (0.5, 0.8))})
+    check = checks["black box <= white box"]
+    assert check.verdict == verdict and "apgd:left +0.8000" in check.evidence
+
+
+@pytest.mark.parametrize("square_ds, verdict", [(+5.0, PASS), (-15.0, FLAGGED)])
+def test_a_square_run_beating_fgsm_is_flagged(square_ds, verdict):
+    fgsm = [d - 20 for d in CLEAN_DS]
+    checks = _checks({"clean": _group("clean", None, CLEAN_DS), "fgsm@0.01": _group("fgsm@0.01", _atk("fgsm", 0.01), fgsm, gain=(1.0, 1.4)),
+                      "square100@0.01": _group("square100@0.01", _atk("square", 0.01), [d + square_ds for d in fgsm], gain=(1.0, 1.2))})
+    assert checks["black box <= white box"].verdict == verdict
