@@ -52,7 +52,8 @@ atk = rd.create_attack(name, {"eps": float(eps)} if eps else {}) if name != "cle
 ev = rd.evaluate(model, "smoke", attack=atk, routes=[route], executor="serial", out=out, progress=False)
 (r,) = ev.results
 d = r.to_dict()
-d["record"].pop("duration_system_s")  # wall time
+d["record"].pop("duration_system_s")  # wall times
+d["attack_stats"].pop("attack_ms_mean", None)
 record = {k: d[k] for k in ("status", "record", "scores", "events", "attack_stats")}
 print(json.dumps({"sha256": hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest(),
                   "ds": r.scores["driving_score"], "frames": r.timings["frames"], "ms_per_frame": r.timings["ms_per_frame"],
