@@ -481,19 +481,56 @@ def label_episode(ep: LoggedEpisode, frames: Sequence[int], grid: RailsGrid, spe
 
 
 # ---------------------------------------------------------------------- stage 3: distillation
+MIRROR_COMMANDS = torch.tensor([0, 2, 1, 3])  # follow, left, right, straight -> their mirror images
+
+
+def mirror_sample(sample: dict[str, torch.Tensor], steer_values: Sequence[float], n_throttle: int) -> dict[str, torch.Tensor]:
+    """A training sample mirrored left-right: the camera and the BEV flipped across the ego's x axis,
+    every lateral coordinate, heading and steer negated, left and right commands swapped, and the
+    action values' steer index reversed (the steer values must be symmetric). The backup's reward
+    is symmetric, so the mirrored values are those of the mirrored scene."""
+    if list(steer_values) != [-s for s in reversed(steer_values)]:
+        raise ValueError(f"mirroring needs symmetric steer values, got {tuple(steer_values)}")
+    out = dict(sample)
+    for key in ("rgb", "lidar_bev", "seg_front", "seg_bev", "depth_front"):
+        if key in out:
+            out[key] = out[key].flip(-1)
+    lateral = torch.tensor([1.0, -1.0])
+    for key in ("target_point", "waypoints", "expert_waypoints"):
+        out[key] = out[key] * lateral
+    out["headings"] = -out["headings"]
+    out["prev_control"] = out["prev_control"] * torch.tensor([-1.0, 1.0, 1.0])
+    out["command"] = out["command"][MIRROR_COMMANDS]
+    boxes = out["boxes"].clone()
+    boxes[:, 2], boxes[:, 3] = -boxes[:, 2], -boxes[:, 3]
+    out["boxes"] = boxes
+    if "box_futures" in out:
+        out["box_futures"] = out["box_futures"] * lateral
+    q = out["q_values"]
+    drive = q[..., :-1].reshape(*q.shape[:-1], len(steer_values), n_throttle).flip(-2).flatten(-2)
+    out["q_values"] = torch.cat([drive, q[..., -1:]], dim=-1)
+    return out
+
+
 class QLabelledDataset(DrivingDataset):
     """A :class:`DrivingDataset` whose samples carry ``q_values`` (S, A) from a labels directory
-    (one ``<shard>.npy`` per shard, aligned with its frames)."""
+    (one ``<shard>.npy`` per shard, aligned with its frames). With ``mirror`` (training) each
+    sample is mirrored left-right with probability 1/2 (:func:`mirror_sample`; torch's global
+    generator, so a seeded run is reproducible): the data hold more left than right turns, and the
+    mirror takes that bias out of the policy."""
 
-    def __init__(self, root: str | Path, labels: str | Path, split: str = "train", **kwargs: Any):
+    def __init__(self, root: str | Path, labels: str | Path, split: str = "train", mirror: WORConfig | None = None, **kwargs: Any):
         super().__init__(root, split, **kwargs)
         self.q = np.concatenate([np.load(Path(labels) / f"{Path(s['file']).stem}.npy")[: s["frames"]] for s in self.shards])
         if len(self.q) != len(self):
             raise DataDirError(f"{labels} holds {len(self.q)} action-value labels for {len(self)} frames; relabel")
+        self.mirror = mirror
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         sample = super().__getitem__(index)
         sample["q_values"] = torch.from_numpy(self.q[index % len(self)].astype(np.float32))
+        if self.mirror is not None and bool(torch.rand(()) < 0.5):
+            sample = mirror_sample(sample, self.mirror.actions.steer, len(self.mirror.actions.throttle))
         return sample
 
 
@@ -504,11 +541,12 @@ class WORTrainConfig:
     data: str  # a collected data directory (robustdrive collect)
     out: str = "models"  # where the weights and card go
     labels: str | None = None  # where the action-value labels go (default: <data>/wor_q)
-    epochs: int = 4
+    epochs: int = 6
     batch: int = 32
     lr: float = 1e-3
     seed: int = 0
     threads: int = 1
+    mirror: bool = True  # mirror half the training samples left-right (QLabelledDataset)
     ego: EgoFitConfig = field(default_factory=EgoFitConfig)
     rails: RailsConfig = field(default_factory=RailsConfig)
 
@@ -570,12 +608,13 @@ def train_wor(cfg: WORTrainConfig, progress: bool = True, command: str | None = 
     labelling = label_data(cfg.data, labels, policy_cfg, cfg.rails, ego, progress)
     tcfg = TrainConfig(model="wor", data=cfg.data, epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr, seed=cfg.seed, out=cfg.out,
                        threads=cfg.threads)
-    train_ds = QLabelledDataset(cfg.data, labels, "train", val_fraction=tcfg.val_fraction, split_seed=tcfg.split_seed)
+    train_ds = QLabelledDataset(cfg.data, labels, "train", mirror=policy_cfg if cfg.mirror else None, val_fraction=tcfg.val_fraction,
+                                split_seed=tcfg.split_seed)
     val_ds = QLabelledDataset(cfg.data, labels, "val", val_fraction=tcfg.val_fraction, split_seed=tcfg.split_seed)
     result = train_datasets(tcfg, train_ds, val_ds, model_fn=lambda name: create_model(name, **overrides), progress=progress,
                             command=command)
     card = result.card
-    card["rails"] = {"ego_fit": fit, "ego_fit_config": dataclasses.asdict(cfg.ego), "labels": labelling,
+    card["rails"] = {"ego_fit": fit, "ego_fit_config": dataclasses.asdict(cfg.ego), "labels": labelling, "mirror": cfg.mirror,
                      "rails_config": dataclasses.asdict(cfg.rails),
                      "total_time_s": round(fit["time_s"] + labelling["time_s"] + card["training"]["time_s"], 2)}
     write_card(result.card_path, card)
@@ -592,9 +631,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=WORTrainConfig.lr)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-mirror", action="store_true", help="do not mirror training samples left-right")
     p.add_argument("--ego-frames", type=int, default=EgoFitConfig.frames, help="policy frames of random driving for the ego model")
     a = p.parse_args(argv)
-    cfg = WORTrainConfig(a.data, a.out, a.labels, a.epochs, a.batch, a.lr, a.seed, a.threads, EgoFitConfig(frames=a.ego_frames))
+    cfg = WORTrainConfig(a.data, a.out, a.labels, a.epochs, a.batch, a.lr, a.seed, a.threads, not a.no_mirror, EgoFitConfig(frames=a.ego_frames))
     card = train_wor(cfg, command="python -m robustdrive.training.rails " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(json.dumps({"validation": card["validation"], "rails": card["rails"]["ego_fit"]["fitted"],
                       "total_time_s": card["rails"]["total_time_s"]}, indent=1))

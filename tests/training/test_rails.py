@@ -22,6 +22,7 @@ from robustdrive.training.rails import (
     ego_rollout_loss,
     fit_ego_model,
     label_episode,
+    mirror_sample,
     random_drives,
     replay_episode,
     train_wor,
@@ -149,3 +150,30 @@ def test_the_recipe_end_to_end_writes_a_loadable_card(smoke_data, tmp_path):
     assert q.shape[1:] == (4, 28) and np.isfinite(q).all()
     model = load_model(str(tmp_path / "zoo" / "wor.safetensors"))
     assert model.config.ego.rear_wb_m == rails["ego_fit"]["fitted"]["rear_wb_m"]
+
+
+def test_mirroring_swaps_left_and_right_in_the_inputs_the_command_and_the_action_values(batch_for_rails):
+    sample = batch_for_rails
+    actions = WORConfig().actions
+    mirrored = mirror_sample(sample, actions.steer, len(actions.throttle))
+    assert torch.equal(mirrored["rgb"], sample["rgb"].flip(-1)) and torch.equal(mirrored["lidar_bev"], sample["lidar_bev"].flip(-1))
+    assert mirrored["target_point"].tolist() == [sample["target_point"][0].item(), -sample["target_point"][1].item()]
+    assert mirrored["command"].tolist() == [0.0, 0.0, 1.0, 0.0]  # left -> right
+    left = actions.steer.index(0.4) * len(actions.throttle) + 2
+    right = actions.steer.index(-0.4) * len(actions.throttle) + 2
+    assert torch.equal(mirrored["q_values"][:, right], sample["q_values"][:, left])
+    assert torch.equal(mirrored["q_values"][:, -1], sample["q_values"][:, -1])  # brake has no side
+    twice = mirror_sample(mirrored, actions.steer, len(actions.throttle))
+    assert all(torch.equal(twice[k], sample[k]) for k in sample)
+
+
+@pytest.fixture
+def batch_for_rails():
+    g = torch.Generator().manual_seed(0)
+    return {"rgb": torch.rand(3, 64, 160, generator=g), "lidar_bev": torch.rand(2, 64, 64, generator=g),
+            "seg_front": torch.randint(0, 4, (64, 160), generator=g), "seg_bev": torch.randint(0, 4, (64, 64), generator=g),
+            "depth_front": torch.rand(64, 160, generator=g), "target_point": torch.tensor([10.0, 2.0]),
+            "waypoints": torch.rand(4, 2, generator=g), "expert_waypoints": torch.rand(4, 2, generator=g),
+            "headings": torch.rand(5, generator=g), "prev_control": torch.tensor([0.3, 0.5, 0.0]),
+            "command": torch.tensor([0.0, 1.0, 0.0, 0.0]), "boxes": torch.rand(16, 7, generator=g),
+            "box_futures": torch.rand(16, 4, 2, generator=g), "q_values": torch.randn(4, 28, generator=g)}
