@@ -10,7 +10,8 @@
 * :class:`LAVController` is LAV's (reference/lav_wor.md §1, inference): a PID on the plan (aim at
   one waypoint, target speed from the mean waypoint spacing) with LAV's gains, a full brake when
   the camera's brake classifier fires or when a forecast of a detected vehicle comes within 2 m of
-  the ego's plan at the same time, and a throttle cut above 35 km/h.
+  the ego's plan at the same time, a throttle cut above 35 km/h, and LAV v2's forced move (1 s
+  of throttle after 30 s standing).
 
 Frames and signs (DESIGN §2): waypoints in the ego frame (x forward, y left, metres, 0.5 s apart);
 steer in [-1, 1] positive LEFT, throttle and brake in [0, 1]. TransFuser's steering angle
@@ -447,6 +448,9 @@ class LAVControllerConfig:
     collide_m: float = 2.0  # full brake when a counted forecast comes this close to the plan at the same time, m
     behind_m: float = 0.5  # vehicles whose forecast starts this far behind the ego centre are ignored, m
     max_speed: float = 35.0 / 3.6  # no throttle above this, m/s (35 km/h)
+    force_move_after_s: float = 30.0  # standing (below 0.1 m/s) this long (LAV v2: 600 ticks at 20 Hz) ...
+    force_move_for_s: float = 1.0  # ... forces this long (20 ticks) ...
+    force_move_throttle: float = 0.4  # ... at least this throttle and no brake
 
 
 class LAVController(Controller):
@@ -460,6 +464,8 @@ class LAVController(Controller):
         self.cfg, self.dt = cfg, dt
         self.turn = PID(cfg.turn_kp, cfg.turn_ki, cfg.turn_kd, cfg.turn_n)
         self.speed = PID(cfg.speed_kp, cfg.speed_ki, cfg.speed_kd, cfg.speed_n)
+        self.stopped_steps = 0
+        self.force_steps = 0
         self.debug: dict[str, float | str] = {}
 
     def plan_collides(self, waypoints: np.ndarray, forecast: np.ndarray, forecast_p: np.ndarray, detections: np.ndarray) -> bool:
@@ -491,5 +497,11 @@ class LAVController(Controller):
             throttle, brake, reason = 0.0, True, "forecast"
         if speed > c.max_speed:
             throttle = 0.0
+        self.stopped_steps = self.stopped_steps + 1 if speed < 0.1 else 0
+        if self.stopped_steps * self.dt >= c.force_move_after_s:
+            self.force_steps, self.stopped_steps = max(1, round(c.force_move_for_s / self.dt)), 0
+        if self.force_steps > 0:
+            self.force_steps -= 1
+            throttle, brake, reason = max(c.force_move_throttle, throttle), False, "force_move"
         self.debug = {"desired_speed": desired, "reason": reason}
         return np.array([steer, throttle, float(brake)], dtype=np.float32)

@@ -197,6 +197,17 @@ def test_lav_controller_brakes_for_a_likely_forecast_that_meets_the_plan():
     assert LAVController(LAVControllerConfig(collide_m=0.4)).step(out, 4.0)[2] == 0.0
 
 
+def test_lav_controller_forces_a_move_after_standing_thirty_seconds():
+    """LAV v2's unsticking rule: 300 policy steps (30 s) below 0.1 m/s, then 10 steps (1 s) of at
+    least 0.4 throttle without brake, whatever the brake classifier says."""
+    ctl = LAVController(dt=0.1)
+    braking = {"waypoints": straight(4.0), "p_brake": 0.9, **no_forecast()}
+    assert all(ctl.step(braking, 0.0)[2] == 1.0 for _ in range(299))
+    forced = [ctl.step(braking, 0.0) for _ in range(11)]
+    assert all(c[1] >= 0.4 and c[2] == 0.0 for c in forced[:10]) and ctl.debug["reason"] == "brake_head"
+    assert forced[10][2] == 1.0, "then the brake classifier rules again"
+
+
 def test_round_trip_gives_equal_outputs(tmp_path, batch_for):
     model = trained_copy("lav")
     save_checkpoint(model, tmp_path)
