@@ -16,7 +16,7 @@ def expert_l1(policy, feats, privileged, rgb):
         return float(loss(policy({**feats, "rgb": rgb}), loss.prepare(policy, feats, privileged)))
 
 
-@pytest.mark.parametrize("model", ["latefusion", "pcsg"])
+@pytest.mark.parametrize("model", ["latefusion", "pcsg", "lav"])
 def test_fgsm_is_the_clipped_signed_gradient_step(model):
     policy, feats, priv = real_frame(model)
     x = feats["rgb"].clone()
@@ -107,6 +107,7 @@ def test_directional_loss_pushes_the_aim_point(target, sign):
     # P-CSG's frame (x right, forward -y): [[-k, -2k]] is k to the left, 2k ahead
     ("pcsg", [[2.0, 1.0], [4.0, 2.0], [6.0, 3.0], [8.0, 4.0]]),
     ("interfuser_pid", [[2.0, 1.0], [4.0, 2.0], [6.0, 3.0], [8.0, 4.0]]),
+    ("lav", [[2.0, 1.0], [4.0, 2.0], [6.0, 3.0], [8.0, 4.0]]),  # LAV's BEV image frame is the same
     # TransFuser+'s (CARLA's vehicle frame, x forward, y right): k behind, 2k to the left
     ("transfuser_plus", [[-1.0, 2.0], [-2.0, 4.0], [-3.0, 6.0], [-4.0, 8.0]]),
 ])
