@@ -206,8 +206,8 @@ def _until_tight(args: argparse.Namespace, attack):
 
     def show(look) -> None:
         stat = "ΔDS" if attack is not None else "DS"
-        print(f"{look.reps} reps: {stat} {look.estimate:+.2f} [{look.lo:+.2f}, {look.hi:+.2f}], "
-              f"width {look.width:.2f} (target < {rule.width:g})")
+        print(f"{look.reps} reps ({look.pairs} pairs): {stat} {look.estimate:+.2f} [{look.lo:+.2f}, {look.hi:+.2f}], "
+              f"width {look.width:.2f} (target < {rule.width:g} over >= {rule.min_pairs} pairs)")
 
     stopped = drive_until(rule, drive, report=show)
     path = stopped.write(last["run"].run_dir)
@@ -253,7 +253,8 @@ def add_run_flags(s: argparse.ArgumentParser) -> None:
     s.add_argument("--reps", type=positive_int, default=1, help="repetitions per route (default 1; with --ci-width the first look, at least 2)")
     s.add_argument("--ci-width", type=positive_float, default=None, metavar="W",
                    help="add repetitions until the 95%% interval of ΔDS (attack: paired with the clean run) or DS (eval) is "
-                        "narrower than W DS points, up to --max-reps; every look goes to the run's stopping.json and the report")
+                        "narrower than W DS points over at least 10 (route, repetition) pairs, up to --max-reps; every look "
+                        "goes to the run's stopping.json and the report")
     s.add_argument("--max-reps", type=positive_int, default=10, help="the cap of --ci-width (default 10)")
     s.add_argument("--seed", type=non_negative_int, default=0, help="base seed (default 0)")
     add_executor_flags(s)

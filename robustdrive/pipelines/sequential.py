@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from robustdrive.bench.spec import EpisodeResult
+from robustdrive.report.claims import MIN_PAIRS
 from robustdrive.report.data import STOPPING_FILE, paired_difference, score_interval
 
 Results = Sequence[EpisodeResult]
@@ -35,6 +36,8 @@ class StoppingRule:
     min_reps: int = 2  # repetitions at the first look (an interval needs two)
     max_reps: int = 10  # the cap: stop here whatever the width
     level: float = 0.95  # the interval's nominal coverage
+    min_pairs: int = MIN_PAIRS  # a look stops only over this many (route, repetition) pairs or episodes: a bootstrap
+    # over a handful of them is too narrow (pcsg FGSM on the 2-route smoke suite: 14.1 wide at 4 pairs, 24.7 at 8)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.width, (int, float)) and self.width > 0 and math.isfinite(self.width)):
@@ -43,6 +46,8 @@ class StoppingRule:
             raise ValueError(f"need 2 <= min_reps <= max_reps, got min_reps {self.min_reps}, max_reps {self.max_reps}")
         if not 0 < self.level < 1:
             raise ValueError(f"level must be in (0, 1), got {self.level}")
+        if isinstance(self.min_pairs, bool) or not isinstance(self.min_pairs, int) or self.min_pairs < 2:
+            raise ValueError(f"min_pairs must be an integer >= 2, got {self.min_pairs!r}")
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,7 @@ class Look:
     """The interval after ``reps`` repetitions."""
 
     reps: int
+    pairs: int  # (route, repetition) pairs (or episodes) the interval is over
     estimate: float
     lo: float
     hi: float
@@ -86,19 +92,21 @@ class Stopped:
 def interval(results: Results, clean: Results | None, level: float) -> Look:
     """The cell's statistic and interval at its current repetitions (``reps`` from the results)."""
     reps = 1 + max(r.spec.repetition for r in results)
+    done = {(r.spec.route_id, r.spec.repetition) for r in results if r.ok and r.scores}
     if clean is None:
         est, lo, hi = score_interval(list(results), level=level)
     else:
         est, lo, hi = paired_difference(list(results), list(clean), level=level)
-    return Look(reps, est, lo, hi)
+        done &= {(r.spec.route_id, r.spec.repetition) for r in clean if r.ok and r.scores}
+    return Look(reps, len(done), est, lo, hi)
 
 
 def drive_until(rule: StoppingRule, drive: Callable[[int], tuple[Results, Results | None]],
                 report: Callable[[Look], None] | None = None) -> Stopped:
     """Call ``drive(reps)`` (which drives, or resumes, the cell at ``reps`` repetitions and returns
     its episodes, and those of its clean baseline or None) from ``rule.min_reps`` up, one repetition
-    more each time, until the interval is narrower than ``rule.width`` or ``rule.max_reps`` is
-    reached; ``report`` sees every look. A rerun resumes: the repetitions already driven are read
+    more each time, until the interval is narrower than ``rule.width`` over at least
+    ``rule.min_pairs`` pairs, or ``rule.max_reps`` is reached; ``report`` sees every look. A rerun resumes: the repetitions already driven are read
     back, and the looks come out the same."""
     looks: list[Look] = []
     statistic = "DS"
@@ -110,7 +118,7 @@ def drive_until(rule: StoppingRule, drive: Callable[[int], tuple[Results, Result
         looks.append(look)
         if report is not None:
             report(look)
-        if look.width < rule.width:
+        if look.width < rule.width and look.pairs >= rule.min_pairs:
             reason = "width"
             break
     return Stopped(rule, statistic, tuple(looks), reason)

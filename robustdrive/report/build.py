@@ -203,14 +203,15 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
         rows = []
         for r in sequential:
             st, rule = r.stopping, r.stopping["rule"]
-            looks = "; ".join(f"{k['reps']}: {k['estimate']:+.2f} [{k['lo']:+.2f}, {k['hi']:+.2f}]" for k in st["looks"])
+            looks = "; ".join(f"{k['reps']} ({k['pairs']}): {k['estimate']:+.2f} [{k['lo']:+.2f}, {k['hi']:+.2f}]" for k in st["looks"])
             ended = (f"width {st['looks'][-1]['width']:.2f} < {rule['width']:g} at {st['reps']} reps" if st["reason"] == "width"
                      else f"cap of {rule['max_reps']} reps (width {st['looks'][-1]['width']:.2f})")
             rows.append([_shown(r.path), str(r.config.get("model", "")), str(r.config.get("attack", "")), st["statistic"],
-                         f"{rule['width']:g} ({rule['min_reps']}-{rule['max_reps']} reps)", looks, ended])
-        doc.append(Table(["run directory", "model", "attack", "statistic", "target width", "looks (reps: estimate [95% interval])", "stopped"],
+                         f"{rule['width']:g} ({rule['min_reps']}-{rule['max_reps']} reps, >= {rule['min_pairs']} pairs)", looks, ended])
+        doc.append(Table(["run directory", "model", "attack", "statistic", "target width", "looks (reps (pairs): estimate [95% interval])", "stopped"],
                          rows, set(), "Cells driven one repetition at a time until the 95% interval of their statistic (ΔDS "
-                         "paired with the clean run, or DS) was narrower than the target, or the cap was reached "
+                         "paired with the clean run, or DS) was narrower than the target over enough (route, repetition) "
+                         "pairs (a bootstrap over a handful is too narrow), or the cap was reached "
                          "(`--ci-width`, robustdrive.pipelines.sequential). The rule reads only the interval's width, never "
                          "the estimate, so it cannot stop on a large or small effect; but the width and the mean of "
                          "non-normal scores are not independent, so the final interval's coverage is close to, not exactly, "

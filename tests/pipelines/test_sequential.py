@@ -35,7 +35,7 @@ def _cell(spread: list[float], attack_gap: float | None):
 def test_it_stops_at_the_first_look_narrower_than_the_width():
     spread = [10, -10, 5, -5, 1, -1, 0, 0, 0, 0, 0, 0]
     looks = []
-    stopped = drive_until(StoppingRule(width=12.0, min_reps=2, max_reps=12), _cell(spread, None), report=looks.append)
+    stopped = drive_until(StoppingRule(width=12.0, min_reps=2, max_reps=12, min_pairs=2), _cell(spread, None), report=looks.append)
     assert stopped.statistic == "DS" and stopped.reason == "width"
     widths = [k.width for k in stopped.looks]
     assert all(w >= 12.0 for w in widths[:-1]) and widths[-1] < 12.0
@@ -44,13 +44,20 @@ def test_it_stops_at_the_first_look_narrower_than_the_width():
 
 
 def test_an_attacked_cell_is_judged_by_its_paired_gap_and_stops_at_the_cap():
-    stopped = drive_until(StoppingRule(width=0.1, min_reps=2, max_reps=4), _cell([3, -3, 2, -2], attack_gap=20.0))
+    stopped = drive_until(StoppingRule(width=0.1, min_reps=2, max_reps=4, min_pairs=2), _cell([3, -3, 2, -2], attack_gap=20.0))
     assert stopped.statistic == "dDS" and stopped.reason == "cap" and stopped.reps == 4
     assert stopped.looks[-1].estimate == pytest.approx(-20.0 + (0 + 1 + 2 + 0) / 4)
     assert stopped.looks[-1].lo < stopped.looks[-1].estimate < stopped.looks[-1].hi
 
 
-@pytest.mark.parametrize("kwargs, match", [({"width": 0}, "positive"), ({"width": 5, "min_reps": 1}, "min_reps"),
+def test_a_narrow_interval_over_too_few_pairs_does_not_stop():
+    spread = [0.0] * 8  # every look has width 0
+    stopped = drive_until(StoppingRule(width=5.0, min_reps=2, max_reps=8, min_pairs=10), _cell(spread, None))
+    assert [k.pairs for k in stopped.looks] == [4, 6, 8, 10] and stopped.reason == "width" and stopped.reps == 5
+    assert all(k.width == 0.0 for k in stopped.looks)
+
+
+@pytest.mark.parametrize("kwargs, match", [({"width": 5, "min_pairs": 1}, "min_pairs"), ({"width": 0}, "positive"), ({"width": 5, "min_reps": 1}, "min_reps"),
                                            ({"width": 5, "min_reps": 4, "max_reps": 3}, "max_reps"), ({"width": math.inf}, "positive")])
 def test_a_bad_rule_is_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -78,4 +85,4 @@ def test_ci_width_drives_until_tight_and_the_report_shows_the_looks(tmp_path, ca
     assert load_runs([out]).runs[0].stopping == stopping
     assert main(["report", str(out), "--out", str(report), "--no-frames"]) == 0
     md = (report / "report.md").read_text()
-    assert "## Repetitions until the interval is tight" in md and "2: +" in md
+    assert "## Repetitions until the interval is tight" in md and "2 (4): +" in md
