@@ -11,6 +11,11 @@ such a machine. The ``avx2`` profile is driven only where the machine has AVX2 (
 This machine cannot emulate a CPU with more than it has (an AVX-512 machine).
 
     python benchmarks/bench_portable.py [--model pcsg] [--route smoke_00] [--attack fgsm@0.01]
+    python benchmarks/bench_portable.py --cost [--rounds 3]
+
+``--cost`` measures instead, in fresh processes under each profile, interleaved over ``--rounds``:
+the model's forward and forward + input-gradient backward at batch 5 (the default lockstep width)
+and one env step with every sensor, in CPU ms (process time, one thread).
 
 Prints one JSON object: per (machine, profile) the record's SHA-256 (without its wall times), DS,
 frames and ms per frame (the episode's own timing), and the verdicts: how many distinct native
@@ -40,6 +45,32 @@ MACHINES = {
                "ATEN_CPU_CAPABILITY": "default", "ONEDNN_MAX_CPU_ISA": "SSE41", "MKL_ENABLE_INSTRUCTIONS": "SSE4_2",
                "OPENBLAS_CORETYPE": "NEHALEM"},
 }
+COST = r"""
+import json, sys, time
+import numpy as np, torch
+torch.set_num_threads(1)
+from robustdrive.models import load_model
+from robustdrive.numerics import active_profile
+from robustdrive.sim.env import TownEnv
+policy = load_model(sys.argv[1]).eval().requires_grad_(False)
+env = TownEnv(config={"suite": "long", "route": "long_00"})
+obs, _ = env.reset(seed=1)
+feats = policy.preprocess({k: np.stack([obs[k]] * 5) for k in ("rgb", "lidar_bev", "speed", "target_point", "command", "prev_control")})
+def forward():
+    with torch.no_grad():
+        policy(feats)
+def backward():
+    x = feats["rgb"].clone().requires_grad_(True)
+    policy({**feats, "rgb": x})["waypoints"].abs().sum().backward()
+def cpu_ms(fn, n):
+    fn()
+    t = time.process_time()
+    for _ in range(n):
+        fn()
+    return round((time.process_time() - t) / n * 1e3, 2)
+print(json.dumps({"profile": active_profile(), "forward_ms": cpu_ms(forward, 20), "forward_backward_ms": cpu_ms(backward, 10),
+                  "env_step_ms": cpu_ms(lambda: env.step(np.zeros(3)), 50)}))
+"""
 RUNS = [(m, "native") for m in MACHINES] + [(m, "baseline") for m in MACHINES] + [("this", "avx2")]
 
 DRIVER = r"""
@@ -72,12 +103,31 @@ def drive(machine: str, profile: str, model: str, route: str, attack: str) -> di
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def cost(model: str, rounds: int) -> None:
+    per: dict[str, list[dict]] = {}
+    for _ in range(rounds):
+        for profile in ("native", "baseline", "avx2"):
+            env = profile_env(profile) if profile != "native" else dict(os.environ)
+            proc = subprocess.run([sys.executable, "-c", COST, model], env=env, capture_output=True, text=True, check=True)
+            per.setdefault(profile, []).append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    keys = ("forward_ms", "forward_backward_ms", "env_step_ms")
+    median = {p: {k: float(sorted(r[k] for r in rows)[len(rows) // 2]) for k in keys} for p, rows in per.items()}
+    print(json.dumps({"model": model, "rounds": rounds, "median_cpu_ms": median,
+                      "cost_x": {p: {k: round(median[p][k] / median["native"][k], 2) for k in keys} for p in ("baseline", "avx2")},
+                      "load_avg": os.getloadavg()}, indent=1))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default="pcsg")
     ap.add_argument("--route", default="smoke_00")
     ap.add_argument("--attack", default="fgsm@0.01", help="NAME@EPS, or clean")
+    ap.add_argument("--cost", action="store_true", help="measure the profiles' cost instead of comparing records")
+    ap.add_argument("--rounds", type=int, default=3)
     a = ap.parse_args()
+    if a.cost:
+        cost(a.model, a.rounds)
+        return
     runs = {f"{m}/{p}": drive(m, p, a.model, a.route, a.attack) for m, p in RUNS}
     native = {runs[f"{m}/native"]["sha256"] for m in MACHINES}
     portable = {runs[f"{m}/baseline"]["sha256"] for m in MACHINES}
