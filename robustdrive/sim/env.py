@@ -22,7 +22,6 @@ timeout falls is :attr:`TownEnv.max_episode_steps` after ``reset``.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import math
@@ -31,6 +30,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from robustdrive.config import from_dict
 from robustdrive.scoring import RouteRecord
 from robustdrive.sim.actors import LightState
 from robustdrive.sim.criteria import Criteria, CriteriaConfig
@@ -51,15 +51,6 @@ def _sensor_suite(town_name: str, sensors_json: str) -> SensorSuite:
     """One renderer per (town, sensor config): the static geometry is gridded once per process."""
     town = make_town(town_name)
     return SensorSuite(SensorConfig.from_dict(json.loads(sensors_json)), town.ground, static_render_boxes(town))
-
-
-def _dataclass_from(cls, values: dict, what: str):
-    """Build a config dataclass, naming the valid fields when a key is wrong."""
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = set(values) - set(names)
-    if unknown:
-        raise ValueError(f"unknown {what} config keys {sorted(unknown)}; valid keys: {', '.join(names)}")
-    return cls(**values)
 
 
 class TownEnv(gym.Env):
@@ -107,8 +98,8 @@ class TownEnv(gym.Env):
         sensor_cfg = SensorConfig.from_dict(c["sensors"]) if isinstance(c["sensors"], dict) else c["sensors"]
         criteria_cfg = CriteriaConfig.for_mode(c["scoring"])
         traffic = {**suite.traffic, **(c["traffic"] or {})}
-        traffic_cfg = _dataclass_from(TrafficConfig, traffic, "traffic")
-        expert_cfg = _dataclass_from(ExpertConfig, c["expert"], "expert")
+        traffic_cfg = from_dict(TrafficConfig, traffic, "traffic config")
+        expert_cfg = from_dict(ExpertConfig, c["expert"], "expert config")
         self.config = c
         self.sensor_cfg, self.criteria_cfg, self.traffic_cfg, self.expert_cfg = sensor_cfg, criteria_cfg, traffic_cfg, expert_cfg
 

@@ -13,8 +13,8 @@ Routes are cycled in suite order, then repetitions with new seeds, until ``frame
 kept. A shard is a pure function of (suite, route, repetition, seed, config) and of how many frames
 it may hold, and a shorter shard is a prefix of a longer one, so the data set is the same for any
 executor or worker count, and rerunning resumes: finished shards are skipped, and a larger
-``frames`` extends the set. Shards are collected in parallel by the bench executors (one episode
-per task, written by the worker itself).
+``frames`` extends the set. Shards are collected in parallel by :mod:`robustdrive.parallel`'s
+executors (one episode per task, written by the worker itself).
 """
 
 from __future__ import annotations
@@ -34,12 +34,12 @@ import numpy as np
 from tqdm import tqdm
 
 from robustdrive.bench.episode import worker_policy
-from robustdrive.bench.executors import Each, Executor, make_executor
 from robustdrive.bench.rollout import Rollout
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.config import config_hash, strict_json
 from robustdrive.models.contract import N_WAYPOINTS, WAYPOINT_DT_S
 from robustdrive.models.zoo import file_sha256
+from robustdrive.parallel import Each, Executor, make_executor
 from robustdrive.sim.env import BOX_CLASSES
 from robustdrive.sim.geometry import ego_to_world, world_to_ego, yaw_world_to_ego
 from robustdrive.sim.sensors import SensorConfig
