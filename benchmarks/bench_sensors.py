@@ -18,7 +18,8 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from robustdrive.sim.sensors import CLS_DRIVABLE, CLS_NON_DRIVABLE, CLS_OBJECT, CLS_OTHER, SHAPE_OCTAGON, Boxes, GroundMap, SensorConfig, SensorSuite
+from robustdrive.sim.boxes import CLS_DRIVABLE, CLS_NON_DRIVABLE, CLS_OBJECT, CLS_OTHER, SHAPE_OCTAGON, Boxes
+from robustdrive.sim.sensors import GroundMap, SensorConfig, SensorSuite
 
 SIZE_M = 600.0  # town extent, m
 RES_M = 0.25  # raster resolution, m/px

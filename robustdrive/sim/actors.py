@@ -14,8 +14,8 @@ from functools import cached_property
 
 import numpy as np
 
+from robustdrive.sim.boxes import SHAPE_OCTAGON, Boxes
 from robustdrive.sim.geometry import box_corners
-from robustdrive.sim.sensors import SHAPE_OCTAGON, Boxes
 from robustdrive.sim.town import ARM_VEC, OBJECT, OTHER, StaticProp, Town, right_of
 
 

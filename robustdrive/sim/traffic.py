@@ -18,8 +18,8 @@ import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
 
 from robustdrive.sim.actors import LightState, Signals, Walkers
+from robustdrive.sim.boxes import Boxes
 from robustdrive.sim.geometry import box_corners
-from robustdrive.sim.sensors import Boxes
 from robustdrive.sim.town import OBJECT, Town
 
 EGO = -1

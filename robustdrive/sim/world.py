@@ -13,10 +13,10 @@ import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
 from robustdrive.sim.actors import LightState, Signals, light_render_boxes, prop_render_boxes, spawn_walkers, street_props, walker_render_boxes
+from robustdrive.sim.boxes import Boxes
 from robustdrive.sim.geometry import box_corners, wrap_angle
 from robustdrive.sim.routes import Route, RoutePath
 from robustdrive.sim.scenarios import make_scenario
-from robustdrive.sim.sensors import Boxes
 from robustdrive.sim.town import StaticProp, Town
 from robustdrive.sim.traffic import EGO, Approach, JunctionManager, LaneOccupant, Traffic, TrafficConfig
 

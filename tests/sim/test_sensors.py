@@ -7,19 +7,9 @@ import json
 import numpy as np
 import pytest
 
+from robustdrive.sim.boxes import CLS_DRIVABLE, CLS_NON_DRIVABLE, CLS_OBJECT, CLS_OTHER, SHAPE_OCTAGON, Boxes
 from robustdrive.sim.geometry import ego_to_world, world_to_ego
-from robustdrive.sim.sensors import (
-    CLS_DRIVABLE,
-    CLS_NON_DRIVABLE,
-    CLS_OBJECT,
-    CLS_OTHER,
-    SHAPE_OCTAGON,
-    SKY_DEPTH_M,
-    Boxes,
-    GroundMap,
-    SensorConfig,
-    SensorSuite,
-)
+from robustdrive.sim.sensors import SKY_DEPTH_M, GroundMap, SensorConfig, SensorSuite
 
 CFG = SensorConfig()
 H, W = CFG.camera_height_px, CFG.camera_width_px
