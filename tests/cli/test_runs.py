@@ -18,7 +18,7 @@ def error_lines(err: str) -> list[str]:
 
 
 @pytest.mark.parametrize("args,names", [
-    (["--method", "deepfool"], "valid methods: blur, brightness, contrast, dot, fgsm, fog, gaussian_noise, noise, pgd, random_dots, rfgsm"),
+    (["--method", "deepfool"], "valid methods: apgd, auto, blur, brightness, contrast, dot, fgsm, fog, gaussian_noise, noise, pgd, random_dots, rfgsm, square"),
     (["--method", "fgsm", "--model", "resnet"], "valid models: expert, interfuser, interfuser_pid, latefusion, "),
     (["--method", "fgsm", "--suite", "town05"], "valid suites: dense, long, smoke, train"),
     (["--method", "fgsm", "--eps", "-0.01"], "eps must be in [0, 1]"),
