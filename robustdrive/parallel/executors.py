@@ -211,6 +211,7 @@ def _worker_main(
     """Worker loop: initialise, say "ready", then run one group per message (a message per finished
     task, then "done") until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops the workers
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked while the parent spawned us (_child_env)
     try:
         _init_worker(initializer, initargs)
     except BaseException:
@@ -280,25 +281,26 @@ class _Worker:
 
 @contextmanager
 def _child_env() -> Iterator[None]:
-    """While a child is spawned: BLAS/OpenMP thread counts 1, and SIGINT ignored (in the main
-    thread), so the child inherits both. An ignored SIGINT stays ignored across exec and Python then
-    installs no KeyboardInterrupt handler, so a Ctrl-C during the child's start-up imports, before
-    :func:`_worker_main` runs, does not print a traceback; the parent handles it and stops the workers."""
+    """While a child is spawned: BLAS/OpenMP thread counts 1, and SIGINT blocked (in the main
+    thread), so the child inherits both. A Ctrl-C meanwhile stays pending: the parent gets it as
+    soon as the child is started (ignoring SIGINT here instead would lose a Ctrl-C that lands during
+    a slow spawn, and the run would go on to its end), while the child, started with SIGINT blocked,
+    ignores it in :func:`_worker_main` before unblocking it, so a Ctrl-C during its start-up
+    imports prints no traceback there; the parent handles it and stops the workers."""
     saved = {var: os.environ.get(var) for var in _THREAD_ENV_VARS}
     os.environ.update({var: "1" for var in _THREAD_ENV_VARS})
-    previous = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
-    if previous is not None:  # None: not the main thread (no signals there), or a handler set outside Python
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    main = threading.current_thread() is threading.main_thread()
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) if main else None
     try:
         yield
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
         for var, value in saved.items():
             if value is None:
                 os.environ.pop(var, None)
             else:
                 os.environ[var] = value
+        if mask is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # last: a pending Ctrl-C raises here
 
 
 class ProcessExecutor(Executor):
