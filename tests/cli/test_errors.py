@@ -118,7 +118,10 @@ def test_ctrl_c_mid_run_exits_130_with_one_line_and_the_rerun_resumes(tmp_path):
     argv = [sys.executable, "-m", "robustdrive.cli", "eval", "--model", "expert", "--suite", "smoke", "--reps", "3",
             "--executor", "process", "--workers", "2", "--out", str(out), "--quiet"]
     episodes = out / "episodes.jsonl"
-    proc = subprocess.Popen(argv, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # SIGINT at its default in the CLI, however the test runner was started (a background job of a
+    # shell without job control inherits SIGINT ignored, and Python then installs no handler for it)
+    proc = subprocess.Popen(argv, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         while proc.poll() is None and not (episodes.exists() and episode_ids(episodes)):
             time.sleep(0.1)  # until the first episode is written: the workers are driving
