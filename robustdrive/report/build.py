@@ -17,7 +17,16 @@ from robustdrive.bench.grids import REPS
 from robustdrive.report import claims as claims_mod
 from robustdrive.report import figures, tables
 from robustdrive.report.checks import FLAGGED, sanity_checks
-from robustdrive.report.data import Pool, attack_info, episode_cost, episode_cpus, load_runs, paper_grid_cost, summary_table
+from robustdrive.report.data import (
+    Pool,
+    attack_info,
+    episode_cost,
+    episode_cpus,
+    load_runs,
+    paired_against,
+    paper_grid_cost,
+    summary_table,
+)
 from robustdrive.report.document import (
     Block,
     Bullets,
@@ -160,6 +169,13 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
         written.append(p)
         doc.append(Image(rel(p), f"DS, RC and IS per model and attack on suite {suite}; error bars: std over repetitions "
                                   "(none with one repetition)."))
+
+    against = paired_against(pool.groups(), claims_mod.REFERENCE)
+    if len(against):
+        doc.append(Heading(2, f"Against {claims_mod.REFERENCE}, paired"))
+        for suite in dict.fromkeys(against.suite):
+            doc.append(Heading(3, f"Suite `{suite}`"))
+            doc.append(tables.against_table(against, suite, claims_mod.MIN_PAIRS))
 
     doc.append(Heading(2, "Infractions"))
     for suite in suites:

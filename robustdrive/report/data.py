@@ -311,6 +311,31 @@ def paired_difference(a: list[EpisodeResult], b: list[EpisodeResult], score: str
     return float(diffs.mean()), float(lo), float(hi)
 
 
+PAIRED_SCORES = {"DS": "driving_score", "RC": "route_completion", "IS": "infraction_penalty"}
+
+
+def paired_against(groups: dict[GroupKey, list[EpisodeResult]], reference: str) -> pd.DataFrame:
+    """Every other model minus ``reference`` under the same attack label on the same suite, paired
+    over the (route, repetition) episodes both finished: per metric the mean difference and its 95 %
+    bootstrap interval (:func:`paired_difference` over every common pair, so a 1-repetition run is
+    compared with the reference's repetition 0). One row per (suite, attack, model), with ``pairs``;
+    empty when the reference drove none of the groups. Columns ``dDS``, ``dDS_lo``, ``dDS_hi`` and
+    the same for RC and IS."""
+    rows = []
+    for (model, attack, suite), group in sorted(groups.items()):
+        ref = groups.get((reference, attack, suite))
+        if model == reference or ref is None:
+            continue
+        keys = {(r.spec.route_id, r.spec.repetition) for r in group if r.ok} & {(r.spec.route_id, r.spec.repetition) for r in ref if r.ok}
+        row: dict[str, Any] = {"suite": suite, "attack": attack, "model": model, "reference": reference, "pairs": len(keys)}
+        for m, score in PAIRED_SCORES.items():
+            mean, lo, hi = paired_difference(group, ref, score, planned=len(keys))
+            row.update({f"d{m}": mean, f"d{m}_lo": lo, f"d{m}_hi": hi})
+        rows.append(row)
+    columns = ["suite", "attack", "model", "reference", "pairs", *(f"d{m}{x}" for m in METRICS for x in ("", "_lo", "_hi"))]
+    return pd.DataFrame(rows, columns=columns)
+
+
 def score_interval(results: list[EpisodeResult], score: str = "driving_score", level: float = 0.95,
                    resamples: int = 4000) -> tuple[float, float, float]:
     """Mean route ``score`` of the finished episodes and its percentile-bootstrap interval, the

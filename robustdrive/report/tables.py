@@ -82,6 +82,26 @@ def scores_table(table: pd.DataFrame, suite: str) -> Table:
     return Table(header, rows, bold, caption)
 
 
+def against_table(paired: pd.DataFrame, suite: str, min_pairs: int) -> Table:
+    """:func:`robustdrive.report.data.paired_against`'s rows of ``suite``: each model minus the
+    reference under the same attack, with its intervals and whether DS differs beyond noise."""
+    t = paired[paired.suite == suite]
+    header = ["model", "attack", "pairs", "ΔDS", "ΔDS 95% CI", "ΔRC", "ΔRC 95% CI", "ΔIS", "ΔIS 95% CI", "DS difference"]
+    rows = []
+    for r in t.itertuples():
+        verdict = (f"not tested (< {min_pairs} pairs)" if r.pairs < min_pairs or math.isnan(r.dDS_lo)
+                   else "beyond noise" if r.dDS_lo > 0 or r.dDS_hi < 0 else "within noise")
+        rows.append([r.model, r.attack, str(r.pairs),
+                     *(x for m in METRICS for x in (signed(getattr(r, f"d{m}"), DIGITS[m]),
+                                                    interval(getattr(r, f"d{m}_lo"), getattr(r, f"d{m}_hi"), DIGITS[m] - 1))),
+                     verdict])
+    reference = t.reference.iloc[0] if len(t) else ""
+    return Table(header, rows, set(), f"Suite `{suite}`: each model minus `{reference}` under the same attack, paired over the "
+                                      "(route, repetition) episodes both finished (the same seeds: the same traffic and "
+                                      "scenarios); 95% percentile-bootstrap intervals over those pairs. Pairs of different CPUs "
+                                      "(see the run table) are still pairs of the same route and seed.")
+
+
 def infractions_table(table: pd.DataFrame, suite: str) -> Table:
     t = table[table.suite == suite]
     header = ["model", "attack", "km driven", *(INFRACTION_LABELS[k] for k in INFRACTION_KEYS)]

@@ -108,3 +108,30 @@ def test_a_randomised_model_attacked_by_a_gradient_attack_without_eot_is_noted(e
             store.append(relabel(base, model, label, spec, [], config_hash(config)))
     assert load_runs(dirs).notes == [f"pcsg_sampled under fgsm@0.01 on smoke was attacked without EOT: its robustness may be "
                                      f"gradient masking ({sampled}; attack it with --eot N)"]
+
+
+def _scored(model: str, attack: str, route: int, rep: int, ds: float, rc: float, is_: float, status: str = "ok") -> EpisodeResult:
+    spec = EpisodeSpec(model, attack, "long", f"long_{route:02d}", rep, route, "h", {})
+    scores = {"driving_score": ds, "route_completion": rc, "infraction_penalty": is_}
+    return EpisodeResult(spec, status, {}, scores if status == "ok" else {}, [], {}, {})
+
+
+def test_paired_against_subtracts_the_reference_on_the_episodes_both_finished():
+    from robustdrive.report.data import paired_against
+
+    ref = [_scored("pcsg", "clean", k, rep, 60.0 + k, 90.0, 0.7) for k in range(3) for rep in range(2)]
+    lav = [_scored("lav", "clean", k, rep, 40.0 + 2 * k, 95.0, 0.4) for k in range(3) for rep in range(2)]
+    lav[-1] = EpisodeResult.failed(lav[-1].spec, "Traceback ...")  # (long_02, rep 1) has no partner
+    one_rep = [_scored("wor", "clean", k, 0, 10.0, 80.0, 0.1) for k in range(3)]
+    attacked = [_scored("lav", "fgsm@0.01", k, 0, 5.0, 50.0, 0.1) for k in range(3)]  # pcsg was not attacked: no row
+    groups = {("pcsg", "clean", "long"): ref, ("lav", "clean", "long"): lav, ("wor", "clean", "long"): one_rep,
+              ("lav", "fgsm@0.01", "long"): attacked}
+    table = paired_against(groups, "pcsg").set_index("model")
+    assert list(table.index) == ["lav", "wor"]
+    diffs = [(40.0 + 2 * k) - (60.0 + k) for k in range(3) for _ in range(2)][:-1]
+    assert table.loc["lav", "pairs"] == 5 and table.loc["lav", "dDS"] == pytest.approx(sum(diffs) / 5)
+    assert table.loc["lav", "dRC"] == pytest.approx(5.0) and table.loc["lav", "dIS"] == pytest.approx(-0.3)
+    assert table.loc["lav", "dDS_lo"] <= table.loc["lav", "dDS"] <= table.loc["lav", "dDS_hi"] < 0
+    assert table.loc["wor", "pairs"] == 3, "a 1-repetition run pairs with the reference's repetition 0"
+    assert table.loc["wor", "dDS"] == pytest.approx(10.0 - 61.0)
+    assert paired_against(groups, "interfuser").empty

@@ -66,3 +66,16 @@ def test_penalty_weights_group_each_lambda_row_with_pcsg_by_the_weight_it_change
 def test_no_penalty_weights_table_without_a_lambda_row_or_pcsg():
     assert penalty_weights_table(_with_infractions({"pcsg": (1, 0, 0, 5.0), "pcsg_no_penalty": (1, 1, 0, 5.0)})) is None
     assert penalty_weights_table(_with_infractions({"pcsg_lambda1_0.3": (1, 0, 0, 5.0)})) is None
+
+
+def test_the_against_table_says_beyond_noise_only_over_enough_pairs():
+    from robustdrive.report.tables import against_table
+
+    row = {"suite": "long", "attack": "clean", "reference": "pcsg", **{f"d{m}{x}": v for m in ("DS", "RC", "IS")
+                                                                        for x, v in (("", -5.0), ("_lo", -8.0), ("_hi", -2.0))}}
+    paired = pd.DataFrame([{**row, "model": "lav", "pairs": 30}, {**row, "model": "wor", "pairs": 4},
+                           {**row, "model": "transfuser", "pairs": 30, "dDS_hi": 1.0}, {**row, "suite": "dense", "model": "lav", "pairs": 30}])
+    t = against_table(paired, "long", min_pairs=10)
+    assert [r[0] for r in t.rows] == ["lav", "wor", "transfuser"]
+    assert [r[-1] for r in t.rows] == ["beyond noise", "not tested (< 10 pairs)", "within noise"]
+    assert t.rows[0][3:5] == ["-5.00", "[-8.0, -2.0]"] and "`pcsg`" in t.caption
