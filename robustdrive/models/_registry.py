@@ -18,7 +18,8 @@ _MODELS: dict[str, Callable[..., Any]] = {}
 
 FAMILY_MODELS: dict[str, tuple[str, ...]] = {
     "robustdrive.models.pcsg": ("pcsg", "pcsg_no_csg", "pcsg_no_penalty", "pcsg_lambda1_0.3", "pcsg_lambda1_0.7",
-                                "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7", "pcsg_sampled"),
+                                "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7", "pcsg_sampled",
+                                "pcsg_quantized"),
     "robustdrive.models.transfuser": ("transfuser", "transfuser_plus"),
     "robustdrive.models.interfuser": ("interfuser", "interfuser_pid"),
     "robustdrive.models.latefusion": ("latefusion",),

@@ -21,9 +21,9 @@ from robustdrive.config import artifact_dir, find_artifact, strict_json
 
 CARD_FORMAT = 1  # version of the model-card layout
 # Drive variants: a model that drives another's checkpoint with another control law (interfuser_pid)
-# or inference (pcsg_sampled samples its latents). It has no files of its own; it is not trained,
+# or inference (pcsg_sampled samples its latents, pcsg_quantized rounds its camera). It has no files of its own; it is not trained,
 # and its card (closed-loop record included) is the owner's.
-SHARED_WEIGHTS = {"interfuser_pid": "interfuser", "pcsg_sampled": "pcsg"}
+SHARED_WEIGHTS = {"interfuser_pid": "interfuser", "pcsg_sampled": "pcsg", "pcsg_quantized": "pcsg"}
 
 
 class MissingCheckpointError(FileNotFoundError, ValueError):

@@ -86,6 +86,7 @@ class PCSGConfig:
     official_logvar_quirk: bool = False  # reproduce the official in-place exp_(): KL and alignment see variance as log-variance
     controller: PIDConfig = field(default_factory=PIDConfig.pcsg)  # P-CSG's PID and creep
     sample_latent: bool = False  # eval mode samples the Gaussian latents (as the official agent) instead of taking their means
+    input_levels: int = 0  # camera rounded to this many levels per channel before the encoder, a zero-gradient step (0: off)
 
 
 PAPER = {"image_encoder": "resnet50", "lidar_encoder": "resnet18", "feat_dim": 512, "extract_dim": 256, "z_dim": 128,
@@ -130,7 +131,10 @@ class PCSG(DrivingPolicy):
     def forward(self, feats: Mapping[str, Tensor], aux: bool = True) -> dict[str, Tensor]:
         cfg = self.config
         sample = self.training or cfg.sample_latent
-        img = self.image(self.normalize_rgb(feats["rgb"]))
+        rgb = feats["rgb"]
+        if cfg.input_levels:
+            rgb = torch.round(rgb * (cfg.input_levels - 1)) / (cfg.input_levels - 1)  # d/drgb = 0 almost everywhere
+        img = self.image(self.normalize_rgb(rgb))
         lid = self.lidar(feats["lidar_bev"])
         meas = torch.cat([feats["speed"][:, None], feats["prev_control"]], dim=1)
         unique = self.rgb_unique(img)
@@ -230,3 +234,14 @@ def pcsg_sampled(preset: str = "cpu", sensors: SensorConfig | Mapping[str, Any] 
     ``_zoo.SHARED_WEIGHTS``) with its Gaussian latents sampled on every forward pass in eval mode,
     each episode from its own seeded generator. Attack it with EOT (``eot=N``)."""
     return build_pcsg("pcsg_sampled", preset, sensors, **{**overrides, "sample_latent": True})
+
+
+@register_model
+def pcsg_quantized(preset: str = "cpu", sensors: SensorConfig | Mapping[str, Any] | None = None, **overrides: Any) -> PCSG:
+    """The ``pcsg`` network (its checkpoint, ``_zoo.SHARED_WEIGHTS``) behind a bit-depth reduction
+    of its camera to 8 bits, the camera's own depth: it drives exactly as ``pcsg`` (every clean
+    image is already on the grid) but the rounding's gradient is zero, so FGSM and PGD see none and
+    do nothing while an eps-0.01 perturbation still survives the rounding. A gradient-masking
+    "defence" (bit-depth reduction, Xu et al. 2018; obfuscated gradients, Athalye et al. 2018) for
+    the report's sanity checks to catch: a zero objective gain, noise or Square stronger than FGSM."""
+    return build_pcsg("pcsg_quantized", preset, sensors, **{**overrides, "input_levels": 256})
