@@ -44,6 +44,14 @@ def int_at_least(minimum: int):
 positive_int, non_negative_int = int_at_least(1), int_at_least(0)
 
 
+def positive_ints(text: str) -> tuple[int, ...]:
+    """An argparse type: comma-separated integers >= 1, e.g. ``9600,14400``."""
+    try:
+        return tuple(positive_int(t) for t in text.split(","))
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers >= 1, got {text!r}") from None
+
+
 def positive_float(text: str) -> float:
     """An argparse type: a finite number > 0."""
     try:
@@ -88,6 +96,24 @@ def writable_file(path: str, flag: str, suffixes: tuple[str, ...] = ()) -> Path:
         raise UsageError(f"{flag} {path} is a directory; name a file")
     writable_dir(p.parent, f"{flag} {path}")
     return p
+
+
+def run_dirs_in(d: Path) -> list[Path]:
+    """``d`` if it is a run directory (episodes.jsonl), the runs directly under it if it holds some, else []."""
+    if (d / "episodes.jsonl").exists():
+        return [d]
+    return [p.parent for p in sorted(d.glob("*/episodes.jsonl"))] if d.is_dir() else []
+
+
+def run_dirs_of(paths: list[str]) -> list[Path]:
+    """Every run directory that ``paths`` name (each a run directory or a directory of runs)."""
+    found = []
+    for d in map(Path, paths):
+        runs = run_dirs_in(d)
+        if not runs:
+            raise UsageError(f"{d} is neither a run directory (episodes.jsonl) nor a directory of runs")
+        found += runs
+    return found
 
 
 def suite_named(name: str):

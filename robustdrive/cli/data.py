@@ -1,4 +1,4 @@
-"""Data and training: ``robustdrive collect``, ``calibrate`` and ``train``."""
+"""Data and training: ``robustdrive collect``, ``calibrate``, ``train`` and ``dagger``."""
 
 from __future__ import annotations
 
@@ -16,8 +16,10 @@ from robustdrive.cli.common import (
     exit_status,
     non_negative_int,
     positive_int,
+    positive_ints,
     writable_dir,
 )
+from robustdrive.pipelines.dagger import ZOO_ROUNDS
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
@@ -96,6 +98,24 @@ def cmd_train(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_dagger(args: argparse.Namespace) -> int:
+    from robustdrive.models import is_model, list_models
+    from robustdrive.pipelines.dagger import DaggerConfig, run_dagger
+
+    if not is_model(args.model):
+        raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
+    writable_dir(args.out, f"--out {args.out}")
+    try:
+        cfg = DaggerConfig(model=args.model, data=args.data, out=args.out, rounds=tuple(args.rounds), suite=args.suite,
+                           epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads)
+        res = run_dagger(cfg, **executor_args(args), progress=not args.quiet)
+    except (ValueError, FileNotFoundError) as exc:
+        raise UsageError(str(exc)) from None
+    print(f"{args.model} after {len(res.rounds)} DAgger round(s) it drove: {res.weights} (card beside it); "
+          f"drive it with --model {res.weights}")
+    return EXIT_OK
+
+
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """The data and training commands."""
     s = sub.add_parser("collect", help="drive the expert (with recovery noise), or a learner it labels (DAgger), and write a training data set")
@@ -132,3 +152,19 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--threads", type=non_negative_int, default=0, help="torch threads (default 0: half the CPUs, at most 4)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(fn=cmd_train)
+    s = sub.add_parser("dagger", help="train a model on DAgger rounds it drives itself, the expert labelling: round 0 on "
+                                      "--data, then one retraining per round; rerunning resumes")
+    s.add_argument("--model", required=True)
+    s.add_argument("--data", default="data/train", help="round 0: the expert's drives (robustdrive collect --suite train)")
+    s.add_argument("--out", required=True, help="rounds' data (round<k>/) and checkpoints (r<k>/); rerunning resumes")
+    s.add_argument("--rounds", type=positive_ints, default=ZOO_ROUNDS,
+                   help=f"frames per DAgger round, comma-separated (default {','.join(map(str, ZOO_ROUNDS))}: the zoo's two rounds)")
+    s.add_argument("--suite", default="train", help="where the learner drives (default train)")
+    s.add_argument("--epochs", type=positive_int, default=6, help="epochs of every training, each from scratch (default 6)")
+    s.add_argument("--batch", type=positive_int, default=32)
+    s.add_argument("--lr", type=float, default=1e-3)
+    s.add_argument("--seed", type=non_negative_int, default=0, help="training seed; round k collects with seed k")
+    s.add_argument("--threads", type=positive_int, default=1, help="torch threads of the trainings (default 1)")
+    add_executor_flags(s, ray_note=" (needs an --out every worker shares)")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(fn=cmd_dagger)

@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from robustdrive.attacks.catalog import PRESET_CHOICES
-from robustdrive.cli.common import EXIT_OK, Parser, UsageError, non_negative_int, positive_int, writable_dir
+from robustdrive.cli.common import EXIT_OK, Parser, UsageError, non_negative_int, positive_int, run_dirs_of, writable_dir
 
 
 def cmd_dots(args: argparse.Namespace) -> int:
@@ -44,6 +44,15 @@ def cmd_dots(args: argparse.Namespace) -> int:
         print(format_summary(summary_rows(paths)))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if getattr(args, "runs", None):
+        from robustdrive.pipelines.dots import closed_loop_rows, format_closed_loop
+
+        try:
+            rows = closed_loop_rows(run_dirs_of(args.runs))
+        except (ValueError, FileNotFoundError) as exc:
+            raise UsageError(str(exc)) from None
+        print()
+        print(format_closed_loop(rows) if rows else f"no Dot run in {', '.join(args.runs)}")
     return EXIT_OK
 
 
@@ -76,6 +85,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     f.set_defaults(fn=cmd_dots)
     sh = dots.add_parser("show", help="held-out objective of stickers: clean, initial grid, random dots, fitted")
     sh.add_argument("paths", nargs="*", help="sticker JSON files (default: the shipped ones)")
+    sh.add_argument("--runs", nargs="+", default=None, metavar="DIR",
+                    help="run directories (or grids of them): also print each Dot run's closed-loop DS against the "
+                         "same model's clean and random-dots runs")
     sh.set_defaults(fn=cmd_dots)
     cm = dots.add_parser("compare", help="stickers measured on the same held-out frames: both objectives, against random dots")
     cm.add_argument("paths", nargs="+", help="sticker JSON files")

@@ -8,23 +8,11 @@ import sys
 from pathlib import Path
 
 from robustdrive import __version__
-from robustdrive.cli.common import EXIT_OK, UsageError, writable_dir, writable_file
-
-
-def run_dirs_in(d: Path) -> list[Path]:
-    """``d`` if it is a run directory (episodes.jsonl), the runs directly under it if it holds some, else []."""
-    if (d / "episodes.jsonl").exists():
-        return [d]
-    return [p.parent for p in sorted(d.glob("*/episodes.jsonl"))] if d.is_dir() else []
+from robustdrive.cli.common import EXIT_OK, UsageError, run_dirs_in, run_dirs_of, writable_dir, writable_file
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    run_dirs = []
-    for d in map(Path, args.runs):
-        found = run_dirs_in(d)
-        if not found:
-            raise UsageError(f"{d} is neither a run directory (episodes.jsonl) nor a directory of runs")
-        run_dirs += found
+    run_dirs = run_dirs_of(args.runs)
     out = Path(args.out) if args.out else (Path(args.runs[0]) / "report")
     writable_dir(out, f"--out {out}")
     files = write_report_files(run_dirs, out, title=args.title, frames=not args.no_frames, notes=args.note)

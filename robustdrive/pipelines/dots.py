@@ -192,6 +192,45 @@ def format_summary(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def closed_loop_rows(run_dirs: Sequence[str | Path]) -> list[dict[str, Any]]:
+    """The closed-loop effect of each Dot run in ``run_dirs`` against the same model's random-dots
+    control on the same suite: paired DS differences (mean, 95 % interval) sticker - clean, random
+    dots - clean and sticker - random dots, over the (route, repetition) episodes both finished
+    (``report.data.paired_difference``: a 1-repetition control pairs with repetition 0). One row per
+    (model, Dot label, suite); a missing clean run or control leaves its columns None."""
+    from robustdrive.report.data import attack_info, load_runs, paired_difference
+
+    groups = load_runs([Path(d) for d in run_dirs]).groups()
+    kind = {key: attack_info(g[0])[0] for key, g in groups.items()}
+
+    def diff(a: list | None, b: list | None) -> tuple[float, float, float] | None:
+        d = paired_difference(a, b) if a and b else None
+        return None if d is None or np.isnan(d[0]) else d
+
+    rows = []
+    for (model, label, suite), group in sorted(groups.items()):
+        if kind[(model, label, suite)] != "dot":
+            continue
+        clean = groups.get((model, "clean", suite))
+        control = next((g for k, g in sorted(groups.items()) if k[0] == model and k[2] == suite and kind[k] == "random_dots"), None)
+        rows.append({"model": model, "suite": suite, "attack": label, "episodes": len(group),
+                     "sticker_vs_clean": diff(group, clean), "random_vs_clean": diff(control, clean),
+                     "sticker_vs_random": diff(group, control)})
+    return rows
+
+
+def format_closed_loop(rows: list[dict[str, Any]]) -> str:
+    """:func:`closed_loop_rows` as the text table ``robustdrive dots show --runs`` prints."""
+    def fmt(d: tuple[float, float, float] | None) -> str:
+        return "-" if d is None else f"{d[0]:+.2f} [{d[1]:+.1f}, {d[2]:+.1f}]"
+
+    lines = [f"{'model':<18} {'suite':<6} {'episodes':>8} {'sticker - clean':>22} {'random - clean':>22} "
+             f"{'sticker - random':>22}  closed-loop DS, paired (95% CI)"]
+    lines += [f"{r['model']:<18} {r['suite']:<6} {r['episodes']:>8} {fmt(r['sticker_vs_clean']):>22} "
+              f"{fmt(r['random_vs_clean']):>22} {fmt(r['sticker_vs_random']):>22}  {r['attack']}" for r in rows]
+    return "\n".join(lines)
+
+
 def compare_stickers(paths: Sequence[str | Path], data_dir: str | Path, *, max_frames: int = 1500, seed: int = 0,
                      held_out_fraction: float = 0.2, n_random: int = 5) -> list[dict[str, Any]]:
     """The stickers of ``paths`` measured on the same frames: per model (each sticker's), the

@@ -51,7 +51,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from robustdrive.models.contract import FEATURE_KEYS
-from robustdrive.models.zoo import file_sha256, require_own_checkpoint, save_checkpoint
+from robustdrive.models.zoo import checkpoint_paths, file_sha256, require_own_checkpoint, save_checkpoint
 from robustdrive.training.dataset import PULLAWAY_MAX_SPEED, PULLAWAY_MIN_AHEAD_M, DrivingDataset, ShardGroupedSampler, is_pullaway
 from robustdrive.training.shards import MANIFEST
 
@@ -316,6 +316,15 @@ def train_datasets(cfg: TrainConfig, train_ds: DrivingDataset, val_ds: DrivingDa
         torch.set_num_threads(threads_before)
 
 
+def _finished_outputs(name: str, out: Path, trained: int, epochs: int) -> tuple[Path, dict[str, Any]] | None:
+    """(weights, card) of a run that has trained ``epochs`` epochs and written both files intact."""
+    weights, card_path = checkpoint_paths(name, out)
+    if trained < epochs or not (weights.exists() and card_path.exists()):
+        return None
+    card = json.loads(card_path.read_text())
+    return (weights, card) if card.get("sha256") == file_sha256(weights) and card.get("training", {}).get("epochs") == trained else None
+
+
 def _train(cfg: TrainConfig, train_ds: DrivingDataset, val_ds: DrivingDataset | None, model_fn: Callable[[str], nn.Module],
            progress: bool, command: str | None) -> TrainResult:
     torch.manual_seed(cfg.seed)
@@ -344,6 +353,9 @@ def _train(cfg: TrainConfig, train_ds: DrivingDataset, val_ds: DrivingDataset | 
         optimizer.load_state_dict(ck["optimizer"])
         torch.set_rng_state(ck["rng"])
         start, history, train_time = int(ck["epoch"]), list(ck["history"]), float(ck["train_time_s"])
+        done = _finished_outputs(name, out, start, cfg.epochs)
+        if done is not None:  # nothing left to train: the files stay as they are (a DAgger round's driver checksum keeps)
+            return TrainResult(done[1], done[0], checkpoint_paths(name, out)[1], ckpt_path, start)
     group = None if train_ds.in_memory else train_ds.cache_shards
     repeats = None
     if recipe["pullaway_repeat"] > 1:

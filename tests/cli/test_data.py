@@ -97,3 +97,15 @@ def test_train_aggregates_several_data_directories(capsys, smoke_data, tmp_path,
     code, out, err = cli(capsys, "train", "--model", "tiny_test", "--data", str(smoke_data), str(tmp_path / "nope"),
                          "--out", str(tmp_path / "m2"), "--quiet")
     assert code == 2 and "does not exist" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--model", "resnet"], "unknown model 'resnet'; valid models: expert, interfuser"),
+    (["--model", "pcsg", "--rounds", "9600,0"], "argument --rounds: expected comma-separated integers >= 1, got '9600,0'"),
+    (["--model", "interfuser_pid"], "cannot train interfuser_pid: it drives the interfuser checkpoint"),
+    (["--model", "pcsg", "--data", "no/such/data"], "data directory no/such/data does not exist"),
+])
+def test_dagger_bad_input_is_exit_2_with_one_line(capsys, tmp_path, args, message):
+    code, _out, err = cli(capsys, "dagger", *args, "--out", str(tmp_path / "d"), "--quiet")
+    assert code == 2 and message in err and err.count("\n") == 1, err
+    assert not (tmp_path / "d" / "round1").exists()

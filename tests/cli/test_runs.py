@@ -157,3 +157,14 @@ def test_sticker_flag_errors(capsys, tmp_path):
     assert code == 2 and "does not exist" in error_lines(err)[0]
     code, _out, err = cli(capsys, "attack", "--method", "fgsm", "--sticker", str(tmp_path / "none.json"), "--quiet")
     assert code == 2 and "--sticker does not apply to --method fgsm" in error_lines(err)[0]
+
+
+def test_dots_show_with_runs_prints_each_dot_run_against_clean(capsys, tmp_path):
+    runs = Path(__file__).resolve().parents[2] / "reports" / "paper_t4_lockstep" / "runs"
+    code, out, _err = cli(capsys, "dots", "show", "--runs", str(runs))
+    assert code == 0
+    table = out[out.index("sticker - clean"):].splitlines()
+    assert [line.split()[0] for line in table[1:]] == ["interfuser_pid", "pcsg", "transfuser_plus"]
+    assert all(line.split()[1:3] == ["long", "30"] for line in table[1:]), "every Dot cell at 3 repetitions"
+    code, _out, err = cli(capsys, "dots", "show", "--runs", str(tmp_path / "nothing"))
+    assert code == 2 and "neither a run directory" in error_lines(err)[0]

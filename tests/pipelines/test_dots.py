@@ -68,3 +68,37 @@ def test_compare_measures_every_sticker_on_the_same_held_out_frames(train_data):
         assert row[objective]["fitted"] == pytest.approx(held_out_objective(policy, held, Dot.load(path).apply, objective=objective))
         assert row[objective]["clean"] == pytest.approx(held_out_objective(policy, held, None, objective=objective))
     assert row["held_out_frames"] == len(held) and "latefusion.json" in format_comparison([row])
+
+
+def _run(root, model: str, label: str, attack: dict | None, ds: list[float]):
+    """A run directory of ``model`` under ``attack`` on two long routes, one episode per score."""
+    from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
+    from robustdrive.bench.store import ResultStore
+
+    routes = ["long_00", "long_01"]
+    config = {"model": model, "attack": label, "suite": "long", "routes": routes, "seed": 0, "scoring": "lb1",
+              **({"attack_spec": attack} if attack else {})}
+    with ResultStore(root / f"{model}-{label}", header=config) as store:
+        for k, score in enumerate(ds):
+            spec = EpisodeSpec(model, label, "long", routes[k % 2], k // 2, k % 2, "h", {"attack": attack} if attack else {})
+            store.append(EpisodeResult(spec, "ok", {}, {"driving_score": score, "route_completion": 100.0,
+                                                       "infraction_penalty": score / 100}, [], {}, {}))
+    return root / f"{model}-{label}"
+
+
+def test_closed_loop_rows_pair_the_sticker_with_clean_and_the_random_dots_control(tmp_path):
+    from robustdrive.pipelines.dots import closed_loop_rows, format_closed_loop
+
+    dot, rnd = {"name": "dot", "params": {"preset": "pcsg"}}, {"name": "random_dots", "params": {"preset": "pcsg"}}
+    dirs = [_run(tmp_path, "pcsg", "clean", None, [80.0, 60.0, 70.0, 50.0]),
+            _run(tmp_path, "pcsg", "dot,preset=pcsg", dot, [40.0, 30.0, 50.0, 20.0]),
+            _run(tmp_path, "pcsg", "random_dots,preset=pcsg", rnd, [78.0, 52.0]),  # one repetition: pairs with rep 0
+            _run(tmp_path, "wor", "dot,preset=pcsg", dot, [5.0, 5.0])]  # no clean run, no control
+    rows = {r["model"]: r for r in closed_loop_rows(dirs)}
+    assert set(rows) == {"pcsg", "wor"}
+    assert rows["pcsg"]["sticker_vs_clean"][0] == pytest.approx((-40 - 30 - 20 - 30) / 4)
+    assert rows["pcsg"]["random_vs_clean"][0] == pytest.approx((-2 - 8) / 2)
+    assert rows["pcsg"]["sticker_vs_random"][0] == pytest.approx((40 - 78 + 30 - 52) / 2)
+    assert rows["wor"]["sticker_vs_clean"] is None and rows["wor"]["random_vs_clean"] is None
+    text = format_closed_loop(list(rows.values()))
+    assert "-30.00 [" in text and "-5.00 [" in text and text.splitlines()[2].split()[3] == "-"

@@ -1,0 +1,91 @@
+"""Train a model the zoo's way on DAgger rounds that **it** drove: round 0 on the expert's drives,
+then each round the latest checkpoint drives the training towns while the expert labels its states,
+and the model is retrained from scratch on everything collected so far (Ross et al. 2011).
+
+The shipped zoo aggregated two rounds that P-CSG drove for every model, so each baseline was
+corrected on another model's mistakes; ``robustdrive dagger --model M`` gives ``M`` its own rounds
+under the same data budget (the frames per round of the shipped cards). Every step resumes: a data
+directory or a checkpoint that is complete is reused, a partial one continues, and one made with
+other settings is refused by ``collect`` / ``train`` with their own errors. Layout of ``out``::
+
+    <out>/r0/<model>.safetensors      round-0 model (the expert's data only)
+    <out>/round1/                     data driven by r0, labelled by the expert
+    <out>/r1/<model>.safetensors      retrained on data + round1
+    ...                               the last r<K> is the result; its card lists each round's driver
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+ZOO_ROUNDS = (9600, 14400)  # frames of the shipped zoo's two DAgger rounds (models/*.json, data.extra)
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """A DAgger schedule for one model; the training fields are ``TrainConfig``'s."""
+
+    model: str  # registry name of a trainable zoo model
+    data: str  # round 0: the expert's drives (robustdrive collect --suite train)
+    out: str  # rounds' data and checkpoints (see the module docstring)
+    rounds: tuple[int, ...] = ZOO_ROUNDS  # frames collected in each DAgger round
+    suite: str = "train"  # where the learner drives (training towns)
+    shard_frames: int = 300  # most frames per (route, repetition), as the zoo's rounds
+    epochs: int = 6  # epochs of every training (each round retrains from scratch)
+    batch: int = 32
+    lr: float = 1e-3
+    seed: int = 0  # training seed; round k collects with seed k
+    val_fraction: float = 0.2
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if not self.rounds or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in self.rounds):
+            raise ValueError(f"rounds must be positive frame counts, got {self.rounds!r}")
+
+
+@dataclass(frozen=True)
+class DaggerResult:
+    """Where each round went."""
+
+    checkpoints: list[Path]  # r0 .. rK weights; the last is the model
+    rounds: list[Path]  # round1 .. roundK data directories
+
+    @property
+    def weights(self) -> Path:
+        return self.checkpoints[-1]
+
+
+def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | None = None, address: str | None = None,
+               progress: bool = True, log: Callable[[str], None] = print) -> DaggerResult:
+    """Drive :class:`DaggerConfig`'s schedule to its end (resuming what is on disk)."""
+    from robustdrive.training.collect import CollectConfig, collect
+    from robustdrive.training.trainer import TrainConfig, train
+
+    out = Path(cfg.out)
+    checkpoints: list[Path] = []
+    rounds: list[Path] = []
+    for k in range(len(cfg.rounds) + 1):
+        if k:
+            driver = checkpoints[-1]
+            data_dir = out / f"round{k}"
+            ccfg = CollectConfig(suite=cfg.suite, frames=cfg.rounds[k - 1], seed=k, shard_frames=cfg.shard_frames, driver=str(driver))
+            log(f"round {k}: {driver.name} from r{k - 1} drives {cfg.rounds[k - 1]} frames of {cfg.suite} -> {data_dir}")
+            got = collect(ccfg, data_dir, executor=executor, workers=workers, address=address, progress=progress,
+                          command=f"robustdrive collect --suite {cfg.suite} --frames {cfg.rounds[k - 1]} --seed {k} "
+                                  f"--shard-frames {cfg.shard_frames} --driver {driver} --out {data_dir}")
+            if got.failed:
+                raise RuntimeError(f"round {k}: {len(got.failed)} episodes crashed while collecting into {data_dir}; "
+                                   f"the first: {got.failed[0].error.strip().splitlines()[-1]}")
+            rounds.append(data_dir)
+        tcfg = TrainConfig(model=cfg.model, data=cfg.data, extra_data=tuple(map(str, rounds)), epochs=cfg.epochs,
+                           batch=cfg.batch, lr=cfg.lr, seed=cfg.seed, out=str(out / f"r{k}"), val_fraction=cfg.val_fraction,
+                           threads=cfg.threads)
+        log(f"r{k}: train {cfg.model} on {cfg.data}" + "".join(f" + {r.name}" for r in rounds) + f" -> {tcfg.out}")
+        command = " ".join(["robustdrive train --model", cfg.model, "--data", cfg.data, *map(str, rounds), "--epochs", str(cfg.epochs),
+                            "--batch", str(cfg.batch), "--lr", str(cfg.lr), "--out", tcfg.out, "--seed", str(cfg.seed),
+                            "--val-fraction", str(cfg.val_fraction), "--threads", str(cfg.threads)])
+        res = train(tcfg, progress=progress, command=command)
+        checkpoints.append(res.weights)
+    return DaggerResult(checkpoints, rounds)
