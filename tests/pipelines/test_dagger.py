@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from robustdrive.pipelines.dagger import DaggerConfig, run_dagger
 from robustdrive.models.zoo import file_sha256
+from robustdrive.pipelines.dagger import DaggerConfig, run_dagger
 
 
 def test_each_round_is_driven_by_the_previous_round_and_the_card_says_so(train_data, tmp_path):
