@@ -97,6 +97,20 @@ def legacy_label(label: str) -> str:
     return f"{head}[{','.join(o.split('=', 1)[-1] for o in options)}]" if options else label
 
 
+PRESET_LABELLED = ("dot", "random_dots")  # attacks whose only bracketed option was the sticker preset
+
+
+def current_label(label: str) -> str:
+    """The label runs write today for a bracketed old one where that is known: ``dot[pcsg]`` (and
+    ``random_dots[pcsg]``) is ``dot,preset=pcsg``; any other label is returned as it is (the old
+    form dropped option names, ``pgd10@0.01[deviation]``, so it cannot be read back in general).
+    Reports read old runs under it, so one threat model is one row whichever run made it."""
+    head, bracket, rest = label.partition("[")
+    if not bracket or not rest.endswith("]") or head.split("@")[0] not in PRESET_LABELLED or "," in rest:
+        return label
+    return f"{head},preset={rest[:-1]}"
+
+
 def locate_run(config: dict[str, Any], out: str | Path | None = None, root: str | Path = "runs") -> tuple[Path, dict[str, Any]]:
     """The run directory of ``config`` and the header it is opened with: ``out``, else
     :func:`default_run_dir` under ``root``. A run of the same config made under the attack's

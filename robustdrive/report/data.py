@@ -7,6 +7,7 @@ a report needs beside them: the attack's name and eps, and deltas to the clean r
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -19,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from robustdrive.bench.aggregate import summarize
-from robustdrive.bench.evaluate import CLEAN
+from robustdrive.bench.evaluate import CLEAN, current_label
 from robustdrive.bench.spec import EpisodeResult
 from robustdrive.bench.store import read_run
 from robustdrive.scoring import LB1_INFRACTION_KEYS
@@ -134,7 +135,13 @@ def load_runs(run_dirs: list[str | os.PathLike[str]]) -> Pool:
             warnings.simplefilter("always")
             contents = read_run(path)
         stopping = json.loads((path / STOPPING_FILE).read_text()) if (path / STOPPING_FILE).is_file() else None
-        runs.append(Run(path, dict(contents.config), contents.config_hash, list(contents.results), stopping))
+        config = dict(contents.config)
+        if isinstance(config.get("attack"), str):
+            config["attack"] = current_label(config["attack"])
+        results = [r if r.spec.attack == current_label(r.spec.attack)
+                   else dataclasses.replace(r, spec=dataclasses.replace(r.spec, attack=current_label(r.spec.attack)))
+                   for r in contents.results]
+        runs.append(Run(path, config, contents.config_hash, results, stopping))
         notes += [str(w.message) for w in caught]
     by_id: dict[str, tuple[EpisodeResult, Path]] = {}
     planned: dict[GroupKey, set[str]] = {}

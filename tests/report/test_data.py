@@ -135,3 +135,22 @@ def test_paired_against_subtracts_the_reference_on_the_episodes_both_finished():
     assert table.loc["wor", "pairs"] == 3, "a 1-repetition run pairs with the reference's repetition 0"
     assert table.loc["wor", "dDS"] == pytest.approx(10.0 - 61.0)
     assert paired_against(groups, "interfuser").empty
+
+
+def test_old_bracketed_labels_read_as_todays_so_one_threat_model_is_one_row(tmp_path):
+    from robustdrive.bench.store import ResultStore
+    from robustdrive.report.data import current_label, load_runs
+
+    assert current_label("dot[pcsg]") == "dot,preset=pcsg" and current_label("random_dots[pcsg]") == "random_dots,preset=pcsg"
+    assert current_label("fgsm@0.01,loss=authors_ref") == "fgsm@0.01,loss=authors_ref" and current_label("clean") == "clean"
+    assert current_label("pgd10@0.01[deviation]") == "pgd10@0.01[deviation]", "the old form dropped the option's name"
+    dot = {"name": "dot", "params": {"preset": "pcsg"}}
+    dirs = []
+    for model, label in (("pcsg", "dot[pcsg]"), ("lav", "dot,preset=pcsg")):
+        config = {"model": model, "attack": label, "suite": "long", "routes": ["long_00"], "seed": 0, "scoring": "lb1", "attack_spec": dot}
+        dirs.append(tmp_path / f"{model}-{label}")
+        with ResultStore(dirs[-1], header=config) as store:
+            store.append(_scored(model, label, 0, 0, 30.0, 90.0, 0.3))
+    pool = load_runs(dirs)
+    assert {r.spec.attack for r in pool.results} == {"dot,preset=pcsg"} and pool.runs[0].config["attack"] == "dot,preset=pcsg"
+    assert sorted(pool.groups()) == [("lav", "dot,preset=pcsg", "long"), ("pcsg", "dot,preset=pcsg", "long")]
