@@ -52,7 +52,7 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
             print(f"wrote {len(write_cards(made, Path(args.cards)))} robustness cards into {args.cards}", file=sys.stderr)
     if not cards:
         raise UsageError("no attacked model with its clean run beside it in the inputs: nothing to rank")
-    text = leaderboard(cards)
+    text = leaderboard(cards, command=shlex.join(["robustdrive", "leaderboard", *args.inputs]) + (f" --cards {shlex.quote(args.cards)}" if args.cards else ""))
     if args.out:
         Path(args.out).write_text(text)
         print(f"wrote {args.out}")

@@ -124,10 +124,11 @@ def _pm(scores: dict[str, Any], key: str, digits: int) -> str:
     return f"{v:.{digits}f}" + (f" ± {s:.{digits}f}" if s is not None and scores["reps"] > 1 else "")
 
 
-def leaderboard(cards: list[dict[str, Any]]) -> str:
+def leaderboard(cards: list[dict[str, Any]], command: str | None = None) -> str:
     """The cards as a Markdown table per (suite, threat model), ranked by attacked DS: the clean
-    and attacked DS, ΔDS with its 95% interval, attacked IS, repetitions and flagged checks."""
-    lines = ["# robustdrive leaderboard", ""]
+    and attacked DS, ΔDS with its 95% interval, attacked IS, repetitions and flagged checks;
+    ``command`` (the command line that made it) is printed under the title."""
+    lines = ["# robustdrive leaderboard", ""] + (["```", command, "```", ""] if command else [])
     by_board: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for c in cards:
         by_board.setdefault((c["suite"], c["threat_model"]["label"]), []).append(c)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 from pathlib import Path
 
 import pytest
@@ -64,6 +65,10 @@ def test_the_cli_writes_cards_and_reads_them_back(tmp_path, capsys):
     assert main(["leaderboard", *map(str, RUNS), "--cards", str(tmp_path / "cards")]) == 0
     made = capsys.readouterr().out
     assert main(["leaderboard", str(tmp_path / "cards"), "--out", str(tmp_path / "board.md")]) == 0
-    assert (tmp_path / "board.md").read_text() == made
+    board = (tmp_path / "board.md").read_text()
+    command = lambda text: text.split("```")[1].strip()  # noqa: E731
+    assert command(made) == shlex.join(["robustdrive", "leaderboard", *map(str, RUNS), "--cards", str(tmp_path / "cards")])
+    assert command(board) == f"robustdrive leaderboard {tmp_path / 'cards'}", "the table says what made it"
+    assert board.split("```")[2] == made.split("```")[2], "the same table from the cards as from their runs"
     assert main(["leaderboard", str(tmp_path / "board.md")]) == 2
     assert "is not a robustness card" in capsys.readouterr().err
