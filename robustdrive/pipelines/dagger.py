@@ -16,6 +16,7 @@ other settings is refused by ``collect`` / ``train`` with their own errors. Layo
 
 from __future__ import annotations
 
+import shlex
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,8 +74,9 @@ def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | N
             ccfg = CollectConfig(suite=cfg.suite, frames=cfg.rounds[k - 1], seed=k, shard_frames=cfg.shard_frames, driver=str(driver))
             log(f"round {k}: {driver.name} from r{k - 1} drives {cfg.rounds[k - 1]} frames of {cfg.suite} -> {data_dir}")
             got = collect(ccfg, data_dir, executor=executor, workers=workers, address=address, progress=progress,
-                          command=f"robustdrive collect --suite {cfg.suite} --frames {cfg.rounds[k - 1]} --seed {k} "
-                                  f"--shard-frames {cfg.shard_frames} --driver {driver} --out {data_dir}")
+                          command=shlex.join(["robustdrive", "collect", "--suite", cfg.suite, "--frames", str(cfg.rounds[k - 1]),
+                                              "--seed", str(k), "--shard-frames", str(cfg.shard_frames), "--driver", str(driver),
+                                              "--out", str(data_dir)]))
             if got.failed:
                 raise RuntimeError(f"round {k}: {len(got.failed)} episodes crashed while collecting into {data_dir}; "
                                    f"the first: {got.failed[0].error.strip().splitlines()[-1]}")
@@ -83,7 +85,7 @@ def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | N
                            batch=cfg.batch, lr=cfg.lr, seed=cfg.seed, out=str(out / f"r{k}"), val_fraction=cfg.val_fraction,
                            threads=cfg.threads)
         log(f"r{k}: train {cfg.model} on {cfg.data}" + "".join(f" + {r.name}" for r in rounds) + f" -> {tcfg.out}")
-        command = " ".join(["robustdrive train --model", cfg.model, "--data", cfg.data, *map(str, rounds), "--epochs", str(cfg.epochs),
+        command = shlex.join(["robustdrive", "train", "--model", cfg.model, "--data", cfg.data, *map(str, rounds), "--epochs", str(cfg.epochs),
                             "--batch", str(cfg.batch), "--lr", str(cfg.lr), "--out", tcfg.out, "--seed", str(cfg.seed),
                             "--val-fraction", str(cfg.val_fraction), "--threads", str(cfg.threads)])
         res = train(tcfg, progress=progress, command=command)

@@ -316,13 +316,14 @@ def train_datasets(cfg: TrainConfig, train_ds: DrivingDataset, val_ds: DrivingDa
         torch.set_num_threads(threads_before)
 
 
-def _finished_outputs(name: str, out: Path, trained: int, epochs: int) -> tuple[Path, dict[str, Any]] | None:
-    """(weights, card) of a run that has trained ``epochs`` epochs and written both files intact."""
+def _finished_outputs(name: str, out: Path, trained: int, epochs: int) -> tuple[dict[str, Any], Path, Path] | None:
+    """(card, weights, card path) of a run that has trained ``epochs`` epochs and written both files intact."""
     weights, card_path = checkpoint_paths(name, out)
     if trained < epochs or not (weights.exists() and card_path.exists()):
         return None
     card = json.loads(card_path.read_text())
-    return (weights, card) if card.get("sha256") == file_sha256(weights) and card.get("training", {}).get("epochs") == trained else None
+    intact = card.get("sha256") == file_sha256(weights) and card.get("training", {}).get("epochs") == trained
+    return (card, weights, card_path) if intact else None
 
 
 def _train(cfg: TrainConfig, train_ds: DrivingDataset, val_ds: DrivingDataset | None, model_fn: Callable[[str], nn.Module],
@@ -355,7 +356,7 @@ def _train(cfg: TrainConfig, train_ds: DrivingDataset, val_ds: DrivingDataset | 
         start, history, train_time = int(ck["epoch"]), list(ck["history"]), float(ck["train_time_s"])
         done = _finished_outputs(name, out, start, cfg.epochs)
         if done is not None:  # nothing left to train: the files stay as they are (a DAgger round's driver checksum keeps)
-            return TrainResult(done[1], done[0], checkpoint_paths(name, out)[1], ckpt_path, start)
+            return TrainResult(*done, ckpt_path, start)
     group = None if train_ds.in_memory else train_ds.cache_shards
     repeats = None
     if recipe["pullaway_repeat"] > 1:
