@@ -12,6 +12,7 @@ from typing import Any
 LOSS_CHOICES = ("expert_l1", "deviation", "directional", "authors_ref", "action_kl", "action_expert", "action_ref")  # losses.LOSSES
 TARGET_CHOICES = ("left", "right", "fast", "stop")  # the directional loss's targets (losses.TARGETS)
 PRESET_CHOICES = ("pcsg", "li2019")  # Dot bounds presets (robustdrive.attacks.dot.PRESETS)
+FIT_CHOICES = ("robustdrive", "authors")  # Dot sticker fit recipes (robustdrive.attacks.dot.FIT_PRESETS)
 ENSEMBLE_CHOICES = ("standard", "cheap")  # auto's presets (robustdrive.attacks.auto.PRESETS)
 DAMAGE_CHOICES = ("expert_l1", "authors_ref")  # auto's damage objectives (robustdrive.attacks.auto.DAMAGES)
 
@@ -79,6 +80,8 @@ ATTACKS: tuple[AttackInfo, ...] = (
     AttackInfo("noise", "random-sign noise of size eps (the control of the gradient attacks)", {"eps": _EPS}),
     AttackInfo("dot", "the model's fitted translucent lens sticker (Li et al. 2019, the P-CSG authors' bounds)",
                {"n_dots": _N_DOTS, "preset": _PRESET, "optimize_beta": _BETA,
+                "fit": Param(str, "robustdrive", f"the recipe the sticker was fitted with: {', '.join(FIT_CHOICES)} "
+                             "(the P-CSG authors'); picks <model>-<fit>.json where --sticker is not given"),
                 "sticker": Param(dict, None, "the fitted physical parameters inline", flag=None),
                 "path": Param(str, None, "a sticker JSON", shown_default="the committed sticker of --model, fitted if absent",
                               flag="--sticker")}),

@@ -9,7 +9,9 @@ run through :func:`~robustdrive.bench.evaluate.evaluate`, one resumable run dire
   InterFuser's network with P-CSG's PID controller) clean, under FGSM eps 0.01 with the authors'
   objective (``loss=authors_ref``: away from their fixed reference trajectory, no label), under
   FGSM eps 0.01 as an informed attacker (``expert_l1``: away from the privileged expert's plan,
-  its own row) and under the Dot sticker on ``long``.
+  its own row), under the Dot sticker fitted as the authors fit theirs (``fit=authors``: plain
+  gradient steps on the model's whole training loss) and under robustdrive's fit (Adam on the
+  waypoint objective, its own row) on ``long``.
 * ``curve``: ``pcsg`` under FGSM, PGD-10 and random-sign noise at eps 0, 0.002 .. 0.05 on ``long``.
 * ``attacks``: every zoo model (``wor`` included) under every attack and control on ``long``.
 * ``ablation``: table 3 alone.
@@ -38,7 +40,8 @@ CURVE_EPS = (0.0, 0.002, 0.005, 0.01, 0.02, 0.05)
 REPS = 3  # repetitions per route, as the paper's tables (mean ± std over 3 runs)
 FGSM = {"name": "fgsm", "params": {"eps": 0.01, "loss": "authors_ref"}}  # the authors' FGSM (the paper's Table 4)
 FGSM_INFORMED = {"name": "fgsm", "params": {"eps": 0.01, "loss": "expert_l1"}}  # reads the expert's plan every frame
-DOT = {"name": "dot", "params": {}}  # the model's committed (or freshly fitted) sticker, resolved per model
+DOT = {"name": "dot", "params": {"fit": "robustdrive"}}  # the model's committed (or freshly fitted) sticker, resolved per model
+DOT_AUTHORS = {"name": "dot", "params": {"fit": "authors"}}  # its sticker fitted as the P-CSG authors fit theirs (the paper's Dot)
 ATTACKS = (FGSM, FGSM_INFORMED, {"name": "pgd", "params": {"eps": 0.01, "steps": 10}}, {"name": "rfgsm", "params": {"eps": 0.01}}, DOT,
            {"name": "noise", "params": {"eps": 0.01}}, {"name": "random_dots", "params": {}},
            *({"name": c, "params": {"severity": 3}} for c in ("gaussian_noise", "blur", "brightness", "contrast", "fog")))
@@ -62,7 +65,7 @@ class Cell:
 def _paper() -> list[Cell]:
     cells = [Cell("T1", m, "long") for m in ZOO] + [Cell("T2", m, "dense") for m in (*ZOO, *LONGEST6_ONLY)]
     cells += [Cell("T3", m, "long") for m in ABLATION]
-    cells += [Cell("T4", m, "long", a) for m in TABLE4_MODELS for a in (None, FGSM, FGSM_INFORMED, DOT)]
+    cells += [Cell("T4", m, "long", a) for m in TABLE4_MODELS for a in (None, FGSM, FGSM_INFORMED, DOT_AUTHORS, DOT)]
     return cells
 
 
@@ -128,13 +131,19 @@ def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None 
 
 def cell_matches(cell: Cell, model: str, suite: str, attack_name: str, attack_params: dict[str, Any]) -> bool:
     """Whether episodes of ``model`` on ``suite`` under that attack (``"clean"``, ``{}`` for none)
-    are this cell's: the cell's attack params must all agree (a Dot cell's sticker is resolved per
-    model, so any sticker matches)."""
+    are this cell's: the cell's attack params must all agree, a parameter the episodes leave out
+    at its default (a Dot cell's sticker is resolved per model, so any sticker of its fit recipe
+    matches)."""
+    from robustdrive.attacks.catalog import attack_info
+
     if (cell.model, cell.suite) != (model, suite):
         return False
     if cell.attack is None:
         return attack_name == "clean"
-    return attack_name == cell.attack["name"] and all(attack_params.get(k) == v for k, v in cell.attack["params"].items())
+    if attack_name != cell.attack["name"]:
+        return False
+    defaults = attack_info(attack_name).params
+    return all(attack_params.get(k, defaults[k].default) == v for k, v in cell.attack["params"].items())
 
 
 def planned_episodes(cell: Cell, reps: int, max_routes: int | None = None) -> int:
@@ -145,9 +154,9 @@ def planned_episodes(cell: Cell, reps: int, max_routes: int | None = None) -> in
 
 
 def cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
-              dot_sticker: Callable[[str], Path]) -> tuple[Any, list[str] | None, Path]:
+              dot_sticker: Callable[[str, str], Path]) -> tuple[Any, list[str] | None, Path]:
     """(attack or None, the routes to drive (None: every route of the suite), run directory) of
-    ``cell``; ``dot_sticker(model)`` gives the sticker of a Dot cell that names none."""
+    ``cell``; ``dot_sticker(model, fit)`` gives the sticker of a Dot cell that names none."""
     from robustdrive.attacks import create_attack
     from robustdrive.models.zoo import model_identity, read_card
     from robustdrive.sim.routes import load_suite
@@ -156,7 +165,7 @@ def cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
     if cell.attack is not None:
         params = dict(cell.attack["params"])
         if cell.attack["name"] == "dot" and "path" not in params and "sticker" not in params:
-            params["path"] = str(dot_sticker(cell.model))
+            params["path"] = str(dot_sticker(cell.model, params.get("fit", "robustdrive")))
         attack = create_attack(cell.attack["name"], params)
     every = [r.id for r in load_suite(cell.suite).routes]
     routes = every[:max_routes] if max_routes else None
@@ -185,8 +194,8 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
     from robustdrive.bench.store import read_run
     from robustdrive.models.zoo import read_card
 
-    def committed_sticker(model: str) -> Path:
-        path = sticker_path(model)
+    def committed_sticker(model: str, fit: str) -> Path:
+        path = sticker_path(model, fit=fit)
         if not path.is_file():
             raise FileNotFoundError(path)
         return path

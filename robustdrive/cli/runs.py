@@ -103,7 +103,8 @@ def attack_from_args(args: argparse.Namespace):
 
 
 def _sticker(args: argparse.Namespace) -> Path:
-    """The Dot sticker for ``--model``: ``--sticker FILE``, the committed one, or a fresh fit."""
+    """The Dot sticker for ``--model``: ``--sticker FILE``, the committed one of the ``--fit`` recipe,
+    or a fresh fit."""
     from robustdrive.pipelines.dots import sticker_for
 
     if args.path:
@@ -111,7 +112,7 @@ def _sticker(args: argparse.Namespace) -> Path:
             raise UsageError(f"--sticker {args.path} does not exist")
         return Path(args.path)
     try:
-        return sticker_for(args.model, progress=not args.quiet)
+        return sticker_for(args.model, fit=args.fit or "robustdrive", progress=not args.quiet)
     except (ValueError, FileNotFoundError) as exc:
         raise UsageError(str(exc)) from None
 

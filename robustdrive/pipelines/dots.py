@@ -126,7 +126,7 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
     policy = load_model(model_name)
     frames = load_frames(data_dir, max_frames=max_frames, seed=seed, labels=recipe["objective"] == "training", progress=progress)
     fit_frames, held = split_frames(frames, held_out_fraction, seed)
-    dot = Dot(DotConfig(n_dots=n_dots, preset=preset, optimize_beta=optimize_beta))
+    dot = Dot(DotConfig(n_dots=n_dots, preset=preset, optimize_beta=optimize_beta, fit=fit))
     res = dot.fit(policy, fit_frames, held_out=held, epochs=epochs, batch=batch, lr=lr, eot=eot, seed=seed, restarts=restarts,
                   progress=progress, **recipe)
     controls = compare(policy, held, dot, n_random=n_random, seed=seed)
@@ -136,7 +136,7 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
                f"--epochs {epochs} --batch {batch} --lr {lr:g} --restarts {restarts} --seed {seed} --random {n_random} "
                f"--preset {preset} --n-dots {n_dots}{' --eot' if eot else ''}{' --optimize-beta' if optimize_beta else ''}"
                f"{f' --threads {threads}' if threads else ''}")
-    path = dot.save(out, model=model_info(model_name, policy), controls=controls, command=command, fit_recipe=fit,
+    path = dot.save(out, model=model_info(model_name, policy), controls=controls, command=command,
                     wall_s={"fit": res.wall_s, "total": time.perf_counter() - t0})
     return path
 

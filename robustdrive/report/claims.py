@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import pandas as pd
 
 from robustdrive.bench.evaluate import CLEAN
-from robustdrive.bench.grids import (  # Table 1's models (claim 1), Table 4's FGSM and models (claim 3), Table 3's lambda rows (claim 5)
+from robustdrive.bench.grids import (  # Table 1's models (claim 1), Table 4's attacks and models (claim 3), Table 3's lambda rows (claim 5)
+    DOT_AUTHORS,
     FGSM,
     LAMBDA_ROWS,
     TABLE4_MODELS,
@@ -28,7 +29,7 @@ from robustdrive.bench.grids import (  # Table 1's models (claim 1), Table 4's F
 )
 from robustdrive.bench.spec import EpisodeResult
 from robustdrive.report import paper
-from robustdrive.report.data import GroupKey, fgsm_objective, paired_difference
+from robustdrive.report.data import GroupKey, dot_fit, fgsm_objective, paired_difference
 
 REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_MEASURED = "reproduced", "not reproduced", "partly reproduced", "not measured"
 WITHIN_NOISE = "within noise"  # every comparison of the claim is within noise: neither shown nor refuted
@@ -37,6 +38,7 @@ MIN_PAIRS = 10  # paired episodes (a long suite's routes) below which a gap is n
 REFERENCE = "pcsg"
 NOT_COMPETITORS = ("expert",)  # the privileged calibration row competes with nobody
 AUTHORS_FGSM_LOSS = FGSM["params"]["loss"]  # the paper's FGSM objective
+AUTHORS_DOT_FIT = DOT_AUTHORS["params"]["fit"]  # the paper's Dot sticker fit
 ALPHA = 0.05  # significance level of the infraction-rate comparisons (claim 2)
 ABLATIONS = ("pcsg_no_csg", "pcsg_no_penalty")  # the component ablations of Table 3 (claim 4)
 
@@ -246,13 +248,15 @@ def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
         f"{max(v['DS'][0] for k, v in rows.items() if k != 'pcsg'):.2f} / IS {max(v['IS'][0] for k, v in rows.items() if k != 'pcsg'):.2f}"
         for name, rows in atk.items()) + " (FGSM eps = 0.01)"
     attacked = table[table.attack_name.isin(["fgsm", "dot"]) & ~table.model.isin(NOT_COMPETITORS) & ~table.model.map(is_ablation)]
-    # the paper's FGSM is the authors' objective; where it ran, another FGSM (the informed attacker) is an aside
-    authors = attacked.attack.map(fgsm_objective) == AUTHORS_FGSM_LOSS
-    with_authors = set(attacked[authors].suite)
-    informed = (attacked.attack_name == "fgsm") & ~authors & attacked.suite.isin(with_authors)
-    asides = [f"{label} on {suite} is not the authors' FGSM, so not counted"
-              for (suite, label), _ in attacked[informed].groupby(["suite", "attack"], sort=True)]
-    attacked = attacked[~informed]
+    # the paper's FGSM is the authors' objective and its Dot the authors' sticker fit; where they ran, another
+    # FGSM (the informed attacker) or Dot (robustdrive's fit) on that suite is an aside
+    authors = (attacked.attack.map(fgsm_objective) == AUTHORS_FGSM_LOSS) | (attacked.attack.map(dot_fit) == AUTHORS_DOT_FIT)
+    ran = set(zip(attacked[authors].attack_name, attacked[authors].suite))
+    aside = ~authors & pd.Series([k in ran for k in zip(attacked.attack_name, attacked.suite)], index=attacked.index, dtype=bool)
+    what = {"fgsm": "the authors' FGSM", "dot": "the authors' Dot sticker fit"}
+    asides = [f"{label} on {suite} is not {what[name]}, so not counted"
+              for (suite, label, name), _ in attacked[aside].groupby(["suite", "attack", "attack_name"], sort=True)]
+    attacked = attacked[~aside]
     parts, directions, names = [], [], set()
     for (suite, label), rows in attacked.groupby(["suite", "attack"], sort=True):
         if REFERENCE not in set(rows.model) or len(rows) < 2:

@@ -115,6 +115,13 @@ def fgsm_objective(label: str) -> str | None:
     return str(params.get("loss", "expert_l1")) if name == "fgsm" else None
 
 
+def dot_fit(label: str) -> str | None:
+    """The fit recipe of a Dot label (``"dot,preset=pcsg,fit=authors"`` -> ``authors``; the default
+    ``robustdrive`` when the label names none); None for any other attack."""
+    name, params = parse_label(label)
+    return str(params.get("fit", "robustdrive")) if name == "dot" else None
+
+
 def family_of(name: str, params: dict[str, Any]) -> str:
     """The attack with its eps left out: the curve a row belongs to (``"pgd(steps=10)"``)."""
     extras = {k: v for k, v in sorted(params.items()) if k not in ("eps", "seed") and isinstance(v, (str, int, float, bool))}

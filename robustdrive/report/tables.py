@@ -18,7 +18,7 @@ import pandas as pd
 from robustdrive.bench.aggregate import INFRACTION_HEADERS
 from robustdrive.config import find_artifact
 from robustdrive.report import paper
-from robustdrive.report.data import INFRACTION_KEYS, INFRACTION_LABELS, METRICS, fgsm_objective
+from robustdrive.report.data import INFRACTION_KEYS, INFRACTION_LABELS, METRICS, dot_fit, fgsm_objective
 from robustdrive.report.document import Table
 
 DIGITS = {"DS": 2, "RC": 2, "IS": 3}
@@ -155,6 +155,9 @@ def paper_tables(table: pd.DataFrame) -> list[tuple[str, Table]]:
                 objective = fgsm_objective(label)
                 eps += (", the authors' objective" if objective == "authors_ref" else
                         ", an informed attacker (the expert's plan as its target), not the paper's" if objective == "expert_l1" else "")
+            if name == "dot":
+                eps += (", the sticker fitted as the authors fit theirs" if dot_fit(label) == "authors" else
+                        ", a sticker fitted by robustdrive's recipe (Adam on the waypoint objective), not the authors'")
             out.append((f"{name.upper()} attack{eps}: `{label}` on suite `{suite}` vs the paper's attack table",
                         Table(header, rows_for(ours, ref), set(), "CARLA (paper): Table \"Attack Results\". Its "
                               "\"Interfuser*\" drives with P-CSG's PID controller, as `interfuser_pid` does here; "

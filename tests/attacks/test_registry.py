@@ -49,7 +49,7 @@ def test_the_torch_free_catalog_matches_the_registered_attacks():
     import dataclasses
 
     from robustdrive.attacks import LOSSES, attack_class, catalog
-    from robustdrive.attacks.dot import PRESETS
+    from robustdrive.attacks.dot import FIT_PRESETS, PRESETS
     from robustdrive.attacks.losses import TARGETS
 
     assert catalog.attack_names() == list_attacks()
@@ -58,6 +58,7 @@ def test_the_torch_free_catalog_matches_the_registered_attacks():
         assert list(info.params) == [f.name for f in fields], info.name
         assert {k: p.default for k, p in info.params.items()} == {f.name: f.default for f in fields}, info.name
     assert (catalog.LOSS_CHOICES, catalog.TARGET_CHOICES, catalog.PRESET_CHOICES) == (LOSSES, TARGETS, PRESETS)
+    assert catalog.FIT_CHOICES == tuple(FIT_PRESETS)
     from robustdrive.attacks import auto
 
     assert (catalog.ENSEMBLE_CHOICES, catalog.DAMAGE_CHOICES) == (tuple(auto.PRESETS), auto.DAMAGES)

@@ -4,7 +4,18 @@ from __future__ import annotations
 
 import pytest
 
-from robustdrive.bench.grids import ABLATION, LONGEST6_ONLY, TABLE4_MODELS, ZOO, grid_cells, list_grids
+from robustdrive.bench.grids import (
+    ABLATION,
+    DOT,
+    DOT_AUTHORS,
+    LONGEST6_ONLY,
+    TABLE4_MODELS,
+    ZOO,
+    Cell,
+    cell_matches,
+    grid_cells,
+    list_grids,
+)
 
 
 def test_paper_grid_has_the_four_tables():
@@ -14,11 +25,13 @@ def test_paper_grid_has_the_four_tables():
     assert [c.model for c in by_table["T2"]] == [*ZOO, *LONGEST6_ONLY] and {c.suite for c in by_table["T2"]} == {"dense"}
     # T3 shares pcsg, No CSG and No Penalty with T1 (run once); the lambda rows are its own
     assert [c.model for c in by_table["T3"]] == [m for m in ABLATION if m not in ZOO]
-    t4 = {(c.model, c.attack_name, (c.attack or {}).get("params", {}).get("loss")) for c in by_table["T4"]}
+    params = ({"eps": 0.01, "loss": "authors_ref"}, {"eps": 0.01, "loss": "expert_l1"}, {"fit": "authors"}, {"fit": "robustdrive"})
+    t4 = {(c.model, c.attack_name, str((c.attack or {}).get("params"))) for c in by_table["T4"]}
     # the clean cells of pcsg and transfuser_plus are Table 1's; Interfuser* (interfuser_pid) is Table 4's own;
-    # FGSM twice: the authors' objective (the paper's) and the informed attacker (the expert's plan), each its own row
-    assert t4 == {(m, a, loss) for m in TABLE4_MODELS for a, loss in (("fgsm", "authors_ref"), ("fgsm", "expert_l1"), ("dot", None))} \
-        | {("interfuser_pid", "clean", None)}
+    # FGSM twice: the authors' objective (the paper's) and the informed attacker (the expert's plan), each its own row;
+    # Dot twice: the sticker fitted as the authors fit theirs (the paper's) and robustdrive's fit
+    assert t4 == {(m, "fgsm" if "loss" in p else "dot", str(p)) for m in TABLE4_MODELS for p in params} \
+        | {("interfuser_pid", "clean", "None")}
     assert len(cells) == len({(c.model, c.suite, str(c.attack)) for c in cells})
 
 
@@ -53,7 +66,7 @@ def test_a_table_runs_with_the_cells_it_shares():
     t4 = grid_cells("paper", tables=["T4"])
     # pcsg and transfuser_plus clean are Table 1's cells in the whole grid, but Table 4 alone needs them
     assert [(c.table, c.model, c.attack_name) for c in t4] == [
-        ("T4", m, a) for m in TABLE4_MODELS for a in ("clean", "fgsm", "fgsm", "dot")]
+        ("T4", m, a) for m in TABLE4_MODELS for a in ("clean", "fgsm", "fgsm", "dot", "dot")]
     assert {c.model for c in grid_cells("paper", tables=["T1", "T3"])} == set(ABLATION) | set(ZOO)
 
 
@@ -65,3 +78,14 @@ def test_a_table_runs_with_the_cells_it_shares():
 def test_a_name_the_grid_lacks_is_refused_with_the_valid_ones(narrow, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(")):
         grid_cells("paper", **narrow)
+
+
+def test_a_dot_cell_takes_the_runs_of_its_fit_recipe_only():
+    """A run of robustdrive's sticker leaves its fit recipe out of its params (the identity of runs
+    made before the recipe was recorded); the authors' fit names it."""
+    shipped, authors = Cell("T4", "pcsg", "long", DOT), Cell("T4", "pcsg", "long", DOT_AUTHORS)
+    plain = {"n_dots": 9, "preset": "pcsg", "optimize_beta": False, "sticker": {}}
+    assert cell_matches(shipped, "pcsg", "long", "dot", plain) and not cell_matches(authors, "pcsg", "long", "dot", plain)
+    fitted = {**plain, "fit": "authors"}
+    assert cell_matches(authors, "pcsg", "long", "dot", fitted) and not cell_matches(shipped, "pcsg", "long", "dot", fitted)
+    assert not cell_matches(shipped, "pcsg", "long", "random_dots", plain) and not cell_matches(shipped, "lav", "long", "dot", plain)

@@ -28,6 +28,10 @@ def error_lines(err: str) -> list[str]:
     (["--method", "fgsm", "--model", "expert"], "privileged"),
     (["--method", "dot", "--eot", "4"], "--eot does not apply to --method dot"),
     (["--method", "fgsm", "--eot", "0"], "argument --eot: expected an integer >= 1"),
+    (["--method", "dot", "--fit", "mine"], "unknown dot fit recipe 'mine'; valid recipes: robustdrive, authors"),
+    (["--method", "fgsm", "--fit", "authors"], "--fit does not apply to --method fgsm"),
+    (["--method", "dot", "--fit", "authors", "--sticker", str(Path(__file__).resolve().parents[2] / "attacks" / "dots" / "pcsg.json")],
+     "dot fit='authors' contradicts the sticker"),
 ])
 def test_bad_attack_input_is_one_clear_line_and_exit_2(capsys, tmp_path, monkeypatch, args, names):
     monkeypatch.chdir(tmp_path)  # where the clean baseline's runs/ would go
@@ -150,6 +154,19 @@ def test_dot_uses_the_committed_sticker_of_the_model(capsys, tmp_path, monkeypat
     header = json.loads((tmp_path / "dot" / "episodes.jsonl").read_text().splitlines()[0])
     shipped = read_sticker_json(DOTS_DIR / "latefusion.json")
     assert header["config"]["attack_spec"]["params"]["sticker"]["color"] == shipped["sticker"]["color"]
+
+
+def test_dot_fit_picks_the_committed_sticker_of_that_recipe():
+    from robustdrive.attacks.dot import DOTS_DIR, read_sticker_json
+    from robustdrive.cli import build_parser
+    from robustdrive.cli.runs import attack_from_args
+
+    args = build_parser().parse_args(["attack", "--method", "dot", "--fit", "authors", "--model", "interfuser_pid", "--quiet"])
+    dot = attack_from_args(args)
+    assert dot.tag == "dot,preset=pcsg,fit=authors", "interfuser_pid drives interfuser's network, so its sticker"
+    assert dot.config.sticker == read_sticker_json(DOTS_DIR / "interfuser-authors.json")["sticker"]
+    plain = attack_from_args(build_parser().parse_args(["attack", "--method", "dot", "--model", "interfuser_pid", "--quiet"]))
+    assert plain.tag == "dot,preset=pcsg" and plain.config.sticker == read_sticker_json(DOTS_DIR / "interfuser.json")["sticker"]
 
 
 def test_sticker_flag_errors(capsys, tmp_path):

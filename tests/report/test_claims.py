@@ -151,3 +151,19 @@ def test_the_attack_claim_counts_the_papers_table_4_rivals_where_they_ran():
     assert "(others: interfuser_pid DS 30.00" in claim.evidence
     assert "not a Table 4 row, so not counted: interfuser DS 60.00" in claim.evidence
     assert claim_attacks(table[table.model != "interfuser_pid"]).evidence.count("not counted") == 0, "no Table 4 rival: every model"
+
+
+def test_the_attack_claim_is_decided_by_the_authors_fgsm_and_dot_fit_where_they_ran():
+    rows = [("pcsg", "fgsm", "fgsm@0.01,loss=authors_ref", 30.0), ("transfuser_plus", "fgsm", "fgsm@0.01,loss=authors_ref", 20.0),
+            ("pcsg", "fgsm", "fgsm@0.01", 5.0), ("transfuser_plus", "fgsm", "fgsm@0.01", 10.0),
+            ("pcsg", "dot", "dot,preset=pcsg,fit=authors", 40.0), ("transfuser_plus", "dot", "dot,preset=pcsg,fit=authors", 10.0),
+            ("pcsg", "dot", "dot,preset=pcsg", 20.0), ("transfuser_plus", "dot", "dot,preset=pcsg", 30.0)]
+    table = pd.DataFrame({"model": [r[0] for r in rows], "attack_name": [r[1] for r in rows], "attack": [r[2] for r in rows],
+                          "suite": "long", "DS": [r[3] for r in rows], "IS": 0.5, "DS_std": math.nan, "IS_std": math.nan, "reps": 1})
+    claim = claim_attacks(table)
+    assert claim.verdict == REPRODUCED, "P-CSG leads under the authors' two attacks; the other variants are asides"
+    assert "fgsm@0.01 on long is not the authors' FGSM, so not counted" in claim.evidence
+    assert "dot,preset=pcsg on long is not the authors' Dot sticker fit, so not counted" in claim.evidence
+    shipped_only = claim_attacks(table[table.attack != "dot,preset=pcsg,fit=authors"])
+    assert shipped_only.verdict == PARTLY and "dot,preset=pcsg on long: P-CSG" in shipped_only.evidence, \
+        "without the authors' fit the shipped sticker's rows decide the Dot half"

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from robustdrive.attacks._registry import register_attack
 from robustdrive.attacks.base import Attack, AttackResult, AttackState
 from robustdrive.attacks.dot.files import FORMAT, read_sticker_json
-from robustdrive.attacks.dot.fit import FitResult, fit_dots
+from robustdrive.attacks.dot.fit import FIT_PRESETS, FitResult, fit_dots
 from robustdrive.attacks.dot.frames import LABEL, FrameSet, as_frames
 from robustdrive.attacks.dot.plots import plot_curve, plot_preview
 from robustdrive.attacks.dot.sticker import PRESETS, Bounds, Sticker, dot_bounds
@@ -40,6 +40,7 @@ class DotConfig:
     n_dots: int = 9  # K, dots on the sticker (3x3 grid init)
     preset: str = "pcsg"  # bounds: pcsg (alpha in [0, 0.3], r in [2, 25 H/160] px) | li2019 (alpha 0.9, r 25 H/160 px fixed)
     optimize_beta: bool = False  # fit the falloff exponent in [0.5, 2] (else fixed at 2)
+    fit: str = "robustdrive"  # the recipe the sticker was fitted with (a FIT_PRESETS key): part of the label, not of the maths
     # fitted physical parameters (Sticker.to_dict: image_size px, center [0,1], color [0,1], alpha, radius_px px, beta);
     # None = the initial grid
     sticker: dict | None = None
@@ -47,6 +48,8 @@ class DotConfig:
 
     def __post_init__(self) -> None:
         _check_dots(self.n_dots, self.preset, self.optimize_beta)
+        if self.fit not in FIT_PRESETS:
+            raise ValueError(f"unknown dot fit recipe {self.fit!r}; valid recipes: {', '.join(FIT_PRESETS)}")
         if self.sticker is not None:
             if not isinstance(self.sticker, Mapping):
                 raise ValueError(f"dot sticker must be a dict of physical parameters (Sticker.to_dict), got {type(self.sticker).__name__}")
@@ -69,12 +72,12 @@ class RandomDotsConfig:
 
 
 def _with_sticker_of(config: DotConfig, record: Mapping[str, Any]) -> DotConfig:
-    """``config`` with the sticker of a saved ``record`` inline (its n_dots, preset and
-    optimize_beta; a value of ``config`` that is not the default must agree with the record's)."""
+    """``config`` with the sticker of a saved ``record`` inline (its n_dots, preset, optimize_beta
+    and fit recipe; a value of ``config`` that is not the default must agree with the record's)."""
     defaults = {f.name: f.default for f in dataclasses.fields(config)}
     values = {}
-    for key in ("n_dots", "preset", "optimize_beta"):
-        mine, theirs = getattr(config, key), record[key]
+    for key, field in (("n_dots", "n_dots"), ("preset", "preset"), ("optimize_beta", "optimize_beta"), ("fit", "fit_recipe")):
+        mine, theirs = getattr(config, key), record.get(field, defaults[key])
         if mine != theirs and mine != defaults[key]:
             raise ValueError(f"dot {key}={mine!r} contradicts the sticker {config.path} ({key}={theirs!r})")
         values[key] = theirs
@@ -87,6 +90,7 @@ class Dot(Attack):
 
     name = "dot"
     Config = DotConfig
+    unlisted_defaults = {"fit": "robustdrive"}  # runs made before the recipe was recorded keep their identity
 
     def __init__(self, config: DotConfig):
         record = None
@@ -108,7 +112,8 @@ class Dot(Attack):
 
     @property
     def tag(self) -> str:
-        return f"dot,preset={self.config.preset}{',beta' if self.config.optimize_beta else ''}"
+        c = self.config
+        return f"dot,preset={c.preset}{',beta' if c.optimize_beta else ''}{'' if c.fit == 'robustdrive' else ',fit=' + c.fit}"
 
     @property
     def params(self) -> dict[str, Any]:
@@ -185,7 +190,8 @@ class Dot(Attack):
         fr = self.fit_result
         rec: dict[str, Any] = {
             "format": FORMAT, "attack": self.name, "tag": self.tag, "n_dots": self.config.n_dots, "preset": self.config.preset,
-            "optimize_beta": self.config.optimize_beta, "image_size": [h, w], "bounds": self.bounds(h).to_dict(),
+            "optimize_beta": self.config.optimize_beta, "fit_recipe": self.config.fit, "image_size": [h, w],
+            "bounds": self.bounds(h).to_dict(),
             "units": {"center": "row, col in [0, 1] of (H - 1, W - 1) px", "color": "RGB in [0, 1]", "alpha": "opacity",
                       "radius_px": "px", "beta": "exponent on the normalised squared distance"},
             "sticker": self.sticker.to_dict(), "loss": fr.settings["loss"] if fr else (self.record or {}).get("loss", "expert_l1"),
@@ -229,7 +235,8 @@ class Dot(Attack):
     def __repr__(self) -> str:
         c = self.config
         s = "None" if self.sticker is None else f"<{self.sticker.n_dots} dots, {self.sticker.image_size[0]}x{self.sticker.image_size[1]}>"
-        return f"Dot(n_dots={c.n_dots}, preset={c.preset!r}, optimize_beta={c.optimize_beta}, sticker={s}, path={c.path!r})"
+        fit = "" if c.fit == "robustdrive" else f", fit={c.fit!r}"
+        return f"Dot(n_dots={c.n_dots}, preset={c.preset!r}, optimize_beta={c.optimize_beta}{fit}, sticker={s}, path={c.path!r})"
 
 
 @register_attack

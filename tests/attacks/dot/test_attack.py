@@ -69,3 +69,22 @@ def test_the_config_is_pure_and_the_attack_reads_its_sticker_file(tmp_path):
     assert dot.config.sticker == json.loads(shipped.read_text())["sticker"] and dot.record["attack"] == "dot"
     with pytest.raises(ValueError, match="dot n_dots=4 contradicts the sticker"):
         Dot(DotConfig(n_dots=4, path=str(shipped)))
+
+
+def test_a_sticker_fitted_as_the_authors_fit_theirs_is_its_own_threat_model():
+    """The fit recipe is read from the sticker file, names the label (so reports keep the two fits
+    apart) and the spec; robustdrive's default fit stays out of the spec, so the identity of runs made
+    before the recipe was recorded holds; a recipe contradicting the file is one clear error."""
+    authors, shipped = DOTS_DIR / "pcsg-authors.json", DOTS_DIR / "pcsg.json"
+    dot = create_attack("dot", path=str(authors))
+    assert dot.config.fit == "authors" and dot.tag == "dot,preset=pcsg,fit=authors" and "fit='authors'" in repr(dot)
+    again = create_attack(**json.loads(json.dumps(dot.to_spec())))
+    assert again.tag == dot.tag and again.config.sticker == dot.config.sticker
+    plain = create_attack("dot", path=str(shipped))
+    assert plain.tag == "dot,preset=pcsg" and "fit" not in plain.to_spec()["params"] and "fit=" not in repr(plain)
+    assert create_attack("dot", path=str(shipped), fit="robustdrive").to_spec() == plain.to_spec()
+    with pytest.raises(ValueError, match="dot fit='authors' contradicts the sticker .*pcsg.json \\(fit='robustdrive'\\)"):
+        create_attack("dot", path=str(shipped), fit="authors")
+    with pytest.raises(ValueError, match="unknown dot fit recipe 'mine'; valid recipes: robustdrive, authors"):
+        create_attack("dot", fit="mine")
+    assert json.loads(authors.read_text())["tag"] == dot.tag
