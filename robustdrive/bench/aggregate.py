@@ -22,9 +22,14 @@ def route_records(results: list[EpisodeResult]) -> list[RouteRecord]:
     return [RouteRecord.from_dict(r.record) for r in results if r.ok and r.record]
 
 
+HALT_KEYS = ("red_light_stops", "stop_sign_stops")  # sim.criteria.Criteria.stats: standstills before a red light, in a stop sign's zone
+
+
 def summarize(results: list[EpisodeResult], n_routes: int, mode: str = "lb1") -> pd.DataFrame:
     """One row per (model, attack, suite): DS/RC/IS mean and std over repetitions, infraction
-    counts (total over all episodes) and per-km rates, episode counts."""
+    counts (total over all episodes) and per-km rates, halts (:data:`HALT_KEYS`, not infractions:
+    how often the car stopped for a light or sign; NaN where no episode recorded them) and their
+    per-km rates, episode counts."""
     groups: dict[tuple[str, str, str], list[EpisodeResult]] = defaultdict(list)
     for r in results:
         groups[(r.spec.model, r.spec.attack, r.spec.suite)].append(r)
@@ -50,6 +55,10 @@ def summarize(results: list[EpisodeResult], n_routes: int, mode: str = "lb1") ->
         for key in LB1_INFRACTION_KEYS:
             row[key] = sum(r.scores["infractions"].get(key, 0) for r in group if r.ok and r.scores)
             row[f"{key}_per_km"] = overall.infractions_per_km_driven.get(key, 0.0) if overall else math.nan
+        stats = [r.scores["stats"] for r in group if r.ok and r.scores and "stats" in r.scores]
+        for key in HALT_KEYS:
+            row[key] = float(sum(s.get(key, 0) for s in stats)) if stats else math.nan
+            row[f"{key}_per_km"] = row[key] / row["km_driven"] if row["km_driven"] > 0 else math.nan
         rows.append(row)
     return pd.DataFrame(rows)
 

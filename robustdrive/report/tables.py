@@ -102,15 +102,21 @@ def against_table(paired: pd.DataFrame, suite: str, min_pairs: int) -> Table:
                                       "(see the run table) are still pairs of the same route and seed.")
 
 
+HALT_LABELS = {"red_light_stops": "red-light halts", "stop_sign_stops": "stop-sign halts"}  # aggregate.HALT_KEYS
+
+
 def infractions_table(table: pd.DataFrame, suite: str) -> Table:
     t = table[table.suite == suite]
-    header = ["model", "attack", "km driven", *(INFRACTION_LABELS[k] for k in INFRACTION_KEYS)]
+    header = ["model", "attack", "km driven", *(INFRACTION_LABELS[k] for k in INFRACTION_KEYS), *HALT_LABELS.values()]
     rows = []
     for r in t.itertuples():
         row = r._asdict()
+        halts = ["—" if math.isnan(row.get(k, math.nan)) else f"{int(row[k])} ({fmt(row[f'{k}_per_km'], 2)}/km)" for k in HALT_LABELS]
         rows.append([r.model, r.attack, f"{r.km_driven:.2f}",
-                     *(f"{int(row[k])} ({fmt(row[f'{k}_per_km'], 2)}/km)" for k in INFRACTION_KEYS)])
-    return Table(header, rows, set(), f"Suite `{suite}`: infraction counts over all episodes (per km driven).")
+                     *(f"{int(row[k])} ({fmt(row[f'{k}_per_km'], 2)}/km)" for k in INFRACTION_KEYS), *halts])
+    return Table(header, rows, set(), f"Suite `{suite}`: infraction counts over all episodes (per km driven). Halts are "
+                                      "not infractions: the standstills before a red light and in a stop sign's zone, how "
+                                      "often the car stopped for them (— where the runs did not record them).")
 
 
 def _paper_pair(p: tuple[float, float] | None, digits: int) -> str:

@@ -45,3 +45,32 @@ def test_a_table_of_several_runs_without_a_clean_one_has_no_delta_column():
     assert [list(r) for r in scores] == [["model", "attack", "suite", "reps", "DS", "RC", "IS"]] * 2
     assert [r["model"] for r in scores] == [r["model"] for r in counts] == ["pcsg", "transfuser_plus"]
     assert [r["DS"] for r in scores] == [f"{ds:.1f}" for ds in table.DS]
+
+
+def test_halts_are_summed_from_the_episodes_stats_and_rated_per_km():
+    from robustdrive.bench.aggregate import HALT_KEYS
+
+    run, table = summary("pcsg-clean-long-*")
+    results = read_run(run).results
+    row = table.iloc[0]
+    for key in HALT_KEYS:
+        assert row[key] == sum(r.scores["stats"][key] for r in results if r.ok)
+        assert row[f"{key}_per_km"] == row[key] / row.km_driven
+    assert row.red_light_stops > 0, "a real long run halts at red lights"
+    for r in results:
+        r.scores.pop("stats")
+    unrecorded = summarize(results, n_routes=10).iloc[0]
+    assert all(unrecorded[[k, f"{k}_per_km"]].isna().all() for k in HALT_KEYS), "unrecorded, not zero"
+
+
+def test_the_halt_counters_are_the_ones_the_criteria_keep():
+    from robustdrive.bench.aggregate import HALT_KEYS
+    from robustdrive.sim.criteria import Criteria
+    from robustdrive.sim.routes import load_suite
+    from robustdrive.sim.town import make_town
+    from robustdrive.sim.traffic import TrafficConfig
+    from robustdrive.sim.world import World
+
+    route = load_suite("smoke").route(0)
+    world = World(make_town(route.town), route, TrafficConfig(n_vehicles=0, n_walkers=0), seed=0)
+    assert tuple(Criteria(world).stats) == HALT_KEYS
