@@ -181,7 +181,10 @@ def test_dots_show_with_runs_prints_each_dot_run_against_clean(capsys, tmp_path)
     code, out, _err = cli(capsys, "dots", "show", "--runs", str(runs))
     assert code == 0
     table = out[out.index("sticker - clean"):].splitlines()
-    assert [line.split()[0] for line in table[1:]] == ["interfuser_pid", "pcsg", "transfuser_plus"]
-    assert all(line.split()[1:3] == ["long", "30"] for line in table[1:]), "every Dot cell at 3 repetitions"
+    shipped = [line.split() for line in table[1:] if line.endswith(" dot,preset=pcsg")]
+    assert [row[0] for row in shipped] == ["interfuser_pid", "pcsg", "transfuser_plus"]
+    assert all(row[1:3] == ["long", "30"] for row in shipped), "robustdrive's Dot cells at 3 repetitions"
+    authors = [line.split() for line in table[1:] if line.endswith(" dot,preset=pcsg,fit=authors")]
+    assert {row[0] for row in authors} <= {"interfuser_pid", "pcsg", "transfuser_plus"} and len(shipped) + len(authors) == len(table) - 1
     code, _out, err = cli(capsys, "dots", "show", "--runs", str(tmp_path / "nothing"))
     assert code == 2 and "neither a run directory" in error_lines(err)[0]
