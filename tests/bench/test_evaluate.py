@@ -8,7 +8,7 @@ from pathlib import Path
 from robustdrive.attacks import create_attack
 from robustdrive.attacks.dot import sticker_path
 from robustdrive.bench.evaluate import default_run_dir, evaluate, legacy_label, run_config
-from robustdrive.bench.grids import grid_status
+from robustdrive.bench.grids import TABLE4_MODELS, grid_status
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.bench.store import ResultStore
 from robustdrive.config import config_hash
@@ -38,13 +38,15 @@ def test_the_committed_bracketed_dot_runs_are_the_grid_cells_of_the_renamed_labe
     """bench --grid paper finds reports/paper_t4_lockstep's ``...-dot[pcsg]-...`` runs (and would
     resume them); in a fresh directory the same cells get the shell-safe name."""
     committed = ROOT / "reports" / "paper_t4_lockstep" / "runs"
-    cells = grid_status("paper", committed, tables=["T4"], attacks=["dot"])
+    cells = [c for c in grid_status("paper", committed, tables=["T4"], attacks=["dot"]) if c.cell.attack["params"]["fit"] == "robustdrive"]
     assert len(cells) == 3
     for cell in cells:
         assert cell.run_dir.parent == committed and (cell.run_dir / "episodes.jsonl").is_file()
         assert cell.run_dir.name.startswith(f"{cell.cell.model}-dot[pcsg]-long-") and cell.done > 0
-    for cell in grid_status("paper", tmp_path, tables=["T4"], attacks=["dot"]):
-        assert cell.run_dir.name.startswith(f"{cell.cell.model}-dot,preset=pcsg-long-") and cell.done == 0
+    fresh = grid_status("paper", tmp_path, tables=["T4"], attacks=["dot"])
+    assert sorted(c.run_dir.name.split("-long-")[0] for c in fresh) == sorted(
+        f"{m}-dot,preset=pcsg{fit}" for m in TABLE4_MODELS for fit in ("", ",fit=authors"))
+    assert all(c.done == 0 for c in fresh)
 
 
 def test_rerunning_the_command_of_a_bracketed_run_resumes_it(tmp_path, monkeypatch):
