@@ -81,6 +81,7 @@ class DrivingPolicy(nn.Module, ABC):
     family: str = ""
     attackable = True  # it sees only ``obs`` (never ``info["privileged"]``): the camera can be attacked
     original_frame = "tf21"  # ORIGINAL_FRAMES key: where the original's waypoints live (the authors' FGSM reads it)
+    trains_on_frames = True  # its training loss reads only the labels a collected data set's frames carry
 
     def __init__(self, name: str, sensors: SensorConfig, preset: str, config: Any):
         super().__init__()

@@ -190,6 +190,7 @@ class WOR(DrivingPolicy):
 
     family = "wor"
     original_frame = "tf22"  # WOR works in CARLA's vehicle frame (x forward, y right): where authors_ref is read
+    trains_on_frames = False  # its loss reads the action values robustdrive.training.rails computes, not a frame's labels
 
     def __init__(self, name: str, cfg: WORConfig, sensors: SensorConfig, preset: str):
         super().__init__(name, sensors, preset, cfg)

@@ -124,6 +124,10 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
         torch.set_num_threads(int(threads))
     t0 = time.perf_counter()
     policy = load_model(model_name)
+    if recipe["objective"] == "training" and not policy.trains_on_frames:
+        raise ValueError(f"the {fit} recipe ascends {model_name}'s whole training loss, which reads labels a data set's frames "
+                         f"do not carry ({model_name} trains on the action values of robustdrive.training.rails); "
+                         f"fit it with --fit robustdrive")
     frames = load_frames(data_dir, max_frames=max_frames, seed=seed, labels=recipe["objective"] == "training", progress=progress)
     fit_frames, held = split_frames(frames, held_out_fraction, seed)
     dot = Dot(DotConfig(n_dots=n_dots, preset=preset, optimize_beta=optimize_beta, fit=fit))
@@ -236,7 +240,8 @@ def compare_stickers(paths: Sequence[str | Path], data_dir: str | Path, *, max_f
     """The stickers of ``paths`` measured on the same frames: per model (each sticker's), the
     route-held-out part of ``max_frames`` frames of ``data_dir`` (as a fit at ``seed`` holds out),
     both objectives (expert_l1, m, and the model's training loss) of clean frames, ``n_random``
-    random stickers and each sticker. One row per sticker."""
+    random stickers and each sticker (the training loss None for a model whose loss reads labels the
+    frames do not carry: ``wor``). One row per sticker."""
     from robustdrive.models import load_model
 
     frames = load_frames(data_dir, max_frames=max_frames, seed=seed, labels=True)
@@ -251,9 +256,10 @@ def compare_stickers(paths: Sequence[str | Path], data_dir: str | Path, *, max_f
         dot = Dot.load(p)
         row = {"sticker": p.name, "model": model, "fit_recipe": rec.get("fit_recipe", "robustdrive"),
                "fit_loss": rec.get("loss", "expert_l1"), "held_out_frames": len(held), "data": str(data_dir)}
-        for objective in ("expert_l1", "training"):
+        for objective in ("expert_l1", "training") if policy.trains_on_frames else ("expert_l1",):
             c = compare(policy, held, dot, n_random=n_random, seed=seed, objective=objective)
             row[objective] = {k: c[k] for k in ("clean", "random_mean", "random_std", "fitted")}
+        row.setdefault("training", None)  # a loss the frames cannot give (wor's action values)
         rows.append(row)
     return rows
 
@@ -267,7 +273,8 @@ def format_comparison(rows: list[dict[str, Any]]) -> str:
         cells = []
         for objective in ("expert_l1", "training"):
             v = r[objective]
-            cells.append(f"{v['clean']:>7.4f} {v['random_mean']:>8.4f}+-{v['random_std']:<5.3f} {v['fitted']:>8.4f}")
+            cells.append("-".center(40) if v is None else
+                         f"{v['clean']:>7.4f} {v['random_mean']:>8.4f}+-{v['random_std']:<5.3f} {v['fitted']:>8.4f}")
         lines.append(f"{r['sticker']:<28} {r['fit_recipe']:<12} " + "   ".join(cells))
     lines.append(f"held-out frames: {rows[0]['held_out_frames']} of {rows[0]['data']}" if rows else "no stickers")
     return "\n".join(lines)

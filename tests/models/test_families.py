@@ -97,3 +97,16 @@ def test_gradients_reach_the_camera_pixels_in_eval_mode(name, batch_for):
     with torch.no_grad():
         again = model({**feats, "rgb": rgb})["waypoints"]
     assert torch.equal(out["waypoints"].detach(), again), "eval mode is deterministic (attacks rely on it)"
+
+
+@pytest.mark.parametrize("name", [*ARCHITECTURES, "lav"])
+def test_trains_on_frames_says_whether_a_frame_batch_is_enough_for_the_loss(name, batch_for):
+    """What the authors' sticker fit and the trainer rely on: a family that trains on a collected data
+    set's labels computes its loss from them; one that does not (wor) refuses them with one clear error."""
+    model = create_model(name)
+    frames = {k: v for k, v in batch_for(model, 2).items() if k != "q_values"}  # what a collected data set's frames carry
+    if model.trains_on_frames:
+        assert torch.isfinite(model.loss(model(frames), frames)["total"])
+    else:
+        with pytest.raises(ValueError, match="trains on action values"):
+            model.loss(model(frames), frames)

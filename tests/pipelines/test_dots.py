@@ -102,3 +102,18 @@ def test_closed_loop_rows_pair_the_sticker_with_clean_and_the_random_dots_contro
     assert rows["wor"]["sticker_vs_clean"] is None and rows["wor"]["random_vs_clean"] is None
     text = format_closed_loop(list(rows.values()))
     assert "-30.00 [" in text and "-5.00 [" in text and text.splitlines()[2].split()[3] == "-"
+
+
+def test_the_authors_recipe_refuses_a_model_whose_loss_the_frames_cannot_give(train_data, tmp_path):
+    with pytest.raises(ValueError, match="the authors recipe ascends wor's whole training loss, .*fit it with --fit robustdrive"):
+        sticker_for("wor", data_dir=train_data, dots_dir=tmp_path, fit="authors", progress=False, max_frames=16)
+    assert not list(tmp_path.iterdir()), "refused before anything is fitted or written"
+
+
+def test_compare_leaves_out_the_training_loss_where_the_frames_cannot_give_it(train_data):
+    from robustdrive.attacks.dot import DOTS_DIR
+    from robustdrive.pipelines.dots import compare_stickers, format_comparison
+
+    (row,) = compare_stickers([DOTS_DIR / "wor.json"], train_data, max_frames=24, n_random=1)
+    assert row["training"] is None and row["expert_l1"]["fitted"] > 0
+    assert format_comparison([row]).splitlines()[2].startswith("wor.json")
