@@ -25,6 +25,7 @@ import multiprocessing.connection
 import os
 import pickle
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -202,6 +203,23 @@ class SerialExecutor(Executor):
         return "SerialExecutor()"
 
 
+_PR_SET_PDEATHSIG = 1  # prctl(2) option: the signal this process gets when its parent thread exits
+
+
+def _die_with_parent() -> None:
+    """Have Linux kill this worker when the process that spawned it ends, however it ends (SIGKILL
+    and SIGTERM included): otherwise an orphan drives its group to the end for a store nobody
+    writes any more, taking a core from the rerun. A parent already gone ends the worker here."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL))
+    parent = multiprocessing.parent_process()
+    if parent is not None and os.getppid() != parent.pid:
+        os._exit(1)
+
+
 def _worker_main(
     conn: multiprocessing.connection.Connection,
     fn: GroupFn,
@@ -210,6 +228,7 @@ def _worker_main(
 ) -> None:
     """Worker loop: initialise, say "ready", then run one group per message (a message per finished
     task, then "done") until told to stop."""
+    _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops the workers
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked while the parent spawned us (_child_env)
     try:

@@ -86,3 +86,11 @@ def run_group_exiting(group: tuple[EpisodeSpec, ...]):
         if spec.route_id == EXIT_ROUTE:
             os._exit(EXIT_CODE)
         yield run_ok(spec)
+
+
+def run_flagged(spec: EpisodeSpec) -> EpisodeResult:
+    """:func:`run_ok`, after writing the file ``params["flag"]``: the episode has begun."""
+    from pathlib import Path
+
+    Path(spec.params["flag"]).write_text("started")
+    return run_ok(spec)

@@ -1,7 +1,12 @@
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
 import sys
+import time
 import types
+from pathlib import Path
 
 import pytest
 from bench import _dummy
@@ -184,3 +189,54 @@ def test_ray_executor_with_a_stand_in(monkeypatch, request):
         assert result.ok == (route not in ("r1", RAISE_ROUTE)), eid
     assert "WorkerCrashedError" in results[make_specs(["r1"], 1)[0].episode_id].error
     assert {r.attack_stats["marker"] for r in results.values() if r.ok} == {"ray-init"}
+
+
+def _live_workers(pid: int) -> list[int]:
+    """The spawned multiprocessing workers (not its resource tracker; zombies aside) whose parent is ``pid``, from /proc."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            state, ppid = stat.read_text().rsplit(")", 1)[1].split()[:2]
+            worker = "spawn_main" in (stat.parent / "cmdline").read_text(errors="replace")
+        except (OSError, ValueError):
+            continue
+        if int(ppid) == pid and state != "Z" and worker:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="a worker dies with its parent on Linux (prctl)")
+def test_a_worker_dies_with_its_killed_parent(tmp_path):
+    """SIGKILL of the process that owns the workers (an OOM kill, a scheduler's kill) ends a worker
+    busy with a 60 s episode at once, instead of leaving an orphan driving it for a store nobody writes."""
+    script = ("import sys; sys.path.insert(0, sys.argv[1])\n"
+              "from bench._dummy import make_specs, run_flagged\n"
+              "from robustdrive.parallel import Each, ProcessExecutor\n"
+              "spec = make_specs(['r0'], 1, params={'sleep_s': 60.0, 'flag': sys.argv[2]})\n"
+              "list(ProcessExecutor(1).map_unordered(Each(run_flagged), [tuple(spec)]))\n")
+    flag = tmp_path / "episode-started"
+    proc = subprocess.Popen([sys.executable, "-c", script, str(Path(__file__).resolve().parents[1]), str(flag)])
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while not flag.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        workers = _live_workers(proc.pid)
+        assert flag.exists() and len(workers) == 1, "the worker is in its episode"
+        proc.kill()
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 10
+        while any(map(_alive, workers)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(map(_alive, workers)), "a worker outlived its killed parent"
+    finally:
+        proc.kill()
+        for pid in filter(_alive, workers):
+            os.kill(pid, signal.SIGKILL)
