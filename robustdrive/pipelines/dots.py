@@ -255,11 +255,11 @@ def compare_stickers(paths: Sequence[str | Path], data_dir: str | Path, *, max_f
         policy = policies.setdefault(model, load_model(model))
         dot = Dot.load(p)
         row = {"sticker": p.name, "model": model, "fit_recipe": rec.get("fit_recipe", "robustdrive"),
-               "fit_loss": rec.get("loss", "expert_l1"), "held_out_frames": len(held), "data": str(data_dir)}
+               "fit_loss": rec.get("loss", "expert_l1"), "held_out_frames": len(held), "data": str(data_dir),
+               "training": None}  # stays None where the frames cannot give the loss (wor's action values)
         for objective in ("expert_l1", "training") if policy.trains_on_frames else ("expert_l1",):
             c = compare(policy, held, dot, n_random=n_random, seed=seed, objective=objective)
             row[objective] = {k: c[k] for k in ("clean", "random_mean", "random_std", "fitted")}
-        row.setdefault("training", None)  # a loss the frames cannot give (wor's action values)
         rows.append(row)
     return rows
 
@@ -273,7 +273,7 @@ def format_comparison(rows: list[dict[str, Any]]) -> str:
         cells = []
         for objective in ("expert_l1", "training"):
             v = r[objective]
-            cells.append("-".center(40) if v is None else
+            cells.append("-".center(32) if v is None else
                          f"{v['clean']:>7.4f} {v['random_mean']:>8.4f}+-{v['random_std']:<5.3f} {v['fitted']:>8.4f}")
         lines.append(f"{r['sticker']:<28} {r['fit_recipe']:<12} " + "   ".join(cells))
     lines.append(f"held-out frames: {rows[0]['held_out_frames']} of {rows[0]['data']}" if rows else "no stickers")

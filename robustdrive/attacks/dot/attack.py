@@ -76,8 +76,8 @@ def _with_sticker_of(config: DotConfig, record: Mapping[str, Any]) -> DotConfig:
     and fit recipe; a value of ``config`` that is not the default must agree with the record's)."""
     defaults = {f.name: f.default for f in dataclasses.fields(config)}
     values = {}
-    for key, field in (("n_dots", "n_dots"), ("preset", "preset"), ("optimize_beta", "optimize_beta"), ("fit", "fit_recipe")):
-        mine, theirs = getattr(config, key), record.get(field, defaults[key])
+    for key in ("n_dots", "preset", "optimize_beta", "fit"):
+        mine, theirs = getattr(config, key), record.get("fit_recipe" if key == "fit" else key, defaults[key])
         if mine != theirs and mine != defaults[key]:
             raise ValueError(f"dot {key}={mine!r} contradicts the sticker {config.path} ({key}={theirs!r})")
         values[key] = theirs
