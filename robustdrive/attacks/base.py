@@ -83,6 +83,7 @@ class Attack(ABC):
     name: ClassVar[str] = ""
     Config: ClassVar[type]  # the frozen dataclass of the attack's parameters
     needs_gradient: ClassVar[bool] = False  # runs the policy's backward pass per frame
+    reads_labels: ClassVar[bool] = False  # reads the label images (``depth_front``, ...) of the privileged info
     unlisted_defaults: ClassVar[dict[str, Any]] = {}  # parameters left out of params and repr at these values (added later:
     # the runs made before them keep their spec, hash and records)
 

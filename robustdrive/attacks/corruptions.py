@@ -108,6 +108,7 @@ class Contrast(Corruption):
 @register_attack
 class Fog(Corruption):
     name = "fog"
+    reads_labels = True  # the haze thickens with each pixel's depth
     levels = (200.0, 100.0, 60.0, 40.0, 25.0)  # meteorological visibility, m
 
     def _perturb(self, policy: nn.Module, feats: Mapping[str, Tensor], privileged: Mapping[str, Any] | None,

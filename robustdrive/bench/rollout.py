@@ -184,10 +184,12 @@ class Rollout:
 
     def env_config(self) -> dict[str, Any]:
         """The env settings this driver and attack need: the sensors it reads, the expert's plan
-        in ``info`` only where an attack's objective and meter, or the expert itself, read it."""
+        in ``info`` only where an attack's objective and meter, or the expert itself, read it, and
+        the label images and boxes only for an attack that reads them (no driver does)."""
         sensors = self.driver.sensors
         config: dict[str, Any] = {"render_sensors": sensors is not None,
-                                  "expert_labels": self.attack is not None or not self.driver.attackable}
+                                  "expert_labels": self.attack is not None or not self.driver.attackable,
+                                  "labels": bool(self.attack is not None and self.attack.reads_labels)}
         if sensors is not None:
             config["sensors"] = sensors.to_dict()
         return config

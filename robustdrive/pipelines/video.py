@@ -31,7 +31,8 @@ def render_episode(policy: Any, suite: str, route_id: str, *, attack: Any = None
     from robustdrive.sim.video import compose_frame
 
     rollout = Rollout(policy, 1, attack)
-    env = TownEnv(config={"suite": suite, "route": route_id, **rollout.env_config(), "render_sensors": True, "expert_labels": True})
+    env = TownEnv(config={"suite": suite, "route": route_id, **rollout.env_config(), "render_sensors": True, "expert_labels": True,
+                          "labels": True})
     slot = rollout.start(0, env, seed=seed, attack_seed=seed)
     fps = int(env.config["policy_hz"])
     max_frames = int(max_seconds * fps) if max_seconds else None

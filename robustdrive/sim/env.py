@@ -81,6 +81,7 @@ class TownEnv(gym.Env):
             "scoring": "lb1",  # leaderboard version of the criteria thresholds
             "expert": {},  # ExpertConfig overrides (for the privileged expert_waypoints)
             "expert_labels": True,  # False: the expert does not plan each frame and expert_waypoints/headings are None
+            "labels": True,  # False: seg_front, seg_bev, depth_front and boxes are None (a driving run reads none of them)
         }
 
     def configure(self, config: dict) -> None:
@@ -212,7 +213,8 @@ class TownEnv(gym.Env):
         k = int(np.searchsorted(self._key_s, w.progress_m + 4.0))
         target_s = self._key_s[min(k, len(self._key_s) - 1)]
         target_world = path.pose_at(target_s)[0]
-        sensors = self.sensors.render(ego.position, ego.heading, w.dynamic_render_boxes()) if self.sensors else {}
+        labels = self.config["labels"]
+        sensors = self.sensors.render(ego.position, ego.heading, w.dynamic_render_boxes(), labels) if self.sensors else {}
         s = self.sensor_cfg
         obs = {
             "rgb": sensors.get("rgb", np.zeros((s.camera_height_px, s.camera_width_px, 3), np.uint8)),
@@ -222,8 +224,8 @@ class TownEnv(gym.Env):
             "command": np.array(self._command(), np.int8),
             "prev_control": self.prev_control.astype(np.float32),
         }
-        # nothing in the expert's plan feeds back into the world, so skipping it (a clean run of a
-        # learned model reads no label) changes no trajectory and saves ~6 % of a frame
+        # nothing in the expert's plan or the labels feeds back into the world, so skipping them (a
+        # clean run of a learned model reads neither) changes no trajectory
         plan = self.expert_plan = self.expert.plan() if self.config["expert_labels"] else None
         state, stop_dist, _ = w.light_for_ego()
         stop_line_x = stop_dist + 0.0 if state != LightState.NONE else float("inf")
@@ -236,7 +238,7 @@ class TownEnv(gym.Env):
             "stop_sign": bool(self.criteria.stop_sign_pending()),
             "expert_waypoints": plan.waypoints if plan is not None else None,
             "expert_headings": plan.headings if plan is not None else None,
-            "boxes": self._boxes(),
+            "boxes": self._boxes() if labels else None,
             "route_progress": float(w.progress_m),
             "route_completion": float(self.criteria.route_completion_percent()),
             "ego_pose": (float(ego.position[0]), float(ego.position[1]), float(ego.heading)),

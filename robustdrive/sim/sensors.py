@@ -441,23 +441,28 @@ class SensorSuite:
         return _Frame(ego_xy, float(ego_heading), _affine_world_from_ego(ego_xy, ego_heading),
                       s_idx, s_dist, dyn.take(near), d_dist[near])
 
-    def render(self, ego_xy: Any, ego_heading: float,
-               dynamic_boxes: Boxes | None = None) -> dict[str, np.ndarray]:
+    def render(self, ego_xy: Any, ego_heading: float, dynamic_boxes: Boxes | None = None,
+               labels: bool = True) -> dict[str, np.ndarray]:
         """All enabled sensors for an ego at world ``ego_xy`` with world heading ``ego_heading``.
 
         Returns ``rgb`` uint8 (H, W, 3), ``seg_front`` uint8 (H, W), ``depth_front`` float16 (H, W)
         (z-depth along the camera axis, sky 1000 m), ``lidar_bev`` float32 (2, Hb, Wb) and
-        ``seg_bev`` uint8 (Hb, Wb); keys of disabled sensors are absent.
+        ``seg_bev`` uint8 (Hb, Wb); keys of disabled sensors are absent. ``labels=False`` leaves
+        out the label images (``seg_front``, ``depth_front``, ``seg_bev``), which a driving policy
+        does not read: ``rgb`` and ``lidar_bev`` are the same arrays either way.
         """
         c = self.cfg
         fr = self._frame(ego_xy, ego_heading, dynamic_boxes, c.render_camera,
-                         c.render_lidar or c.render_seg_bev)
+                         c.render_lidar or (c.render_seg_bev and labels))
         out: dict[str, np.ndarray] = {}
         if c.render_camera:
-            out["rgb"], out["seg_front"], out["depth_front"] = self._camera(fr)
+            rgb, seg, depth = self._camera(fr, labels)
+            out["rgb"] = rgb
+            if labels:
+                out["seg_front"], out["depth_front"] = seg, depth
         if c.render_lidar:
             out["lidar_bev"] = self._lidar(fr)
-        if c.render_seg_bev:
+        if c.render_seg_bev and labels:
             out["seg_bev"] = self._seg_bev(fr)
         return out
 
@@ -488,29 +493,34 @@ class SensorSuite:
         return _Mesh(*(np.concatenate([getattr(static, f.name), getattr(dyn, f.name)])
                        for f in fields(_Mesh)))
 
-    def _camera(self, fr: _Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _camera(self, fr: _Frame, labels: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Ground homography under sky and haze, then box faces back to front into a face-id buffer
-        that colours, classes and (per-pixel, from each face's plane) depths are read from."""
+        that colours, classes and (per-pixel, from each face's plane) depths are read from; without
+        ``labels`` only the colours (semantics and depth None)."""
         c = self.cfg
         h, w = c.camera_height_px, c.camera_width_px
         rgb = self._base_rgb.copy()
-        seg = self._base_seg.copy()
-        depth = self._base_depth.copy()
+        seg = self._base_seg.copy() if labels else None
+        depth = self._base_depth.copy() if labels else None
         r0 = self._ground_row0
         if r0 < h:
             hm = self._raster_from_world @ fr.world_from_ego @ self._ego_ground_from_pixel
             inv = cv2.WARP_INVERSE_MAP
             rgb[r0:] = cv2.warpPerspective(self.ground.rgb, hm, (w, h - r0), flags=cv2.INTER_LINEAR | inv,
                                            borderMode=cv2.BORDER_CONSTANT, borderValue=self._border_rgb)
-            seg[r0:] = cv2.warpPerspective(self.ground.classes, hm, (w, h - r0),
-                                           flags=cv2.INTER_NEAREST | inv,
-                                           borderMode=cv2.BORDER_CONSTANT, borderValue=CLS_NON_DRIVABLE)
+            if labels:
+                seg[r0:] = cv2.warpPerspective(self.ground.classes, hm, (w, h - r0),
+                                               flags=cv2.INTER_NEAREST | inv,
+                                               borderMode=cv2.BORDER_CONSTANT, borderValue=CLS_NON_DRIVABLE)
+
+        def result() -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+            return rgb, seg, depth.astype(np.float16) if labels else None
 
         m = self._camera_mesh(fr)
         cam_world = np.array([*(fr.world_from_ego @ [c.camera_x_m, 0.0, 1.0])[:2], c.camera_z_m])
         m = m.take(np.einsum("fk,fk->f", m.normal, cam_world - m.centre) > 1e-9)  # back faces
         if len(m.verts) == 0:
-            return rgb, seg, depth.astype(np.float16)
+            return result()
 
         def to_camera(p: np.ndarray) -> np.ndarray:
             ego = np.concatenate([world_to_ego(p[..., :2], fr.ego_xy, fr.heading), p[..., 2:]], axis=-1)
@@ -554,7 +564,7 @@ class SensorSuite:
             zmax.append([cz.max()])
             faces.append([f])
         if not polys:
-            return rgb, seg, depth.astype(np.float16)
+            return result()
         face_of, zmin_of, zmax_of = np.concatenate(faces), np.concatenate(zmin), np.concatenate(zmax)
 
         ids = np.full((h, w), -1, dtype=np.int32)
@@ -567,13 +577,15 @@ class SensorSuite:
             slot = flat[pix]
             face = face_of[slot]
             rgb.reshape(-1, 3)[pix] = m.color[face]
+            if not labels:
+                return result()
             seg.ravel()[pix] = m.cls[face]
             cf = coef[face]
             inv = cf[:, 0] * self._xn_img[pix] + cf[:, 1] * self._yn_img[pix] + cf[:, 2]
             with np.errstate(divide="ignore"):
                 zpix = np.clip(1.0 / inv, zmin_of[slot], zmax_of[slot])
             depth.ravel()[pix] = np.minimum(zpix, SKY_DEPTH_M)
-        return rgb, seg, depth.astype(np.float16)
+        return result()
 
     # ----------------------------------------------------------------- BEV
 

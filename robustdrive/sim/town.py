@@ -81,8 +81,9 @@ class Lane:
     crosswalks: list[tuple[int, float]] = field(default_factory=list)  # (crosswalk id, s where the lane crosses it)
     curvature: np.ndarray | None = None  # (M,) signed curvature [1/m]
 
-    @property
+    @functools.cached_property
     def length(self) -> float:
+        """Arc length of the lane, m (read in every per-vehicle loop, so computed once)."""
         return float(self.s[-1])
 
     def position(self, s: float) -> np.ndarray:

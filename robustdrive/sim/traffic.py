@@ -11,7 +11,6 @@ together, lights and stop signs gate the entry, and a vehicle that cannot or wil
 
 from __future__ import annotations
 
-from bisect import bisect_right
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -96,7 +95,8 @@ class JunctionManager:
         junction = self.town.junctions[lane.junction]
         conflicts = junction.conflicts.get(connector, set())
         for k in conflicts:
-            if self.occupied.get(k, set()) - {agent}:
+            on = self.occupied.get(k)
+            if on and (len(on) > 1 or agent not in on):  # someone other than the agent
                 return False
         for other, k in self.reserved.items():
             if other != agent and k in conflicts:
@@ -176,6 +176,7 @@ class Traffic:
         self._lane_start = np.concatenate([[0], np.cumsum([len(ln.points) for ln in lanes])[:-1]])
         self._lane_n = np.array([len(ln.points) for ln in lanes])
         self._lane_len = np.array([ln.length for ln in lanes])
+        self._lane_len_list = self._lane_len.tolist()  # the same doubles, for the per-vehicle loops
         self._pts = np.concatenate([ln.points for ln in lanes])
         self._heads = np.concatenate([ln.headings for ln in lanes])
         self._road_lanes = np.array([ln.id for ln in lanes if ln.kind == "road"])
@@ -261,35 +262,57 @@ class Traffic:
         """Lanes the ego occupies this tick, as (lane, occupant) pairs: followers keep a gap to it."""
         self._ego_occupants = occupants
 
-    def lane_buckets(self) -> dict[int, tuple[list[float], list[LaneOccupant]]]:
-        """Per lane, its occupants (NPCs, then the ego) sorted by arc position (ties in that order),
-        with their positions: the nearest occupant ahead is a bisection away."""
-        veh = self.vehicles
-        buckets: dict[int, list[LaneOccupant]] = {}
-        for n, (lane, s, length, v) in enumerate(zip(veh.lane.tolist(), veh.s.tolist(), veh.length.tolist(), veh.v.tolist())):
-            buckets.setdefault(lane, []).append(LaneOccupant(s, n, length / 2, v))
-        for lane, occ in self._ego_occupants:
-            buckets.setdefault(lane, []).append(occ)
-        out = {}
-        for lane, occ in buckets.items():
-            occ.sort(key=lambda o: o.s)  # stable: equal positions keep their order
-            out[lane] = ([o.s for o in occ], occ)
-        return out
+    def leaders(self, horizon_m: float = 60.0) -> tuple[np.ndarray, np.ndarray]:
+        """Per NPC, (distance, speed) of the nearest occupant ahead along its lane sequence, centre
+        to centre (``inf, 0`` if none within ``horizon_m``): on its own lane the first one beyond its
+        arc position, on the next lanes the first one that is not itself. Occupants are the NPCs and
+        the lanes the ego occupies (:meth:`set_ego`); equal positions rank NPCs by index, then the ego.
 
-    def gap_along(self, buckets, path: list[int], s: float, agent: int, horizon_m: float = 60.0) -> tuple[float, float]:
-        """(distance, speed) of the nearest occupant ahead along a lane sequence, centre to centre:
-        on the first lane the first one beyond ``s``, on the next lanes the first one (never ``agent``)."""
-        offset = -s
-        for k, lane in enumerate(path):
-            positions, occ = buckets.get(lane, ((), ()))
-            for i in range(bisect_right(positions, s) if k == 0 else 0, len(occ)):
-                if occ[i].agent != agent:
-                    best = occ[i]
-                    return offset + best.s - best.half_length, best.speed
-            offset += self._lane_len[lane]
-            if offset > horizon_m:
-                break
-        return np.inf, 0.0
+        Vectorised on the own lane (most NPCs find their leader there); the lanes ahead are walked
+        for the rest, adding lane lengths in the same order, so every distance is the same double.
+        """
+        veh = self.vehicles
+        n = len(veh)
+        ego = self._ego_occupants
+        lane = np.concatenate([veh.lane, np.array([ln for ln, _ in ego], np.int64)])
+        s = np.concatenate([veh.s, np.array([o.s for _, o in ego], float)])
+        agent = np.concatenate([np.arange(n), np.full(len(ego), EGO)])
+        half = np.concatenate([veh.length / 2, np.array([o.half_length for _, o in ego], float)])
+        speed = np.concatenate([veh.v, np.array([o.speed for _, o in ego], float)])
+        order = np.lexsort((s, lane))  # stable: ties keep NPCs in index order, then the ego
+        lane, s, agent, half, speed = lane[order], s[order], agent[order], half[order], speed[order]
+        m = len(order)
+        new_run = np.ones(m, bool)
+        new_run[1:] = (lane[1:] != lane[:-1]) | (s[1:] != s[:-1])
+        run_start = np.flatnonzero(new_run)
+        after_run = np.append(run_start[1:], m)[np.cumsum(new_run) - 1]  # first position beyond each tie run
+        pos = np.empty(m, np.int64)
+        pos[order] = np.arange(m)
+        q = after_run[pos[:n]]
+        has = q < m
+        has[has] = lane[q[has]] == veh.lane[has]
+        gap = np.full(n, np.inf)
+        lead_v = np.zeros(n)
+        qh = q[has]
+        gap[has] = (-veh.s[has] + s[qh]) - half[qh]
+        lead_v[has] = speed[qh]
+        lane_first = dict(zip(lane[run_start].tolist()[::-1], run_start.tolist()[::-1]))  # lane -> its first position
+        lane_l, agent_l, s_l, half_l, speed_l = lane.tolist(), agent.tolist(), s.tolist(), half.tolist(), speed.tolist()
+        lane_len = self._lane_len_list
+        for k in np.flatnonzero(~has).tolist():
+            path = veh.path[k]
+            offset = -float(veh.s[k]) + lane_len[path[0]]
+            for ln in path[1:]:
+                if offset > horizon_m:
+                    break
+                i = lane_first.get(ln, m)
+                while i < m and lane_l[i] == ln and agent_l[i] == k:
+                    i += 1
+                if i < m and lane_l[i] == ln:
+                    gap[k], lead_v[k] = offset + s_l[i] - half_l[i], speed_l[i]
+                    break
+                offset += lane_len[ln]
+        return gap, lead_v
 
     def crosswalk_stop(self, path: list[int], s: float, occupied_cw: set[int], horizon_m: float = 30.0) -> float:
         """Distance to the first occupied crosswalk along a lane sequence (the front stops 2.5 m
@@ -301,7 +324,7 @@ class Traffic:
             for cw, s_cw in self.town.lanes[lane].crosswalks:
                 if (k > 0 or s_cw > s) and cw in occupied_cw:
                     return offset + s_cw - 2.5
-            offset += self._lane_len[lane]
+            offset += self._lane_len_list[lane]
             if offset > horizon_m:
                 break
         return np.inf
@@ -326,18 +349,16 @@ class Traffic:
         if not len(veh):
             return
         cfg = self.cfg
-        buckets = self.lane_buckets()
         jm = self.junctions
-        gap = np.full(len(veh), np.inf)
-        lead_v = np.zeros(len(veh))
+        gap, lead_v = self.leaders()
         half = veh.length / 2
+        gap -= half
         lanes = self.town.lanes
         stopped_at = veh.stopped_at.tolist()
         # python floats for the per-vehicle loop: the same doubles, without numpy's scalar overhead
-        for n, (s, h, v, runner) in enumerate(zip(veh.s.tolist(), half.tolist(), veh.v.tolist(), veh.runner.tolist())):
+        for n, (g, lv, s, h, v, runner) in enumerate(zip(gap.tolist(), lead_v.tolist(), veh.s.tolist(), half.tolist(),
+                                                          veh.v.tolist(), veh.runner.tolist())):
             path = veh.path[n]
-            g, lv = self.gap_along(buckets, path, s, n)
-            g -= h
             if occupied_cw:
                 d_cw = self.crosswalk_stop(path, s, occupied_cw) - h
                 if d_cw < g:

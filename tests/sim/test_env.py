@@ -153,24 +153,27 @@ def test_same_seed_same_episode():
     assert np.array_equal(va, vb) and np.array_equal(wa, wb)
 
 
-def test_without_expert_labels_the_episode_is_the_same_but_unlabelled():
-    """A clean run of a learned model turns the expert's per-frame plan off: it must not change
-    anything the world does, only leave the two labels out."""
+@pytest.mark.parametrize("switch, keys", [("expert_labels", ("expert_waypoints", "expert_headings")),
+                                          ("labels", ("seg_front", "seg_bev", "depth_front", "boxes"))])
+def test_without_labels_the_episode_is_the_same_but_unlabelled(switch, keys):
+    """A clean run of a learned model turns the expert's per-frame plan and the label images off:
+    that must not change anything the world does or the policy sees, only leave those labels out."""
     controls = np.random.default_rng(3).uniform([-0.3, 0.2, 0.0], [0.3, 0.8, 0.1], (60, 3)).astype(np.float32)
     traces = {}
     for labels in (True, False):
-        env = TownEnv(config={"expert_labels": labels})
+        env = TownEnv(config={switch: labels})
         obs, info = env.reset(seed=5)
         trace = [(obs, info)]
         for c in controls:
             obs, r, term, trunc, info = env.step(c)
             trace.append((obs, info, r, term, trunc))
         traces[labels] = trace
-    assert all(info["privileged"]["expert_waypoints"] is None and info["privileged"]["expert_headings"] is None
-               for _, info, *_ in traces[False])
+    assert all(info["privileged"][k] is None for _, info, *_ in traces[False] for k in keys)
+    assert all(info["privileged"][k] is not None for _, info, *_ in traces[True] for k in keys)
     for k, (x, y) in enumerate(zip(traces[True], traces[False])):
         for part in (x, y):
-            part[1]["privileged"].pop("expert_waypoints"), part[1]["privileged"].pop("expert_headings")
+            for key in keys:
+                part[1]["privileged"].pop(key)
         assert same(x, y), f"step {k} differs"
 
 
