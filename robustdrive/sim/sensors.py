@@ -170,6 +170,14 @@ def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return np.repeat(starts - offsets, counts) + np.arange(total)
 
 
+def _bounding_radius(b: Boxes) -> np.ndarray:
+    """Radius of the sphere about each box's centre ``(xy, z0 + height / 2)`` that holds all of
+    :func:`_build_mesh`'s vertices of it (an octagon's ring is wider than its height)."""
+    octagon = b.shape == SHAPE_OCTAGON
+    across = np.where(octagon, b.height / (2 * math.cos(math.pi / 8)), np.hypot(b.width, b.height) / 2)
+    return np.hypot(b.length / 2, across)
+
+
 def _build_mesh(b: Boxes) -> _Mesh:
     """Faces of every box: six tiled sides for boxes, front and back plates for octagons."""
     parts: list[tuple[np.ndarray, ...]] = []
@@ -361,6 +369,8 @@ class SensorSuite:
         self._grid = _Grid(corners.min(axis=1), corners.max(axis=1), _GRID_CELL_M)
         self._static_mesh = _build_mesh(s)
         self._static_face_start = np.searchsorted(self._static_mesh.box, np.arange(len(s) + 1))
+        self._static_mid_z = s.z0 + s.height / 2
+        self._static_radius = _bounding_radius(s)
         res = self.ground.resolution_m
         ox, oy = self.ground.origin_xy
         self._raster_from_world = np.array([[1 / res, 0, -ox / res - 0.5],
@@ -483,13 +493,29 @@ class SensorSuite:
 
     # ----------------------------------------------------------------- camera
 
+    def _in_view(self, fr: _Frame, xy: np.ndarray, mid_z: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """Whether each bounding sphere (world centre ``(xy, mid_z)``, ``radius``) may reach the
+        image: False only if it lies wholly behind the near plane or wholly beyond the left or right
+        side of the view widened by two pixels, where the rasteriser draws none of its faces (the
+        projected polygons fall outside the image by more than the half-pixel fill rounding)."""
+        c = self.cfg
+        ego = np.concatenate([world_to_ego(xy, fr.ego_xy, fr.heading), mid_z[:, None]], axis=-1)
+        cam = (ego - self._cam_pos) @ self._R.T
+        k = (c.camera_width_px / 2 + 2) / self._fx  # tan of the widened half-angle
+        reach = radius * math.hypot(1.0, k) + 1e-6
+        return ((cam[:, 2] + radius + 1e-6 >= _NEAR_M) & (cam[:, 0] - k * cam[:, 2] <= reach)
+                & (-cam[:, 0] - k * cam[:, 2] <= reach))
+
     def _camera_mesh(self, fr: _Frame) -> _Mesh:
-        """Faces of the boxes within the camera's draw distance."""
+        """Faces of the boxes within the camera's draw distance that may reach the image (the others
+        would be dropped face by face further on; culling them per box first saves that work)."""
         lim = self.cfg.camera_max_distance_m
         sidx = fr.static_idx[fr.static_dist <= lim]
+        sidx = sidx[self._in_view(fr, self.static.xy[sidx], self._static_mid_z[sidx], self._static_radius[sidx])]
         st = self._static_face_start
         static = self._static_mesh.take(_ranges(st[sidx], st[sidx + 1] - st[sidx]))
-        dyn = _build_mesh(fr.dynamic.take(fr.dynamic_dist <= lim))
+        near = fr.dynamic.take(fr.dynamic_dist <= lim)
+        dyn = _build_mesh(near.take(self._in_view(fr, near.xy, near.z0 + near.height / 2, _bounding_radius(near))))
         return _Mesh(*(np.concatenate([getattr(static, f.name), getattr(dyn, f.name)])
                        for f in fields(_Mesh)))
 

@@ -291,3 +291,32 @@ def test_lidar_sees_roofs_and_passes_under_overhead_boxes():
         assert rows.min() >= bev_index(18.5, 0)[0] - 1 and rows.max() <= bev_index(8.0, 0)[0] + 1
     assert low[0][behind, centre].sum() == 0  # the low box shadows the ground behind it
     assert high[0][behind, centre].sum() > 0  # rays pass under the raised one
+
+
+@pytest.mark.parametrize("pitch_deg", [0.0, 12.0])
+def test_culling_boxes_out_of_view_leaves_the_image_unchanged(monkeypatch, pitch_deg):
+    """A ring of small boxes and stop-sign plates all around the ego, a degree apart (some straddling
+    the edges of the view, some behind the camera), and two walls beside it reaching from behind the
+    camera into view: the per-box cull drops most faces, and the image, semantics and depth are those
+    of the unculled mesh (a view narrowed by 4 px, or a near test on the centre alone, fails)."""
+    cfg = SensorConfig(camera_pitch_deg=pitch_deg)
+    ego, heading = (3.0, -2.0), 0.4
+    ang = np.radians(np.arange(0, 360, 1.0))
+    dist = np.tile([6.0, 10.0, 15.0, 24.0], len(ang) // 4)
+    centres = np.stack([dist * np.cos(ang), dist * np.sin(ang)], axis=-1)  # small boxes at camera height
+    static = Boxes.concat(boxes_at_ego(ego, heading, centres[::2], length=0.4, width=0.4, height=0.4, z0=1.8, color=(200, 90, 40)),
+                          boxes_at_ego(ego, heading, [[0.0, 2.5], [0.5, -2.5]], length=6.0, width=0.5, height=1.0))  # centre
+    # behind the camera, front end in view: clipped at the near plane
+    dynamic = Boxes.concat(boxes_at_ego(ego, heading, centres[1::2], length=0.5, width=0.3, height=0.3, z0=1.8, cls=CLS_OBJECT),
+                           boxes_at_ego(ego, heading, centres[1::4] * 0.8, length=0.05, width=0.4, height=0.4,
+                                        z0=1.5, shape=SHAPE_OCTAGON, color=(200, 20, 20)))
+    suite = SensorSuite(cfg, road_ground(ego, heading), static)
+    fr = suite._frame(ego, heading, dynamic, True, False)
+    culled_faces = len(suite._camera_mesh(fr).verts)
+    culled = suite.render_camera(ego, heading, dynamic)
+    monkeypatch.setattr(SensorSuite, "_in_view", lambda self, fr, xy, z, r: np.ones(len(xy), bool))
+    assert culled_faces < 0.6 * len(suite._camera_mesh(fr).verts)
+    full = suite.render_camera(ego, heading, dynamic)
+    assert (full[1] != CLS_NON_DRIVABLE).any()
+    for a, b in zip(culled, full):
+        assert np.array_equal(a, b)
