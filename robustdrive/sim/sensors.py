@@ -436,6 +436,31 @@ class SensorSuite:
         self._sec = 1.0 / np.cos(elev)
         with np.errstate(divide="ignore"):
             self._ground_range = np.where(self._slope < 0, c.lidar_z_m / -self._slope, np.inf)
+        # the ground's returns are the same every frame: histogrammed once, a frame only moves the
+        # returns of the beams a box stops first
+        rays, chans = np.meshgrid(np.arange(len(az)), np.arange(c.lidar_channels), indexing="ij")
+        ground = np.broadcast_to(self._ground_range, rays.shape)
+        self._ground_cell = self._lidar_cells(rays.ravel(), chans.ravel(), ground.ravel(), on_box=False)
+        self._ground_counts = np.bincount(self._ground_cell[self._ground_cell >= 0], minlength=2 * c.bev_height_px * c.bev_width_px)
+
+    def _lidar_cells(self, ray: np.ndarray, chan: np.ndarray, r: np.ndarray, on_box: bool) -> np.ndarray:
+        """Flat BEV histogram cell (into (2, Hb, Wb)) of the return at range ``r`` of each beam (ray
+        index, channel index), on a box or on the ground (height 0); -1 where it is beyond the
+        maximum range or outside the grid."""
+        c = self.cfg
+        hb, wb = c.bev_height_px, c.bev_width_px
+        cell = np.full(len(r), -1, dtype=np.int64)
+        valid = np.flatnonzero(r * self._sec[chan] <= c.lidar_range_m)
+        rv, ray, chan = r[valid], ray[valid], chan[valid]
+        zv = c.lidar_z_m + self._slope[chan] * rv if on_box else np.zeros(len(rv))
+        x = rv * self._ray_dir[ray, 0]
+        y = rv * self._ray_dir[ray, 1]
+        row = np.floor((c.bev_forward_m - x) * hb / c.bev_forward_m).astype(np.int64)
+        col = np.floor((c.bev_lateral_m - y) * wb / (2 * c.bev_lateral_m)).astype(np.int64)
+        inb = (row >= 0) & (row < hb) & (col >= 0) & (col < wb)
+        height_bin = (zv[inb] >= c.lidar_split_z_m).astype(np.int64)
+        cell[valid[inb]] = (height_bin * hb + row[inb]) * wb + col[inb]
+        return cell
 
     # ----------------------------------------------------------------- per frame
 
@@ -683,20 +708,14 @@ class SensorSuite:
                     rng = np.where(t_in <= t_out, t_in, np.inf)
                     starts = np.flatnonzero(np.r_[True, ri[1:] != ri[:-1]])
                     box_range[ri[starts]] = np.minimum.reduceat(rng, starts, axis=0)
-        r = np.minimum(box_range, self._ground_range)
-        valid = r * self._sec <= c.lidar_range_m
-        on_box = box_range < self._ground_range
-        rv = r[valid]
-        slope = np.broadcast_to(self._slope, r.shape)[valid]
-        zv = np.where(on_box[valid], c.lidar_z_m + slope * rv, 0.0)
-        ray_i = np.nonzero(valid)[0]
-        x = rv * rays[ray_i, 0]
-        y = rv * rays[ray_i, 1]
-        row = np.floor((c.bev_forward_m - x) * hb / c.bev_forward_m).astype(np.int64)
-        col = np.floor((c.bev_lateral_m - y) * wb / (2 * c.bev_lateral_m)).astype(np.int64)
-        inb = (row >= 0) & (row < hb) & (col >= 0) & (col < wb)
-        chan = (zv[inb] >= c.lidar_split_z_m).astype(np.int64)
-        counts = np.bincount((chan * hb + row[inb]) * wb + col[inb], minlength=2 * hb * wb)
+        beam = np.flatnonzero(box_range < self._ground_range)  # beams a box stops before the ground
+        counts = self._ground_counts.copy()
+        if len(beam):
+            n_cells = len(counts)
+            ground = self._ground_cell[beam]
+            counts -= np.bincount(ground[ground >= 0], minlength=n_cells)
+            box = self._lidar_cells(beam // c.lidar_channels, beam % c.lidar_channels, box_range.ravel()[beam], on_box=True)
+            counts += np.bincount(box[box >= 0], minlength=n_cells)
         clipped = np.minimum(counts, c.lidar_clip_count) / c.lidar_clip_count
         return clipped.astype(np.float32).reshape(2, hb, wb)
 
