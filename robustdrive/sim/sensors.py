@@ -207,14 +207,19 @@ def _build_mesh(b: Boxes) -> _Mesh:
         owner = np.repeat(box_i, 6)
         nu = np.maximum(1, np.ceil(np.linalg.norm(eu, axis=1) / _TILE_M)).astype(np.int64)
         nv = np.maximum(1, np.ceil(np.linalg.norm(ev, axis=1) / _TILE_M)).astype(np.int64)
-        face = np.repeat(np.arange(len(p0)), nu * nv)
-        k = _ranges(np.zeros(len(p0), dtype=np.int64), nu * nv)
-        i, j = k % nu[face], k // nu[face]
-        a0, a1 = (i / nu[face])[:, None], ((i + 1) / nu[face])[:, None]
-        b0, b1 = (j / nv[face])[:, None], ((j + 1) / nv[face])[:, None]
-        q0, qu, qv = p0[face], eu[face], ev[face]
-        quad = np.stack([q0 + a0 * qu + b0 * qv, q0 + a1 * qu + b0 * qv,
-                         q0 + a1 * qu + b1 * qv, q0 + a0 * qu + b1 * qv], axis=1)
+        if (nu == 1).all() and (nv == 1).all():  # no face to tile (every moving box): the same sums
+            face = np.arange(len(p0))
+            p1 = p0 + eu
+            quad = np.stack([p0, p1, p1 + ev, p0 + ev], axis=1)
+        else:
+            face = np.repeat(np.arange(len(p0)), nu * nv)
+            k = _ranges(np.zeros(len(p0), dtype=np.int64), nu * nv)
+            i, j = k % nu[face], k // nu[face]
+            a0, a1 = (i / nu[face])[:, None], ((i + 1) / nu[face])[:, None]
+            b0, b1 = (j / nv[face])[:, None], ((j + 1) / nv[face])[:, None]
+            q0, qu, qv = p0[face], eu[face], ev[face]
+            quad = np.stack([q0 + a0 * qu + b0 * qv, q0 + a1 * qu + b0 * qv,
+                             q0 + a1 * qu + b1 * qv, q0 + a0 * qu + b1 * qv], axis=1)
         verts = np.concatenate([quad, np.repeat(quad[:, 3:], 4, axis=1)], axis=1)
         parts.append((verts, np.full(len(face), 4), normal[face], quad.mean(axis=1),
                       owner[face], np.ones(len(face), dtype=bool)))

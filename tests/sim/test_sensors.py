@@ -320,3 +320,22 @@ def test_culling_boxes_out_of_view_leaves_the_image_unchanged(monkeypatch, pitch
     assert (full[1] != CLS_NON_DRIVABLE).any()
     for a, b in zip(culled, full):
         assert np.array_equal(a, b)
+
+
+def test_boxes_too_small_to_tile_get_the_faces_the_general_tiling_gives_them():
+    """Every moving box is shorter than a tile: its faces are built without the tiling arithmetic,
+    and must be the same doubles as when a long box beside it sends the build through the tiling."""
+    from robustdrive.sim.sensors import _build_mesh
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        n = int(rng.integers(1, 30))
+        small = Boxes.build(rng.uniform(-300, 300, (n, 2)), rng.uniform(-4, 4, n), rng.uniform(0.05, 7.9, n),
+                            rng.uniform(0.05, 7.9, n), rng.uniform(0.05, 7.9, n), z0=rng.uniform(0, 5, n),
+                            color=rng.integers(0, 255, (n, 3)))
+        alone = _build_mesh(small)
+        tiled = _build_mesh(Boxes.concat(small, Boxes.build([[0.0, 0.0]], 0.0, 20.0, 1.0, 1.0)))
+        assert len(tiled.verts) > len(alone.verts)
+        mine = tiled.box < n
+        for name in ("verts", "nvert", "normal", "centre", "color", "cls", "box"):
+            assert np.array_equal(getattr(alone, name), getattr(tiled, name)[mine]), name
