@@ -95,6 +95,7 @@ class Signals:
         self.stops: list[StopSign] = []
         self.light_of_lane: dict[int, int] = {}
         self.stop_of_lane: dict[int, int] = {}
+        self._states_at: tuple[float, dict[int, LightState]] = (float("nan"), {})  # light states of one time
         for junction in town.junctions:
             if junction.kind == "signal":
                 for slot, arm in enumerate(junction.arms):
@@ -150,10 +151,19 @@ class Signals:
         return boxes, plate_light
 
     def light_state(self, light_id: int, t: float) -> LightState:
+        """The state of light ``light_id`` at time ``t`` (NONE for -1); asked dozens of times a tick
+        (every NPC approaching a signal, the ego, the criteria, the camera), so kept per time."""
         if light_id < 0:
             return LightState.NONE
-        light = self.lights[light_id]
-        return self.plan.state(t, light.slot, light.n_slots, light.offset_s)
+        at, states = self._states_at
+        if at != t:
+            states = {}
+            self._states_at = (t, states)
+        state = states.get(light_id)
+        if state is None:
+            light = self.lights[light_id]
+            state = states[light_id] = self.plan.state(t, light.slot, light.n_slots, light.offset_s)
+        return state
 
     def time_to_red(self, light_id: int, t: float) -> float:
         light = self.lights[light_id]
