@@ -12,6 +12,11 @@ other settings is refused by ``collect`` / ``train`` with their own errors. Layo
     <out>/round1/                     data driven by r0, labelled by the expert
     <out>/r1/<model>.safetensors      retrained on data + round1
     ...                               the last r<K> is the result; its card lists each round's driver
+
+``wor`` learns from action values, not from the expert's labels: each of its trainings is WOR's
+recipe (robustdrive.training.rails.train_wor) on the data and the rounds so far, every round
+replayed with the learner that drove it to compute its values on rails (``<dir>/wor_q``; round
+0's in ``<out>/wor_q``).
 """
 
 from __future__ import annotations
@@ -20,6 +25,10 @@ import shlex
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from robustdrive.training.rails import EgoFitConfig
 
 ZOO_ROUNDS = (9600, 14400)  # frames of the shipped zoo's two DAgger rounds (models/*.json, data.extra)
 
@@ -40,6 +49,7 @@ class DaggerConfig:
     seed: int = 0  # training seed; round k collects with seed k
     val_fraction: float = 0.2
     threads: int = 1
+    wor_ego: EgoFitConfig | None = None  # wor only: its ego-model fit; None: the recipe's (robustdrive.training.rails)
 
     def __post_init__(self) -> None:
         if not self.rounds or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in self.rounds):
@@ -81,6 +91,9 @@ def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | N
                 raise RuntimeError(f"round {k}: {len(got.failed)} episodes crashed while collecting into {data_dir}; "
                                    f"the first: {got.failed[0].error.strip().splitlines()[-1]}")
             rounds.append(data_dir)
+        if cfg.model == "wor":
+            checkpoints.append(_train_wor(cfg, out / f"r{k}", rounds, progress, log))
+            continue
         tcfg = TrainConfig(model=cfg.model, data=cfg.data, extra_data=tuple(map(str, rounds)), epochs=cfg.epochs,
                            batch=cfg.batch, lr=cfg.lr, seed=cfg.seed, out=str(out / f"r{k}"), val_fraction=cfg.val_fraction,
                            threads=cfg.threads)
@@ -91,3 +104,19 @@ def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | N
         res = train(tcfg, progress=progress, command=command)
         checkpoints.append(res.weights)
     return DaggerResult(checkpoints, rounds)
+
+
+def _train_wor(cfg: DaggerConfig, out: Path, rounds: list[Path], progress: bool, log: Callable[[str], None]) -> Path:
+    """One of wor's trainings: WOR's recipe on the data and the rounds so far; its weights."""
+    from robustdrive.training.rails import WORTrainConfig, train_wor
+
+    labels = Path(cfg.out) / "wor_q"  # round 0's values stay with the schedule, not in the expert's data directory
+    wcfg = WORTrainConfig(data=cfg.data, out=str(out), labels=str(labels), extra_data=tuple(map(str, rounds)), epochs=cfg.epochs, batch=cfg.batch,
+                          lr=cfg.lr, seed=cfg.seed, threads=cfg.threads, **({"ego": cfg.wor_ego} if cfg.wor_ego is not None else {}))
+    log(f"{out.name}: WOR's recipe on {cfg.data}" + "".join(f" + {r.name}" for r in rounds) + f" -> {out}")
+    command = shlex.join(["python", "-m", "robustdrive.training.rails", "--data", cfg.data, "--labels", str(labels),
+                          *(a for r in rounds for a in ("--extra", str(r))),
+                          "--out", str(out), "--epochs", str(cfg.epochs), "--batch", str(cfg.batch), "--lr", str(cfg.lr),
+                          "--seed", str(cfg.seed), "--threads", str(cfg.threads)])
+    train_wor(wcfg, progress=progress, command=command)
+    return out / "wor.safetensors"

@@ -202,18 +202,24 @@ class LoggedEpisode:
 
 
 def replay_episode(suite: str, route_id: str, seed: int, noise: float, traffic: dict[str, Any] | None, frames: int,
-                   check_speed: np.ndarray | None = None, every: int = 2) -> LoggedEpisode:
-    """Drive an expert episode again (no rendering) for ``frames`` policy frames and log it.
-    ``check_speed`` (the shard's logged speeds, one per ``every`` policy frames) must be reproduced,
-    else a RuntimeError: the log is replayed only where the simulator reproduces it."""
+                   check_speed: np.ndarray | None = None, every: int = 2, driver: str | None = None,
+                   sensors: dict[str, Any] | None = None) -> LoggedEpisode:
+    """Drive an episode of a collection again for ``frames`` policy frames and log it: the noisy
+    expert's (no rendering), or with ``driver`` (a DAgger round's learner, the zoo name or weights
+    its collection recorded) that learner's, on the collection's ``sensors``. ``check_speed`` (the
+    shard's logged speeds, one per ``every`` policy frames) must be reproduced, else a RuntimeError:
+    the log is replayed only where the simulator (and the learner) reproduce it."""
     from robustdrive.bench.episode import worker_policy
     from robustdrive.bench.rollout import Rollout
     from robustdrive.sim.actors import LightState
     from robustdrive.sim.env import TownEnv
 
-    env = TownEnv(config={"suite": suite, "route": route_id, "render_sensors": False, "traffic": traffic,
-                          "expert": {"steer_noise": noise}})
-    rollout = Rollout(worker_policy("expert"), 1)
+    config: dict[str, Any] = {"suite": suite, "route": route_id, "render_sensors": False, "traffic": traffic,
+                              "expert": {"steer_noise": noise}}
+    if driver is not None:  # as the collection drove it (robustdrive.training.collect.drive_shard)
+        config.update({"render_sensors": True, "sensors": sensors, "expert": {"steer_noise": 0.0}, "labels": False})
+    env = TownEnv(config=config)
+    rollout = Rollout(worker_policy(driver or "expert"), 1)
     slot = rollout.start(0, env, seed)
     w = env.world
     path = w.path
@@ -246,7 +252,7 @@ def replay_episode(suite: str, route_id: str, seed: int, noise: float, traffic: 
         replayed = ego_arr[::every, 3][: len(check_speed)]
         if len(replayed) < len(check_speed) or not np.allclose(replayed, check_speed, atol=1e-4):
             raise RuntimeError(f"the replay of {route_id} (seed {seed}) does not reproduce its logged speeds; the simulator "
-                               "changed since the data was collected: recollect it")
+                               "(or the driver's numerics: another kind of CPU) changed since the data was collected: recollect it")
     return LoggedEpisode(ego_arr, actors, np.column_stack([path.points[:, 0], -path.points[:, 1]]), np.asarray(path.accum),
                          -np.asarray(path.headings), np.asarray(path.is_junction), np.array(progress), line_arc,
                          [k for _a, k in lines], np.array(blocked, bool).reshape(len(ego), len(lines)))
@@ -519,9 +525,14 @@ class QLabelledDataset(DrivingDataset):
     generator, so a seeded run is reproducible): the data hold more left than right turns, and the
     mirror takes that bias out of the policy."""
 
-    def __init__(self, root: str | Path, labels: str | Path, split: str = "train", mirror: WORConfig | None = None, **kwargs: Any):
+    def __init__(self, root: str | Path | Sequence[str | Path], labels: str | Path | Sequence[str | Path], split: str = "train",
+                 mirror: WORConfig | None = None, **kwargs: Any):
         super().__init__(root, split, **kwargs)
-        self.q = np.concatenate([np.load(Path(labels) / f"{Path(s['file']).stem}.npy")[: s["frames"]] for s in self.shards])
+        label_dirs = [Path(labels)] if isinstance(labels, (str, Path)) else [Path(d) for d in labels]
+        if len(label_dirs) != len(self.roots):
+            raise ValueError(f"{len(self.roots)} data directories need as many label directories, got {len(label_dirs)}")
+        of_root = dict(zip(self.roots, label_dirs))
+        self.q = np.concatenate([np.load(of_root[s["root"]] / f"{Path(s['file']).stem}.npy")[: s["frames"]] for s in self.shards])
         if len(self.q) != len(self):
             raise DataDirError(f"{labels} holds {len(self.q)} action-value labels for {len(self)} frames; relabel")
         self.mirror = mirror
@@ -541,6 +552,7 @@ class WORTrainConfig:
     data: str  # a collected data directory (robustdrive collect)
     out: str = "models"  # where the weights and card go
     labels: str | None = None  # where the action-value labels go (default: <data>/wor_q)
+    extra_data: tuple[str, ...] = ()  # more data directories (DAgger rounds), each labelled into its own <dir>/wor_q
     epochs: int = 6
     batch: int = 32
     lr: float = 1e-3
@@ -565,6 +577,14 @@ def label_data(data: str | Path, labels: str | Path, policy_cfg: WORConfig, rail
     done = json.loads(stamp.read_text()) if stamp.exists() else {}
     if done.get("key") != key:
         done = {"key": key, "shards": {}, "time_s": 0.0}
+    driver = identity.get("driver")  # a DAgger round: its learner drove, and drives the replay
+    if driver is not None:
+        from robustdrive.models.zoo import file_sha256
+        from robustdrive.training.collect import driver_weights
+
+        if file_sha256(driver_weights(driver)) != identity["driver_sha256"]:
+            raise DataDirError(f"{data} was driven by {driver} with other weights than it has now; its replay would be another "
+                               "drive: label it with those weights, or collect the round again")
     controls = policy_cfg.actions.controls()
     step_frames = round(rails.step_s * 10)  # policy frames per backup step (10 Hz)
     grid = RailsGrid(rails, policy_cfg.speed_bins_mps, transitions(EgoModel(ego), controls, policy_cfg.speed_bins_mps, rails.step_s))
@@ -577,7 +597,8 @@ def label_data(data: str | Path, labels: str | Path, policy_cfg: WORConfig, rail
         arrays, meta = read_shard(Path(data) / s["file"], identity["sensors"])
         frames = int(s["frames"])
         ep = replay_episode(identity["suite"], s["route_id"], int(s["episode_seed"]), float(identity["noise"]), identity["traffic"],
-                            (frames - 1) * every + step_frames * rails.horizon + 1, arrays["speed"][:frames], every)
+                            (frames - 1) * every + step_frames * rails.horizon + 1, arrays["speed"][:frames], every,
+                            driver=driver, sensors=identity["sensors"])
         q = label_episode(ep, [k * every for k in range(frames)], grid, policy_cfg.speed_bins_mps, step_frames)
         np.save(labels / f"{stem}.npy", q.astype(np.float32))
         done["shards"][stem] = frames
@@ -604,13 +625,16 @@ def train_wor(cfg: WORTrainConfig, progress: bool = True, command: str | None = 
         print(f"ego model fitted in {fit['time_s']} s: {json.dumps(fit['fitted'])}", file=sys.stderr)
     overrides = {"ego": dataclasses.asdict(ego)}
     policy_cfg = create_model("wor", **overrides).config
-    labels = cfg.labels or str(Path(cfg.data) / "wor_q")
-    labelling = label_data(cfg.data, labels, policy_cfg, cfg.rails, ego, progress)
-    tcfg = TrainConfig(model="wor", data=cfg.data, epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr, seed=cfg.seed, out=cfg.out,
-                       threads=cfg.threads)
-    train_ds = QLabelledDataset(cfg.data, labels, "train", mirror=policy_cfg if cfg.mirror else None, val_fraction=tcfg.val_fraction,
+    data = [cfg.data, *cfg.extra_data]
+    labels = [cfg.labels or str(Path(cfg.data) / "wor_q"), *(str(Path(d) / "wor_q") for d in cfg.extra_data)]
+    records = [label_data(d, q, policy_cfg, cfg.rails, ego, progress) for d, q in zip(data, labels)]
+    labelling = {**records[0], "frames": sum(r["frames"] for r in records), "time_s": round(sum(r["time_s"] for r in records), 2),
+                 "dirs": records}
+    tcfg = TrainConfig(model="wor", data=cfg.data, extra_data=cfg.extra_data, epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr,
+                       seed=cfg.seed, out=cfg.out, threads=cfg.threads)
+    train_ds = QLabelledDataset(data, labels, "train", mirror=policy_cfg if cfg.mirror else None, val_fraction=tcfg.val_fraction,
                                 split_seed=tcfg.split_seed)
-    val_ds = QLabelledDataset(cfg.data, labels, "val", val_fraction=tcfg.val_fraction, split_seed=tcfg.split_seed)
+    val_ds = QLabelledDataset(data, labels, "val", val_fraction=tcfg.val_fraction, split_seed=tcfg.split_seed)
     result = train_datasets(tcfg, train_ds, val_ds, model_fn=lambda name: create_model(name, **overrides), progress=progress,
                             command=command)
     card = result.card
@@ -626,6 +650,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--data", required=True, help="collected data directory (robustdrive collect)")
     p.add_argument("--out", default="models", help="directory of wor.safetensors and its card")
     p.add_argument("--labels", default=None, help="action-value labels directory (default: DATA/wor_q)")
+    p.add_argument("--extra", action="append", default=[], help="another data directory (a DAgger round), labelled into DIR/wor_q; repeatable")
     p.add_argument("--epochs", type=int, default=WORTrainConfig.epochs)
     p.add_argument("--batch", type=int, default=WORTrainConfig.batch)
     p.add_argument("--lr", type=float, default=WORTrainConfig.lr)
@@ -634,7 +659,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-mirror", action="store_true", help="do not mirror training samples left-right")
     p.add_argument("--ego-frames", type=int, default=EgoFitConfig.frames, help="policy frames of random driving for the ego model")
     a = p.parse_args(argv)
-    cfg = WORTrainConfig(a.data, a.out, a.labels, a.epochs, a.batch, a.lr, a.seed, a.threads, not a.no_mirror, EgoFitConfig(frames=a.ego_frames))
+    cfg = WORTrainConfig(a.data, a.out, a.labels, tuple(a.extra), a.epochs, a.batch, a.lr, a.seed, a.threads, not a.no_mirror,
+                         EgoFitConfig(frames=a.ego_frames))
     card = train_wor(cfg, command="python -m robustdrive.training.rails " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(json.dumps({"validation": card["validation"], "rails": card["rails"]["ego_fit"]["fitted"],
                       "total_time_s": card["rails"]["total_time_s"]}, indent=1))

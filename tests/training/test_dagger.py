@@ -96,3 +96,40 @@ def test_training_on_an_aggregate_records_every_directory(smoke_data, dagger_dat
                               "frames": 20, "driver": "latefusion"}]
     with pytest.raises(TypeError, match="extra_data must be a sequence"):
         TrainConfig(model="tiny_test", data=str(smoke_data), extra_data=str(dagger_data))
+
+
+def test_a_learners_round_replays_as_the_learner_drove_it(dagger_data):
+    """WOR's values are computed on a replay of each logged drive: a DAgger round is replayed with
+    the learner that drove it (the expert's replay of the same episode is another drive)."""
+    from robustdrive.training.rails import replay_episode
+    from robustdrive.training.shards import read_manifest, read_shard
+
+    m = read_manifest(dagger_data)
+    ident, s = m["identity"], m["shards"][0]
+    arrays, _meta = read_shard(dagger_data / s["file"], ident["sensors"])
+    every = int(ident["every"])
+    n = (s["frames"] - 1) * every + 1
+    args = (ident["suite"], s["route_id"], int(s["episode_seed"]), float(ident["noise"]), ident["traffic"], n, arrays["speed"], every)
+    ep = replay_episode(*args, driver=ident["driver"], sensors=ident["sensors"])
+    assert np.allclose(ep.ego[::every, 3], arrays["speed"], atol=1e-4)
+    with pytest.raises(RuntimeError, match="does not reproduce"):
+        replay_episode(*args)
+
+
+def test_wor_dagger_values_each_round_on_rails_and_its_card_names_the_drivers(smoke_data, tmp_path):
+    from robustdrive.pipelines.dagger import DaggerConfig, run_dagger
+    from robustdrive.training.rails import EgoFitConfig
+    from robustdrive.training.shards import read_manifest
+
+    cfg = DaggerConfig(model="wor", data=str(smoke_data), out=str(tmp_path / "wor"), rounds=(20,), suite="smoke", shard_frames=10,
+                       epochs=1, batch=8, wor_ego=EgoFitConfig(suite="smoke", frames=150, iterations=10))
+    res = run_dagger(cfg, executor="serial", progress=False, log=lambda _line: None)
+    round1 = tmp_path / "wor" / "round1"
+    assert res.rounds == [round1] and res.weights == tmp_path / "wor" / "r1" / "wor.safetensors"
+    assert read_manifest(round1)["identity"]["driver"] == str(res.checkpoints[0])  # r0 drove round 1
+    card = json.loads((tmp_path / "wor" / "r1" / "wor.json").read_text())
+    values = card["rails"]["labels"]["dirs"]
+    assert [v["frames"] for v in values] == [read_manifest(smoke_data)["frames"], read_manifest(round1)["frames"]]
+    assert [v["dir"] for v in values] == [str(tmp_path / "wor" / "wor_q"), str(round1 / "wor_q")]
+    assert not (smoke_data / "wor_q").exists()  # the expert's data directory is left as it was
+    assert [d.get("driver") for d in [card["data"], *card["data"]["extra"]]] == [None, str(res.checkpoints[0])]
