@@ -252,6 +252,13 @@ def box_futures(boxes: np.ndarray, mask: np.ndarray, pose: np.ndarray, fleet: li
     return futures, valid
 
 
+def shard_env_config(suite: str, route_id: str, sensors: dict[str, Any], traffic: dict[str, Any] | None, noise: float) -> dict[str, Any]:
+    """The env config a shard is driven with (the expert's steering noise ``noise``, 0 when a
+    learner drives); a replay of the shard (robustdrive.training.rails) drives the same."""
+    return {"suite": suite, "route": route_id, "render_sensors": True, "sensors": sensors, "traffic": traffic,
+            "expert": {"steer_noise": noise}}
+
+
 def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
     """Drive one (route, repetition) with the noisy expert, or with the driver ``spec.model``, and
     label its frames.
@@ -266,9 +273,7 @@ def drive_shard(spec: EpisodeSpec) -> tuple[dict[str, np.ndarray], bool]:
 
     p = spec.params
     learner = spec.model != "expert"
-    noise = float(p["noise"]) if not learner else 0.0
-    env = TownEnv(config={"suite": spec.suite, "route": spec.route_id, "render_sensors": True, "sensors": p["sensors"],
-                          "traffic": p["traffic"], "expert": {"steer_noise": noise}})
+    env = TownEnv(config=shard_env_config(spec.suite, spec.route_id, p["sensors"], p["traffic"], float(p["noise"]) if not learner else 0.0))
     rollout = Rollout(worker_policy(spec.model), 1)
     slot = rollout.start(0, env, spec.rng_seed)
     hold = env.config["physics_hz"] // env.config["policy_hz"]

@@ -213,11 +213,12 @@ def replay_episode(suite: str, route_id: str, seed: int, noise: float, traffic: 
     from robustdrive.bench.rollout import Rollout
     from robustdrive.sim.actors import LightState
     from robustdrive.sim.env import TownEnv
+    from robustdrive.training.collect import shard_env_config
 
-    config: dict[str, Any] = {"suite": suite, "route": route_id, "render_sensors": False, "traffic": traffic,
-                              "expert": {"steer_noise": noise}}
-    if driver is not None:  # as the collection drove it (robustdrive.training.collect.drive_shard)
-        config.update({"render_sensors": True, "sensors": sensors, "expert": {"steer_noise": 0.0}, "labels": False})
+    if driver is None:
+        config = {"suite": suite, "route": route_id, "render_sensors": False, "traffic": traffic, "expert": {"steer_noise": noise}}
+    else:  # a learner drives on the camera: as its collection drove it
+        config = {**shard_env_config(suite, route_id, sensors, traffic, 0.0), "labels": False}
     env = TownEnv(config=config)
     rollout = Rollout(worker_policy(driver or "expert"), 1)
     slot = rollout.start(0, env, seed)
