@@ -160,7 +160,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--rounds", type=positive_ints, default=ZOO_ROUNDS,
                    help=f"frames per DAgger round, comma-separated (default {','.join(map(str, ZOO_ROUNDS))}: the zoo's two rounds)")
     s.add_argument("--suite", default="train", help="where the learner drives (default train)")
-    s.add_argument("--epochs", type=positive_int, default=6, help="epochs of every training, each from scratch (default 6)")
+    s.add_argument("--epochs", type=positive_int, default=None,
+                   help="epochs of every training, each from scratch (default: the model's shipped card's, e.g. 6 for pcsg, 4 for transfuser_plus)")
     s.add_argument("--batch", type=positive_int, default=32)
     s.add_argument("--lr", type=float, default=1e-3)
     s.add_argument("--seed", type=non_negative_int, default=0, help="training seed; round k collects with seed k")

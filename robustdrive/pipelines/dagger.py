@@ -13,6 +13,11 @@ other settings is refused by ``collect`` / ``train`` with their own errors. Layo
     <out>/r1/<model>.safetensors      retrained on data + round1
     ...                               the last r<K> is the result; its card lists each round's driver
 
+Each training runs the epochs of the model's shipped card (its recipe: 6 for pcsg, 4 for the two
+heavier baselines, ...) unless told otherwise. A model that drives by decode thresholds on an
+object density map (``interfuser``) has them chosen on the round's held-out routes after each
+training, before it drives, as the shipped one was (robustdrive.training.calibrate).
+
 ``wor`` learns from action values, not from the expert's labels: each of its trainings is WOR's
 recipe (robustdrive.training.rails.train_wor) on the data and the rounds so far, every round
 replayed with the learner that drove it to compute its values on rails (``<dir>/wor_q``; round
@@ -31,6 +36,7 @@ if TYPE_CHECKING:
     from robustdrive.training.rails import EgoFitConfig
 
 ZOO_ROUNDS = (9600, 14400)  # frames of the shipped zoo's two DAgger rounds (models/*.json, data.extra)
+DEFAULT_EPOCHS = 6  # a model without a shipped card: the pcsg recipe's
 
 
 @dataclass(frozen=True)
@@ -43,7 +49,7 @@ class DaggerConfig:
     rounds: tuple[int, ...] = ZOO_ROUNDS  # frames collected in each DAgger round
     suite: str = "train"  # where the learner drives (training towns)
     shard_frames: int = 300  # most frames per (route, repetition), as the zoo's rounds
-    epochs: int = 6  # epochs of every training (each round retrains from scratch)
+    epochs: int | None = None  # epochs of every training (each retrains from scratch); None: the shipped card's
     batch: int = 32
     lr: float = 1e-3
     seed: int = 0  # training seed; round k collects with seed k
@@ -54,6 +60,18 @@ class DaggerConfig:
     def __post_init__(self) -> None:
         if not self.rounds or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in self.rounds):
             raise ValueError(f"rounds must be positive frame counts, got {self.rounds!r}")
+        if self.epochs is not None and (isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 1):
+            raise ValueError(f"epochs must be a positive integer or None (the shipped card's), got {self.epochs!r}")
+
+    @property
+    def training_epochs(self) -> int:
+        """``epochs``, else those of the model's shipped card, else :data:`DEFAULT_EPOCHS`."""
+        from robustdrive.models.zoo import read_card, weights_owner
+
+        if self.epochs is not None:
+            return self.epochs
+        card = read_card(weights_owner(self.model)) or {}
+        return int(card.get("training", {}).get("epochs", DEFAULT_EPOCHS))
 
 
 @dataclass(frozen=True)
@@ -94,16 +112,31 @@ def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | N
         if cfg.model == "wor":
             checkpoints.append(_train_wor(cfg, out / f"r{k}", rounds, progress, log))
             continue
-        tcfg = TrainConfig(model=cfg.model, data=cfg.data, extra_data=tuple(map(str, rounds)), epochs=cfg.epochs,
+        tcfg = TrainConfig(model=cfg.model, data=cfg.data, extra_data=tuple(map(str, rounds)), epochs=cfg.training_epochs,
                            batch=cfg.batch, lr=cfg.lr, seed=cfg.seed, out=str(out / f"r{k}"), val_fraction=cfg.val_fraction,
                            threads=cfg.threads)
         log(f"r{k}: train {cfg.model} on {cfg.data}" + "".join(f" + {r.name}" for r in rounds) + f" -> {tcfg.out}")
-        command = shlex.join(["robustdrive", "train", "--model", cfg.model, "--data", cfg.data, *map(str, rounds), "--epochs", str(cfg.epochs),
+        command = shlex.join(["robustdrive", "train", "--model", cfg.model, "--data", cfg.data, *map(str, rounds), "--epochs", str(tcfg.epochs),
                             "--batch", str(cfg.batch), "--lr", str(cfg.lr), "--out", tcfg.out, "--seed", str(cfg.seed),
                             "--val-fraction", str(cfg.val_fraction), "--threads", str(cfg.threads)])
         res = train(tcfg, progress=progress, command=command)
+        _calibrate(res.weights, log)
         checkpoints.append(res.weights)
     return DaggerResult(checkpoints, rounds)
+
+
+def _calibrate(weights: Path, log: Callable[[str], None]) -> None:
+    """Choose the decode thresholds of a model with an object density map on its held-out routes
+    (once: a card that has them keeps them); other models are left as trained."""
+    from robustdrive.models import load_model
+    from robustdrive.models.zoo import read_card
+    from robustdrive.training.calibrate import calibrate_density_threshold
+
+    card = read_card(weights.stem, weights.parent) or {}
+    if "calibration" in card or not hasattr(load_model(str(weights)), "object_cells"):
+        return
+    _points, best = calibrate_density_threshold(weights.stem, write=True, zoo_dir=weights.parent)
+    log(f"{weights.parent.name}: decode thresholds peak_p {best.peak_p}, local_p {best.local_p} (F1 {best.f1:.3f} on the held-out routes)")
 
 
 def _train_wor(cfg: DaggerConfig, out: Path, rounds: list[Path], progress: bool, log: Callable[[str], None]) -> Path:
@@ -111,12 +144,12 @@ def _train_wor(cfg: DaggerConfig, out: Path, rounds: list[Path], progress: bool,
     from robustdrive.training.rails import WORTrainConfig, train_wor
 
     labels = Path(cfg.out) / "wor_q"  # round 0's values stay with the schedule, not in the expert's data directory
-    wcfg = WORTrainConfig(data=cfg.data, out=str(out), labels=str(labels), extra_data=tuple(map(str, rounds)), epochs=cfg.epochs, batch=cfg.batch,
+    wcfg = WORTrainConfig(data=cfg.data, out=str(out), labels=str(labels), extra_data=tuple(map(str, rounds)), epochs=cfg.training_epochs, batch=cfg.batch,
                           lr=cfg.lr, seed=cfg.seed, threads=cfg.threads, **({"ego": cfg.wor_ego} if cfg.wor_ego is not None else {}))
     log(f"{out.name}: WOR's recipe on {cfg.data}" + "".join(f" + {r.name}" for r in rounds) + f" -> {out}")
     command = shlex.join(["python", "-m", "robustdrive.training.rails", "--data", cfg.data, "--labels", str(labels),
                           *(a for r in rounds for a in ("--extra", str(r))),
-                          "--out", str(out), "--epochs", str(cfg.epochs), "--batch", str(cfg.batch), "--lr", str(cfg.lr),
+                          "--out", str(out), "--epochs", str(cfg.training_epochs), "--batch", str(cfg.batch), "--lr", str(cfg.lr),
                           "--seed", str(cfg.seed), "--threads", str(cfg.threads)])
     train_wor(wcfg, progress=progress, command=command)
     return out / "wor.safetensors"

@@ -13,6 +13,7 @@ decoded object cells at each pair, and picks the F1 maximum; ``write=True`` puts
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -66,21 +67,23 @@ def density_operating_points(model: Any, loader: DataLoader,
 
 
 def calibrate_density_threshold(name: str, frames: int = 2000, write: bool = False,
-                                thresholds: tuple[tuple[float, float], ...] = THRESHOLDS) -> tuple[list[OperatingPoint], OperatingPoint]:
-    """Sweep ``(peak_p, local_p)`` of zoo model ``name`` on up to ``frames`` evenly spaced frames of
-    its card's validation routes; returns every point and the F1-best one, which ``write`` stores in
-    the card (``config.controller``, a ``calibration`` record, and the now stale ``closed_loop``
-    dropped). ValueError for a model without a density map or without validation routes."""
+                                thresholds: tuple[tuple[float, float], ...] = THRESHOLDS,
+                                zoo_dir: str | Path | None = None) -> tuple[list[OperatingPoint], OperatingPoint]:
+    """Sweep ``(peak_p, local_p)`` of zoo model ``name`` (in ``zoo_dir``, default the zoo: a DAgger
+    round's checkpoint directory, for one) on up to ``frames`` evenly spaced frames of its card's
+    validation routes; returns every point and the F1-best one, which ``write`` stores in the card
+    (``config.controller``, a ``calibration`` record, and the now stale ``closed_loop`` dropped).
+    ValueError for a model without a density map or without validation routes."""
     from robustdrive.models import load_model
     from robustdrive.models.zoo import checkpoint_paths, read_card, write_card
     from robustdrive.training.dataset import DrivingDataset
 
-    model = load_model(name)
+    model = load_model(name, zoo_dir)
     if not hasattr(model, "object_cells"):
         raise ValueError(f"model {name!r} has no object density map to calibrate (only the interfuser family has one)")
     if not isinstance(frames, int) or frames < 1:
         raise ValueError(f"frames must be a positive integer, got {frames!r}")
-    card = read_card(name)
+    card = read_card(name, zoo_dir)
     held_out = card["data"].get("val_routes")
     if not held_out:
         raise ValueError(f"model {name!r} was trained without validation routes; there is nothing held out to calibrate on")
@@ -95,5 +98,5 @@ def calibrate_density_threshold(name: str, frames: int = 2000, write: bool = Fal
         card["calibration"] = {"peak_p": best.peak_p, "local_p": best.local_p, "frames": len(index), "val_routes": val.val_routes,
                                "points": [asdict(p) for p in points]}
         card["closed_loop"] = None
-        write_card(checkpoint_paths(name)[1], card)
+        write_card(checkpoint_paths(name, zoo_dir)[1], card)
     return points, best

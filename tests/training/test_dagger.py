@@ -133,3 +133,40 @@ def test_wor_dagger_values_each_round_on_rails_and_its_card_names_the_drivers(sm
     assert [v["dir"] for v in values] == [str(tmp_path / "wor" / "wor_q"), str(round1 / "wor_q")]
     assert not (smoke_data / "wor_q").exists()  # the expert's data directory is left as it was
     assert [d.get("driver") for d in [card["data"], *card["data"]["extra"]]] == [None, str(res.checkpoints[0])]
+
+
+def test_interfuser_dagger_calibrates_each_round_before_it_drives(smoke_data, tmp_path):
+    """The round-k InterFuser drives with decode thresholds chosen on its own held-out routes, as
+    the shipped one does; without them it brakes for phantom objects and its round is standing still."""
+    from robustdrive.pipelines.dagger import DaggerConfig, run_dagger
+    from robustdrive.training.shards import read_manifest
+
+    cfg = DaggerConfig(model="interfuser", data=str(smoke_data), out=str(tmp_path / "ifu"), rounds=(20,), suite="smoke",
+                       shard_frames=10, epochs=1, batch=8, val_fraction=0.5)
+    logged: list[str] = []
+    res = run_dagger(cfg, executor="serial", progress=False, log=logged.append)
+    r0 = json.loads((tmp_path / "ifu" / "r0" / "interfuser.json").read_text())
+    ident = read_manifest(res.rounds[0])["identity"]
+    assert ident["driver"] == str(res.checkpoints[0]) and ident["driver_sha256"] == r0["sha256"]
+    for card in (r0, json.loads((tmp_path / "ifu" / "r1" / "interfuser.json").read_text())):
+        cal = card["calibration"]
+        assert (card["config"]["controller"]["peak_p"], card["config"]["controller"]["local_p"]) == (cal["peak_p"], cal["local_p"])
+        assert cal["val_routes"] == card["data"]["val_routes"] and card["training"]["epochs"] == 1
+    assert sum("decode thresholds" in line for line in logged) == 2
+    mtime = (tmp_path / "ifu" / "r1" / "interfuser.json").stat().st_mtime_ns
+    run_dagger(cfg, executor="serial", progress=False, log=logged.append)  # resumed: nothing retrained or recalibrated
+    assert sum("decode thresholds" in line for line in logged) == 2
+    assert (tmp_path / "ifu" / "r1" / "interfuser.json").stat().st_mtime_ns == mtime
+
+
+def test_dagger_trains_for_the_shipped_cards_epochs_unless_told():
+    from robustdrive.models.zoo import read_card
+    from robustdrive.pipelines.dagger import DaggerConfig
+
+    for model in ("pcsg", "transfuser_plus", "latefusion", "interfuser_pid"):
+        shipped = read_card("interfuser" if model == "interfuser_pid" else model)["training"]["epochs"]
+        assert DaggerConfig(model=model, data="d", out="o").training_epochs == shipped
+    assert {read_card(m)["training"]["epochs"] for m in ("pcsg", "transfuser_plus", "latefusion")} == {6, 4, 3}
+    assert DaggerConfig(model="pcsg", data="d", out="o", epochs=2).training_epochs == 2
+    with pytest.raises(ValueError, match="epochs must be a positive integer or None"):
+        DaggerConfig(model="pcsg", data="d", out="o", epochs=0)
