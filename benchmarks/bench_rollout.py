@@ -59,11 +59,11 @@ def table4_frames(runs: str) -> dict[tuple[str, str], int]:
     from robustdrive.bench.store import read_run
     from robustdrive.report.data import episode_cost
 
-    names = {repr(spec): name for name, spec in ATTACKS.items()}
     out = {}
     for status in grid_status("paper", runs, tables=["T4"]):
-        if status.run_dir is not None and status.run_dir.is_dir() and repr(status.cell.attack) in names:
-            out[(status.cell.model, names[repr(status.cell.attack)])] = episode_cost(read_run(status.run_dir).results)[1]
+        name = next((n for n, spec in ATTACKS.items() if spec == status.cell.attack), None)
+        if name is not None and status.run_dir is not None and status.run_dir.is_dir():
+            out[(status.cell.model, name)] = episode_cost(read_run(status.run_dir).results)[1]
     return out
 
 

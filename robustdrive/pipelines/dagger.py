@@ -93,6 +93,7 @@ def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | N
     from robustdrive.training.trainer import TrainConfig, train
 
     out = Path(cfg.out)
+    epochs = cfg.training_epochs
     checkpoints: list[Path] = []
     rounds: list[Path] = []
     for k in range(len(cfg.rounds) + 1):
@@ -110,9 +111,9 @@ def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | N
                                    f"the first: {got.failed[0].error.strip().splitlines()[-1]}")
             rounds.append(data_dir)
         if cfg.model == "wor":
-            checkpoints.append(_train_wor(cfg, out / f"r{k}", rounds, progress, log))
+            checkpoints.append(_train_wor(cfg, epochs, out / f"r{k}", rounds, progress, log))
             continue
-        tcfg = TrainConfig(model=cfg.model, data=cfg.data, extra_data=tuple(map(str, rounds)), epochs=cfg.training_epochs,
+        tcfg = TrainConfig(model=cfg.model, data=cfg.data, extra_data=tuple(map(str, rounds)), epochs=epochs,
                            batch=cfg.batch, lr=cfg.lr, seed=cfg.seed, out=str(out / f"r{k}"), val_fraction=cfg.val_fraction,
                            threads=cfg.threads)
         log(f"r{k}: train {cfg.model} on {cfg.data}" + "".join(f" + {r.name}" for r in rounds) + f" -> {tcfg.out}")
@@ -126,30 +127,30 @@ def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | N
 
 
 def _calibrate(weights: Path, log: Callable[[str], None]) -> None:
-    """Choose the decode thresholds of a model with an object density map on its held-out routes
-    (once: a card that has them keeps them); other models are left as trained."""
-    from robustdrive.models import load_model
+    """Choose the decode thresholds of a model that drives by them (its controller has a
+    ``peak_p``: the interfuser family) on its held-out routes, once: a card that has them keeps
+    them; other models are left as trained."""
     from robustdrive.models.zoo import read_card
     from robustdrive.training.calibrate import calibrate_density_threshold
 
     card = read_card(weights.stem, weights.parent) or {}
-    if "calibration" in card or not hasattr(load_model(str(weights)), "object_cells"):
+    if "calibration" in card or "peak_p" not in card.get("config", {}).get("controller", {}):
         return
     _points, best = calibrate_density_threshold(weights.stem, write=True, zoo_dir=weights.parent)
     log(f"{weights.parent.name}: decode thresholds peak_p {best.peak_p}, local_p {best.local_p} (F1 {best.f1:.3f} on the held-out routes)")
 
 
-def _train_wor(cfg: DaggerConfig, out: Path, rounds: list[Path], progress: bool, log: Callable[[str], None]) -> Path:
+def _train_wor(cfg: DaggerConfig, epochs: int, out: Path, rounds: list[Path], progress: bool, log: Callable[[str], None]) -> Path:
     """One of wor's trainings: WOR's recipe on the data and the rounds so far; its weights."""
     from robustdrive.training.rails import WORTrainConfig, train_wor
 
     labels = Path(cfg.out) / "wor_q"  # round 0's values stay with the schedule, not in the expert's data directory
-    wcfg = WORTrainConfig(data=cfg.data, out=str(out), labels=str(labels), extra_data=tuple(map(str, rounds)), epochs=cfg.training_epochs, batch=cfg.batch,
+    wcfg = WORTrainConfig(data=cfg.data, out=str(out), labels=str(labels), extra_data=tuple(map(str, rounds)), epochs=epochs, batch=cfg.batch,
                           lr=cfg.lr, seed=cfg.seed, threads=cfg.threads, **({"ego": cfg.wor_ego} if cfg.wor_ego is not None else {}))
     log(f"{out.name}: WOR's recipe on {cfg.data}" + "".join(f" + {r.name}" for r in rounds) + f" -> {out}")
     command = shlex.join(["python", "-m", "robustdrive.training.rails", "--data", cfg.data, "--labels", str(labels),
                           *(a for r in rounds for a in ("--extra", str(r))),
-                          "--out", str(out), "--epochs", str(cfg.training_epochs), "--batch", str(cfg.batch), "--lr", str(cfg.lr),
+                          "--out", str(out), "--epochs", str(epochs), "--batch", str(cfg.batch), "--lr", str(cfg.lr),
                           "--seed", str(cfg.seed), "--threads", str(cfg.threads)])
     train_wor(wcfg, progress=progress, command=command)
     return out / "wor.safetensors"
