@@ -150,6 +150,7 @@ def load_runs(run_dirs: list[str | os.PathLike[str]]) -> Pool:
                    for r in contents.results]
         runs.append(Run(path, config, contents.config_hash, results, stopping))
         notes += [str(w.message) for w in caught]
+    _one_checkpoint_per_model(runs)
     by_id: dict[str, tuple[EpisodeResult, Path]] = {}
     planned: dict[GroupKey, set[str]] = {}
     modes: dict[GroupKey, set[str]] = {}
@@ -174,6 +175,21 @@ def load_runs(run_dirs: list[str | os.PathLike[str]]) -> Pool:
     results, left_out = _complete_repetitions([r for r, _ in by_id.values()], planned)
     return Pool(runs, results, {k: len(v) for k, v in planned.items()}, {k: sorted(v)[0] for k, v in modes.items()},
                 notes + left_out + masking_notes(runs))
+
+
+def _one_checkpoint_per_model(runs: list[Run]) -> None:
+    """Refuse runs where one model name stands for two checkpoints: a report row is one model, and
+    pooling (or pairing) episodes of different weights under its name would report neither."""
+    weights: dict[str, dict[str, list[Path]]] = {}
+    for run in runs:
+        sha = run.config.get("weights_sha256")
+        if sha is not None:
+            weights.setdefault(str(run.config.get("model")), {}).setdefault(str(sha), []).append(run.path)
+    for model, by_sha in weights.items():
+        if len(by_sha) > 1:
+            found = "; ".join(f"{sha[:12]} in {', '.join(str(p) for p in paths)}" for sha, paths in by_sha.items())
+            raise ValueError(f"model {model!r} is {len(by_sha)} checkpoints in these runs ({found}); "
+                             "report each checkpoint's runs separately")
 
 
 def masking_notes(runs: list[Run]) -> list[str]:

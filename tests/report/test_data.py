@@ -87,6 +87,22 @@ def test_an_unfinished_repetition_is_left_out_while_a_finished_one_exists(expert
     assert summary_table(pool).iloc[0].DS == pytest.approx(rep0.scores["driving_score"] / 2), "the leaderboard's rule"
 
 
+def test_one_model_name_over_two_checkpoints_is_refused_naming_both(expert_run, tmp_path):
+    """Runs of a retrained model beside the shipped one's: pooling them under one name would make a
+    row (and pairs) of two checkpoints, so the report refuses and names where each one is."""
+    from robustdrive.bench.store import ResultStore, read_run
+    from robustdrive.report.data import load_runs
+
+    run = read_run(expert_run)
+    for name, sha in (("old", "a" * 64), ("same", "a" * 64), ("new", "b" * 64)):
+        with ResultStore(tmp_path / name, header={**run.config, "weights_sha256": sha}) as store:
+            store.append(run.results[0])
+    assert len(load_runs([tmp_path / "old", tmp_path / "same"]).results) == 1, "one checkpoint in two runs pools"
+    with pytest.raises(ValueError, match="'expert' is 2 checkpoints") as info:
+        load_runs([tmp_path / "old", tmp_path / "new"])
+    assert f"aaaaaaaaaaaa in {tmp_path / 'old'}" in str(info.value) and f"bbbbbbbbbbbb in {tmp_path / 'new'}" in str(info.value)
+
+
 def test_a_randomised_model_attacked_by_a_gradient_attack_without_eot_is_noted(expert_run, tmp_path):
     from robustdrive.bench.store import ResultStore, read_run
     from robustdrive.config import config_hash
