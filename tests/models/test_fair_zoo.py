@@ -41,9 +41,14 @@ def test_every_fair_model_starts_from_the_same_expert_round():
     assert len(set(round0.values())) == 1, round0
 
 
+@pytest.fixture(scope="module")
+def frame():
+    return TownEnv(config={"suite": "smoke", "route": 0}).reset(seed=0)
+
+
 @pytest.mark.parametrize("name", MODELS)
-def test_a_fair_checkpoint_loads_from_its_directory_and_plans(name):
-    obs, _info = TownEnv(config={"suite": "smoke", "route": 0}).reset(seed=0)
+def test_a_fair_checkpoint_loads_from_its_directory_and_plans(name, frame):
+    obs, _info = frame
     model = load_model(name, zoo_dir=FAIR / "models")  # checks the weights against the card's SHA-256
     with torch.no_grad():
         wp = model(model.preprocess(obs))["waypoints"]
