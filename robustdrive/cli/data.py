@@ -100,11 +100,13 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_dagger(args: argparse.Namespace) -> int:
     from robustdrive.models import is_model, list_models
-    from robustdrive.pipelines.dagger import DaggerConfig, run_dagger
+    from robustdrive.pipelines.dagger import DaggerConfig, publish, run_dagger
 
     if not is_model(args.model):
         raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
     writable_dir(args.out, f"--out {args.out}")
+    if args.publish is not None:
+        writable_dir(args.publish, f"--publish {args.publish}")
     try:
         cfg = DaggerConfig(model=args.model, data=args.data, out=args.out, rounds=tuple(args.rounds), suite=args.suite,
                            epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed, threads=args.threads)
@@ -113,6 +115,10 @@ def cmd_dagger(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     print(f"{args.model} after {len(res.rounds)} DAgger round(s) it drove: {res.weights} (card beside it); "
           f"drive it with --model {res.weights}")
+    if args.publish is not None:
+        publish(res, args.publish)
+        print(f"published into {args.publish}: models/{args.model}.* and dagger/{args.model}/ (each round's driver card and manifest); "
+              f"drive it with robustdrive --home {args.publish} ...")
     return EXIT_OK
 
 
@@ -166,6 +172,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--lr", type=float, default=1e-3)
     s.add_argument("--seed", type=non_negative_int, default=0, help="training seed; round k collects with seed k")
     s.add_argument("--threads", type=positive_int, default=1, help="torch threads of the trainings (default 1)")
+    s.add_argument("--publish", default=None, metavar="ZOO",
+                   help="when finished, copy the model into ZOO/models and each round's driver card and data manifest into "
+                        "ZOO/dagger/<model>/ (a zoo for robustdrive --home ZOO; the round data stays in --out)")
     add_executor_flags(s, ray_note=" (needs an --out every worker shares)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(fn=cmd_dagger)

@@ -13,6 +13,14 @@ other settings is refused by ``collect`` / ``train`` with their own errors. Layo
     <out>/r1/<model>.safetensors      retrained on data + round1
     ...                               the last r<K> is the result; its card lists each round's driver
 
+:func:`publish` stages a finished schedule into a zoo directory (``robustdrive dagger --publish``)::
+
+    <zoo>/models/<model>.safetensors, .json   r<K>: what ``--home <zoo>`` drives
+    <zoo>/dagger/<model>/r<k>.json            the card of each round's driver (its weights' SHA-256)
+    <zoo>/dagger/<model>/round<k>.manifest.json   each round's data manifest (its driver's SHA-256)
+
+so the provenance of every round is committed without its data (60 MiB a model).
+
 Each training runs the epochs of the model's shipped card (its recipe: 6 for pcsg, 4 for the two
 heavier baselines, ...) unless told otherwise. A model that drives by decode thresholds on an
 object density map (``interfuser``) has them chosen on the round's held-out routes after each
@@ -26,7 +34,9 @@ replayed with the learner that drove it to compute its values on rails (``<dir>/
 
 from __future__ import annotations
 
+import os
 import shlex
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,6 +94,29 @@ class DaggerResult:
     @property
     def weights(self) -> Path:
         return self.checkpoints[-1]
+
+
+def publish(result: DaggerResult, zoo: str | Path) -> list[Path]:
+    """Copy a finished schedule's model and each round's provenance into ``zoo`` (the layout of the
+    module docstring), replacing what a previous publish of the same model put there; the written
+    paths. Each file is written beside its target and renamed, so a killed publish leaves the old
+    file or the new one, never half of one."""
+    name = result.weights.stem
+    zoo = Path(zoo)
+    pairs = [(result.weights, zoo / "models" / result.weights.name),
+             (result.weights.with_suffix(".json"), zoo / "models" / f"{name}.json")]
+    for k, (driver, data_dir) in enumerate(zip(result.checkpoints[:-1], result.rounds, strict=True), start=1):
+        pairs += [(driver.with_suffix(".json"), zoo / "dagger" / name / f"r{k - 1}.json"),
+                  (data_dir / "manifest.json", zoo / "dagger" / name / f"round{k}.manifest.json")]
+    missing = [str(src) for src, _dst in pairs if not src.is_file()]
+    if missing:
+        raise FileNotFoundError(f"cannot publish {name}: the schedule is not finished ({', '.join(missing)} missing)")
+    for src, dst in pairs:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dst.with_name(f".{dst.name}.tmp")
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+    return [dst for _src, dst in pairs]
 
 
 def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | None = None, address: str | None = None,

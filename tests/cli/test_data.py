@@ -109,3 +109,10 @@ def test_dagger_bad_input_is_exit_2_with_one_line(capsys, tmp_path, args, messag
     code, _out, err = cli(capsys, "dagger", *args, "--out", str(tmp_path / "d"), "--quiet")
     assert code == 2 and message in err and err.count("\n") == 1, err
     assert not (tmp_path / "d" / "round1").exists()
+
+
+def test_dagger_publish_into_a_file_is_refused_before_any_round(capsys, tmp_path):
+    (tmp_path / "zoo").write_text("")
+    code, _out, err = cli(capsys, "dagger", "--model", "pcsg", "--out", str(tmp_path / "d"), "--publish", str(tmp_path / "zoo"), "--quiet")
+    assert code == 2 and f"--publish {tmp_path / 'zoo'}: {tmp_path / 'zoo'} is not a directory" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "d").exists()
