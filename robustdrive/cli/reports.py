@@ -61,6 +61,44 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    """Run B minus run A, paired over their common episodes, with the report's bootstrap intervals."""
+    from robustdrive.bench.store import StoreCorruptError, read_run
+    from robustdrive.report.claims import MIN_PAIRS
+    from robustdrive.report.data import Run, pair_runs
+
+    runs = []
+    for d in (Path(args.a), Path(args.b)):
+        if not (d / "episodes.jsonl").is_file():
+            raise UsageError(f"{d} is not a run directory (no episodes.jsonl)")
+        try:
+            c = read_run(d)
+        except StoreCorruptError as exc:
+            raise UsageError(str(exc)) from None
+        runs.append(Run(d, c.config, c.config_hash, c.results))
+    try:
+        pair = pair_runs(*runs)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"B - A over {pair.pairs} paired episodes of suite {runs[0].config.get('suite')} (same route, repetition and seeds):")
+    for tag, run, cpus in zip("AB", runs, pair.cpus, strict=True):
+        c = run.config
+        weights = str(c.get("weights_sha256") or "no weights")[:12]
+        print(f"  {tag}  {run.path}  {c.get('model')}, {c.get('attack')}, weights {weights}, {', '.join(cpus)}")
+    digits = {"DS": 2, "RC": 2, "IS": 3}
+    print(f"{'':4}{'A':>9}{'B':>9}{'B - A':>10}  {'95% CI':<20}")
+    for m, (mean, lo, hi) in pair.diffs.items():
+        d = digits[m]
+        verdict = (f"too few pairs to test (< {MIN_PAIRS})" if pair.pairs < MIN_PAIRS
+                   else "beyond noise" if lo > 0 or hi < 0 else "within noise")
+        a, b = pair.means[m]
+        print(f"{m:4}{a:9.{d}f}{b:9.{d}f}{mean:+10.{d}f}  {f'[{lo:+.{d}f}, {hi:+.{d}f}]':<20}{verdict}")
+    if pair.cpus[0] != pair.cpus[1]:
+        print("note: A and B ran at different SIMD levels; float32 outputs differ at ~1e-7 across them and a closed-loop "
+              "route amplifies that into another drive, so part of the difference is the machines'")
+    return EXIT_OK
+
+
 def write_report_files(run_dirs: list[Path], out: Path, title: str | None = None, frames: bool = True,
                   notes: list[str] | None = None):
     from robustdrive.pipelines.report import write_report
@@ -81,6 +119,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--no-frames", action="store_true", help="no example-frame figure (it loads a model and drives the simulator)")
     s.add_argument("--note", action="append", default=None, help="a line for the report's notes (e.g. the command that made the runs); repeatable")
     s.set_defaults(fn=cmd_report)
+
+    s = sub.add_parser("compare", help="run B minus run A (two checkpoints, attacks or machines on one suite), DS/RC/IS "
+                                       "paired over their common episodes with 95% bootstrap intervals")
+    s.add_argument("a", help="run directory A (the reference)")
+    s.add_argument("b", help="run directory B")
+    s.set_defaults(fn=cmd_compare)
 
     s = sub.add_parser("leaderboard", help="robustness cards (one JSON per model, threat model and suite) and their ranked table")
     s.add_argument("inputs", nargs="+", help="run directories, directories of runs, robustness cards or directories of cards")

@@ -344,6 +344,35 @@ def paired_difference(a: list[EpisodeResult], b: list[EpisodeResult], score: str
 PAIRED_SCORES = {"DS": "driving_score", "RC": "route_completion", "IS": "infraction_penalty"}
 
 
+@dataclass(frozen=True)
+class RunPair:
+    """Run ``b`` against run ``a`` over the episodes both finished with the same route and
+    repetition (the same traffic and seeds): per metric of :data:`PAIRED_SCORES`, the means of both
+    over those pairs and :func:`paired_difference`'s ``b - a`` with its 95 % interval."""
+
+    pairs: int
+    means: dict[str, tuple[float, float]]  # metric -> (a, b), over the pairs
+    diffs: dict[str, tuple[float, float, float]]  # metric -> (b - a, lo, hi)
+    cpus: tuple[list[str], list[str]]  # SIMD levels of a's and b's episodes (episode_cpus)
+
+
+def pair_runs(a: Run, b: Run) -> RunPair:
+    """:class:`RunPair` of two runs of one suite: two checkpoints of a model, two attacks, two
+    machines. A ValueError when the suites differ or fewer than two episodes pair up."""
+    suites = (a.config.get("suite"), b.config.get("suite"))
+    if suites[0] != suites[1]:
+        raise ValueError(f"{a.path} drove suite {suites[0]!r} and {b.path} suite {suites[1]!r}: only runs of one suite pair up")
+    done = [{(r.spec.route_id, r.spec.repetition): r for r in run.results if r.ok and r.scores} for run in (a, b)]
+    keys = sorted(done[0].keys() & done[1].keys())
+    if len(keys) < 2:
+        raise ValueError(f"{a.path} and {b.path} share {len(keys)} finished (route, repetition) episode(s); a paired "
+                         "interval needs two or more")
+    ra, rb = ([d[k] for k in keys] for d in done)
+    means = {m: (float(np.mean([r.scores[s] for r in ra])), float(np.mean([r.scores[s] for r in rb]))) for m, s in PAIRED_SCORES.items()}
+    diffs = {m: paired_difference(rb, ra, s, planned=len(keys)) for m, s in PAIRED_SCORES.items()}
+    return RunPair(len(keys), means, diffs, (episode_cpus(ra), episode_cpus(rb)))
+
+
 def paired_against(groups: dict[GroupKey, list[EpisodeResult]], reference: str) -> pd.DataFrame:
     """Every other model minus ``reference`` under the same attack label on the same suite, paired
     over the (route, repetition) episodes both finished: per metric the mean difference and its 95 %

@@ -211,3 +211,15 @@ def test_suites_xml_writes_each_suite_as_a_carla_route_file(capsys, tmp_path):
     assert code == 0 and out.strip() == f"wrote {tmp_path / 'xml' / 'smoke.xml'}"
     routes = ElementTree.parse(tmp_path / "xml" / "smoke.xml").getroot().findall("route")
     assert [(r.get("id"), r.get("town")) for r in routes] == [("0", "eval"), ("1", "eval")]
+
+
+def test_compare_prints_b_minus_a_paired_with_intervals_and_the_cpu_note(capsys):
+    runs = Path(__file__).resolve().parents[2] / "reports"
+    shipped, fair = runs / "paper_t4_lockstep/runs/pcsg-clean-long-7ca88d9d", runs / "fair_zoo/runs/pcsg-clean-long-236b6700"
+    code, out, _err = cli(capsys, "compare", str(shipped), str(fair))
+    assert code == 0 and "B - A over 30 paired episodes of suite long" in out
+    ds = next(line.split() for line in out.splitlines() if line.startswith("DS "))
+    assert ds[:4] == ["DS", "59.27", "66.41", "+7.14"] and ds[-2:] == ["within", "noise"]
+    assert "ran at different SIMD levels" in out, "the shipped cell ran on AVX-512, the retrained one on AVX2"
+    code, _out, err = cli(capsys, "compare", str(shipped), str(runs / "no_such_run"))
+    assert code == 2 and "no_such_run is not a run directory" in err and err.count("\n") == 1

@@ -172,3 +172,35 @@ def test_old_bracketed_labels_read_as_todays_so_one_threat_model_is_one_row(tmp_
     pool = load_runs(dirs)
     assert {r.spec.attack for r in pool.results} == {"dot,preset=pcsg"} and pool.runs[0].config["attack"] == "dot,preset=pcsg"
     assert sorted(pool.groups()) == [("lav", "dot,preset=pcsg", "long"), ("pcsg", "dot,preset=pcsg", "long")]
+
+
+def _committed_run(path: str):
+    from pathlib import Path
+
+    from robustdrive.bench.store import read_run
+    from robustdrive.report.data import Run
+
+    d = Path(__file__).resolve().parents[2] / "reports" / path
+    c = read_run(d)
+    return Run(d, c.config, c.config_hash, c.results)
+
+
+def test_pair_runs_of_two_checkpoints_on_the_same_episodes():
+    from robustdrive.report.data import pair_runs
+
+    shipped = _committed_run("zoo_lav_wor/runs/pcsg-clean-dense-6cc1e348")
+    fair = _committed_run("fair_zoo/runs/pcsg-clean-dense-ca13691c")
+    pair = pair_runs(shipped, fair)
+    assert pair.pairs == 30 and pair.cpus == (["AVX2"], ["AVX2"])
+    (a, b), (diff, lo, hi) = pair.means["DS"], pair.diffs["DS"]
+    assert (round(a, 2), round(b, 2)) == (35.91, 63.64) and diff == pytest.approx(b - a), "every episode pairs: the difference of the means"
+    assert 0 < lo < diff < hi, "the retrained pcsg is ahead on dense beyond noise"
+    same = pair_runs(fair, fair)
+    assert all(d == (0.0, 0.0, 0.0) for d in same.diffs.values())
+
+
+def test_pair_runs_refuses_two_suites_naming_both():
+    from robustdrive.report.data import pair_runs
+
+    with pytest.raises(ValueError, match="drove suite 'dense' and .*pcsg-clean-long-236b6700 suite 'long'"):
+        pair_runs(_committed_run("fair_zoo/runs/pcsg-clean-dense-ca13691c"), _committed_run("fair_zoo/runs/pcsg-clean-long-236b6700"))
