@@ -49,6 +49,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
     print(f"{res.frames} frames from {len(m['shards'])} shards of {len(m['routes'])} routes in {res.root}; manifest {res.root}/manifest.json")
     print(f"this run: {res.collected_frames} new frames in {res.wall_s:.1f} s ({res.frames_per_s:.1f} frames/s); "
           f"{st['bytes'] / 2**20:.1f} MiB on disk, {st['bytes_per_10k_frames'] / 2**20:.0f} MiB per 10k frames")
+    if "standing_share" in st:
+        from robustdrive.training.collect import STANDING_MPS
+
+        print(f"the driver stood (< {STANDING_MPS} m/s) in {100 * st['standing_share']:.0f} % of the frames; mean speed {st['mean_speed_mps']:.2f} m/s")
     return exit_status(res.failed)
 
 

@@ -142,6 +142,9 @@ def run_dagger(cfg: DaggerConfig, *, executor: str = "process", workers: int | N
             if got.failed:
                 raise RuntimeError(f"round {k}: {len(got.failed)} episodes crashed while collecting into {data_dir}; "
                                    f"the first: {got.failed[0].error.strip().splitlines()[-1]}")
+            st = got.manifest["stats"]
+            if "standing_share" in st:
+                log(f"round {k}: r{k - 1} stood in {100 * st['standing_share']:.0f} % of its frames, mean speed {st['mean_speed_mps']:.2f} m/s")
             rounds.append(data_dir)
         if cfg.model == "wor":
             checkpoints.append(_train_wor(cfg, epochs, out / f"r{k}", rounds, progress, log))

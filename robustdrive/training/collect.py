@@ -220,6 +220,7 @@ def future_labels(poses: np.ndarray, k: int, step: int) -> tuple[np.ndarray, np.
 
 BOX_MATCH_M = 0.05  # a box row is the NPC vehicle whose world position is this close, m
 MAX_STEP_M = 10.0  # a vehicle that moves farther between two waypoint times (20 m/s) was relocated: no label, m
+STANDING_MPS = 0.3  # a kept frame slower than this is standing (a DAgger round's driver that stands a lot visits other states), m/s
 
 
 def box_futures(boxes: np.ndarray, mask: np.ndarray, pose: np.ndarray, fleet: list[np.ndarray], k: int, step: int
@@ -481,6 +482,7 @@ def _write_manifest(root: Path, cfg: CollectConfig, identity: dict[str, Any], ch
         return previous
     total = sum(s["frames"] for s in shards)
     nbytes = sum(s["bytes"] for s in shards)
+    speed = np.concatenate([read_shard(root / s["file"])[0]["speed"] for s in shards]) if shards else np.zeros(0)
     before = previous["stats"] if previous else {"wall_s": 0.0, "frames_collected": 0}
     wall_s += before["wall_s"]
     collected += before["frames_collected"]
@@ -498,7 +500,9 @@ def _write_manifest(root: Path, cfg: CollectConfig, identity: dict[str, Any], ch
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "stats": {"wall_s": round(wall_s, 3), "frames_collected": collected,
                   "frames_per_s": round(collected / wall_s, 2) if wall_s > 0 else 0.0,
-                  "bytes": nbytes, "bytes_per_10k_frames": round(nbytes / total * 10_000) if total else 0},
+                  "bytes": nbytes, "bytes_per_10k_frames": round(nbytes / total * 10_000) if total else 0,
+                  **({"standing_share": round(float((speed < STANDING_MPS).mean()), 4), "mean_speed_mps": round(float(speed.mean()), 3)}
+                     if len(speed) else {})},
         "failed": [{"episode": r.episode_id, "error": r.error.strip().splitlines()[-1] if r.error else ""} for r in failed],
     }
     tmp = root / f".{MANIFEST}.tmp"

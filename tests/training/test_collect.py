@@ -14,6 +14,7 @@ from robustdrive.models.zoo import file_sha256
 from robustdrive.sim.env import TownEnv
 from robustdrive.sim.geometry import world_to_ego, yaw_world_to_ego
 from robustdrive.training.collect import (
+    STANDING_MPS,
     CollectConfig,
     CollectConfigMismatch,
     _boxes,
@@ -54,6 +55,14 @@ def test_manifest_lists_both_routes_with_their_frames(smoke_collection):
     assert m["command"] and m["stats"]["frames_per_s"] > 0 and m["stats"]["bytes_per_10k_frames"] > 0
     assert json.loads((smoke_collection.root / "manifest.json").read_text()) == m
     check_shards(smoke_collection.root)
+
+
+def test_manifest_says_how_the_driver_drove_from_the_shards_speeds(smoke_collection):
+    speed = np.concatenate([load(smoke_collection.root / s["file"])["speed"] for s in smoke_collection.manifest["shards"]])
+    st = smoke_collection.manifest["stats"]
+    assert st["standing_share"] == round(float((speed < STANDING_MPS).mean()), 4)
+    assert st["mean_speed_mps"] == round(float(speed.mean()), 3) > 0
+    assert 0 < st["standing_share"] < 1, "the expert starts from standstill and then drives"
 
 
 def test_every_shard_has_every_key_with_its_dtype_and_shape(smoke_data):
