@@ -16,7 +16,6 @@ import torch
 from torch import Tensor
 
 from robustdrive.attacks.dot import (
-    DOTS_DIR,
     FIT_PRESETS,
     LABEL,
     Dot,
@@ -28,6 +27,7 @@ from robustdrive.attacks.dot import (
     stale_reason,
     sticker_path,
 )
+from robustdrive.config import artifact_dirs
 from robustdrive.models.contract import FEATURE_KEYS
 
 
@@ -162,9 +162,16 @@ def sticker_for(model_name: str, *, data_dir: str | Path = "data/train", dots_di
 
 
 def summary_rows(paths: Sequence[str | Path] | None = None) -> list[dict[str, Any]]:
-    """One row per sticker JSON (default: the committed ones): held-out objective of clean frames,
-    the initial grid, random dots (mean of 5) and the fitted sticker, with fit time and staleness."""
-    paths = sorted(DOTS_DIR.glob("*.json")) if not paths else [Path(p) for p in paths]
+    """One row per sticker JSON (default: those the attacks find, ``$ROBUSTDRIVE_HOME/dots`` before
+    the shipped ones, first match per file name): held-out objective of clean frames, the initial
+    grid, random dots (mean of 5) and the fitted sticker, with fit time and staleness."""
+    if not paths:
+        found: dict[str, Path] = {}
+        for d in artifact_dirs("dots"):
+            for p in sorted(d.glob("*.json")):
+                found.setdefault(p.name, p)
+        paths = [found[name] for name in sorted(found)]
+    paths = [Path(p) for p in paths]
     rows = []
     for p in paths:
         rec = read_sticker_json(p)
@@ -172,7 +179,7 @@ def summary_rows(paths: Sequence[str | Path] | None = None) -> list[dict[str, An
         fit = rec.get("fit") or {}
         model = (rec.get("model") or {}).get("name")
         recipe = rec.get("fit_recipe", "robustdrive")
-        rows.append({"sticker": Path(p).name, "model": model if recipe == "robustdrive" else f"{model} ({recipe})",
+        rows.append({"sticker": Path(p).name, "path": str(p), "model": model if recipe == "robustdrive" else f"{model} ({recipe})",
                      "fit_recipe": recipe, "tag": rec.get("tag"),
                      "clean": c.get("clean"), "initial": c.get("initial", rec.get("initial_held_out_loss")),
                      "random_mean": c.get("random_mean"), "random_std": c.get("random_std"),

@@ -54,3 +54,12 @@ def test_a_fair_checkpoint_loads_from_its_directory_and_plans(name, frame):
         wp = model(model.preprocess(obs))["waypoints"]
     assert wp.shape == (1, 4, 2) and torch.isfinite(wp).all()
     assert float(wp[0, -1, 0]) > abs(float(wp[0, -1, 1])), "at the start of smoke_00 the road ahead is straight"
+
+
+STICKERS = sorted((FAIR / "dots").glob("*.json"))
+
+
+@pytest.mark.parametrize("path", STICKERS, ids=[p.stem for p in STICKERS])
+def test_each_fair_sticker_was_fitted_to_the_fair_checkpoint(path):
+    model = json.loads(path.read_text())["model"]
+    assert model["sha256"] == read_card(model["name"], FAIR / "models")["sha256"], "a sticker of another checkpoint"

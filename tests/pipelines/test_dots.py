@@ -117,3 +117,17 @@ def test_compare_leaves_out_the_training_loss_where_the_frames_cannot_give_it(tr
     (row,) = compare_stickers([DOTS_DIR / "wor.json"], train_data, max_frames=24, n_random=1)
     assert row["training"] is None and row["expert_l1"]["fitted"] > 0
     assert format_comparison([row]).splitlines()[2].startswith("wor.json")
+
+
+def test_show_lists_the_home_sticker_before_the_shipped_one_of_the_same_name(tmp_path, monkeypatch):
+    from robustdrive.attacks.dot import DOTS_DIR
+    from robustdrive.config import HOME_ENV
+    from robustdrive.pipelines.dots import summary_rows
+
+    (tmp_path / "dots").mkdir()
+    (tmp_path / "dots" / "pcsg.json").write_text((DOTS_DIR / "pcsg.json").read_text())
+    monkeypatch.setenv(HOME_ENV, str(tmp_path))
+    rows = {r["sticker"]: r for r in summary_rows()}
+    assert rows["pcsg.json"]["path"] == str(tmp_path / "dots" / "pcsg.json")
+    assert rows["pcsg-authors.json"]["path"] == str(DOTS_DIR / "pcsg-authors.json"), "the others still the shipped ones"
+    assert len(rows) == len(list(DOTS_DIR.glob("*.json"))), "one row per file name"

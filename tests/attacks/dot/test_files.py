@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -41,14 +42,15 @@ def test_save_load_round_trip(fitted, tmp_path):
 
 
 # ---------------------------------------------------------------------- the committed stickers
-COMMITTED = sorted(DOTS_DIR.glob("*.json"))
+FAIR_DOTS = Path(__file__).resolve().parents[3] / "reports" / "fair_zoo" / "dots"  # the fair zoo's refits
+COMMITTED = sorted(DOTS_DIR.glob("*.json")) + sorted(FAIR_DOTS.glob("*.json"))
 
 
 def test_stickers_are_committed():
     assert COMMITTED, f"no committed stickers in {DOTS_DIR}"
 
 
-@pytest.mark.parametrize("path", COMMITTED, ids=[p.stem for p in COMMITTED])
+@pytest.mark.parametrize("path", COMMITTED, ids=[f"{p.parents[1].name}/{p.stem}" for p in COMMITTED])
 def test_committed_sticker_loads_and_beats_its_controls(path):
     dot = Dot.load(path)
     rec = dot.record
