@@ -27,7 +27,7 @@ from robustdrive.attacks.dot import (
     stale_reason,
     sticker_path,
 )
-from robustdrive.config import artifact_dirs
+from robustdrive.config import artifact_dirs, find_artifact
 from robustdrive.models.contract import FEATURE_KEYS
 
 
@@ -166,11 +166,7 @@ def summary_rows(paths: Sequence[str | Path] | None = None) -> list[dict[str, An
     the shipped ones, first match per file name): held-out objective of clean frames, the initial
     grid, random dots (mean of 5) and the fitted sticker, with fit time and staleness."""
     if not paths:
-        found: dict[str, Path] = {}
-        for d in artifact_dirs("dots"):
-            for p in sorted(d.glob("*.json")):
-                found.setdefault(p.name, p)
-        paths = [found[name] for name in sorted(found)]
+        paths = [find_artifact("dots", name) for name in sorted({p.name for d in artifact_dirs("dots") for p in d.glob("*.json")})]
     paths = [Path(p) for p in paths]
     rows = []
     for p in paths:

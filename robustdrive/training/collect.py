@@ -463,6 +463,12 @@ def _truncate(path: Path, frames: int, sensors: dict[str, Any]) -> None:
     write_npz(path, {k: v[:frames] for k, v in arrays.items()}, {**meta, "frames": frames, "complete": False})
 
 
+def _shard_speeds(path: Path) -> np.ndarray:
+    """The ego speeds of a shard's frames, m/s (only that member of the archive is read)."""
+    with np.load(path) as z:
+        return z["speed"]
+
+
 def _write_manifest(root: Path, cfg: CollectConfig, identity: dict[str, Any], chash: str,
                     taken: list[tuple[tuple[str, int], int]], known: dict[tuple[str, int], dict[str, Any]],
                     previous: dict[str, Any] | None, command: str | None, wall_s: float, collected: int,
@@ -482,7 +488,7 @@ def _write_manifest(root: Path, cfg: CollectConfig, identity: dict[str, Any], ch
         return previous
     total = sum(s["frames"] for s in shards)
     nbytes = sum(s["bytes"] for s in shards)
-    speed = np.concatenate([read_shard(root / s["file"])[0]["speed"] for s in shards]) if shards else np.zeros(0)
+    speed = np.concatenate([_shard_speeds(root / s["file"]) for s in shards]) if shards else np.zeros(0)
     before = previous["stats"] if previous else {"wall_s": 0.0, "frames_collected": 0}
     wall_s += before["wall_s"]
     collected += before["frames_collected"]
