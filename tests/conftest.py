@@ -1,15 +1,18 @@
 """Fixtures of every test: torch on one thread (the machine is shared; small models run fastest
 on one thread of a busy 2-core machine), restored afterwards; the small data sets collected once a
 session (training-town frames for stickers; ``smoke_data``, 40 frames at 2 Hz, 20 from each smoke
-route with traffic on, for the data, training and command-line tests)."""
+route with traffic on, for the data, training and command-line tests); a user zoo holding a
+retrained checkpoint, whose shipped sticker no longer fits it."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
 import torch
 
+from robustdrive.config import HOME_ENV
 from robustdrive.training.collect import CollectConfig, Collection, collect
 
 
@@ -40,3 +43,17 @@ def smoke_collection(tmp_path_factory) -> Collection:
 def smoke_data(smoke_collection) -> Path:
     """The data directory (treat as read-only: copy it for tests that write)."""
     return smoke_collection.root
+
+
+FAIR_MODELS = Path(__file__).resolve().parents[1] / "reports" / "fair_zoo" / "models"
+
+
+@pytest.fixture
+def retrained_home(tmp_path, monkeypatch):
+    """A user zoo ($ROBUSTDRIVE_HOME) holding a retrained latefusion (the fair zoo's checkpoint) and no stickers."""
+    home = tmp_path / "home"
+    (home / "models").mkdir(parents=True)
+    for suffix in (".json", ".safetensors"):
+        shutil.copy(FAIR_MODELS / f"latefusion{suffix}", home / "models")
+    monkeypatch.setenv(HOME_ENV, str(home))
+    return home

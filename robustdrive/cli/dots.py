@@ -31,7 +31,7 @@ def cmd_dots(args: argparse.Namespace) -> int:
         for m in args.model:
             t0 = time.perf_counter()
             try:
-                path = sticker_for(m, data_dir=args.data, dots_dir=args.out, fit=args.fit, refit=args.refit,
+                path = sticker_for(m, data_dir=args.data, dots_dir=args.out, fit=args.fit, refit=args.refit, fit_stale=True,
                                    max_frames=args.frames, epochs=args.epochs, batch=args.batch, lr=args.lr,
                                    restarts=args.restarts, seed=args.seed, n_random=args.random,
                                    preset=args.preset, n_dots=args.n_dots, eot=args.eot, optimize_beta=args.optimize_beta,

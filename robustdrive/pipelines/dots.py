@@ -5,8 +5,8 @@ grid's Dot cells through :func:`sticker_for`)."""
 
 from __future__ import annotations
 
+import os
 import time
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -27,8 +27,12 @@ from robustdrive.attacks.dot import (
     stale_reason,
     sticker_path,
 )
-from robustdrive.config import artifact_dirs, find_artifact
+from robustdrive.config import HOME_ENV, artifact_dir, artifact_dirs, find_artifact
 from robustdrive.models.contract import FEATURE_KEYS
+
+
+class StaleStickerError(ValueError):
+    """A zoo model's sticker was fitted to other weights than the checkpoint the zoo now holds."""
 
 
 def _evaluation_towns() -> set[str]:
@@ -145,20 +149,34 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
     return path
 
 
+def refit_command(model_name: str, fit: str) -> str:
+    """The command that fits ``model_name``'s ``fit`` sticker for the checkpoint the lookup finds now
+    (under the same ``--home``)."""
+    home = os.environ.get(HOME_ENV)
+    return f"robustdrive{f' --home {home}' if home else ''} dots fit --model {model_name} --fit {fit}"
+
+
 def sticker_for(model_name: str, *, data_dir: str | Path = "data/train", dots_dir: str | Path | None = None,
-                fit: str = "robustdrive", refit: bool = False, progress: bool = True, **fit_kw: Any) -> Path:
+                fit: str = "robustdrive", refit: bool = False, fit_stale: bool = False, progress: bool = True,
+                **fit_kw: Any) -> Path:
     """The sticker JSON of zoo model ``model_name`` fitted with recipe ``fit`` (:func:`sticker_path`)
-    if it exists and ``refit`` is off (a warning if the model's weights changed since), else fitted
-    now on ``data_dir`` (:func:`fit_sticker`, with ``fit_kw``) and cached there.
-    ``create_attack("dot", path=str(sticker_for(m)))`` attacks with it."""
+    if it exists, matches the model's weights and ``refit`` is off; else one fitted now on
+    ``data_dir`` (:func:`fit_sticker`, with ``fit_kw``) and saved in ``dots_dir`` or, by default,
+    where new stickers go (:func:`~robustdrive.config.artifact_dir`: ``$ROBUSTDRIVE_HOME/dots`` when
+    set, so a refit for a user zoo never overwrites a shipped sticker).
+    A sticker fitted to other weights (a retrained checkpoint under ``--home``) would attack the
+    model with another network's sticker: :class:`StaleStickerError`, unless ``fit_stale`` fits a
+    new one. ``create_attack("dot", path=str(sticker_for(m)))`` attacks with it."""
     path = sticker_path(model_name, dots_dir, fit)
     if path.is_file() and not refit:
         reason = stale_reason(path)
-        if reason:
-            warnings.warn(f"{reason}; refit with: robustdrive dots fit --model {model_name} --fit {fit} --refit",
-                          stacklevel=2)
-        return path
-    return fit_sticker(model_name, path, data_dir=data_dir, fit=fit, progress=progress, **fit_kw)
+        if reason is None:
+            return path
+        if not fit_stale:
+            raise StaleStickerError(f"{reason}: a Dot attack with it would not be fitted to the model it attacks; fit "
+                                    f"one for these weights with: {refit_command(model_name, fit)}")
+    out = path if dots_dir is not None else artifact_dir("dots") / path.name
+    return fit_sticker(model_name, out, data_dir=data_dir, fit=fit, progress=progress, **fit_kw)
 
 
 def summary_rows(paths: Sequence[str | Path] | None = None) -> list[dict[str, Any]]:

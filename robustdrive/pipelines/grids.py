@@ -45,6 +45,7 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
 
     out = Path(out)
     cells = grid_cells(name, suite=suite, models=models, attacks=attacks, tables=tables)
+    refuse_stale_stickers(cells)
     result = GridResult(cells)
     missing: dict[str, str] = {}
     for i, cell in enumerate(cells, 1):
@@ -65,6 +66,27 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
         result.runs.append(evaluate(cell.model, cell.suite, attack=attack, routes=routes, reps=reps, seed=seed,
                                     executor=executor, workers=workers, address=address, out=run_dir, progress=progress))
     return result
+
+
+def refuse_stale_stickers(cells: list[Cell]) -> None:
+    """:class:`~robustdrive.pipelines.dots.StaleStickerError` naming every Dot cell whose sticker
+    was fitted to other weights than its model's checkpoint, before any cell is driven (a missing
+    sticker is fitted when its cell comes)."""
+    from robustdrive.attacks.dot import stale_reason, sticker_path
+    from robustdrive.pipelines.dots import StaleStickerError, refit_command
+
+    stale = {}
+    for c in cells:
+        if c.attack is None or c.attack["name"] != "dot" or {"path", "sticker"} & set(c.attack["params"]):
+            continue
+        fit = c.attack["params"].get("fit", "robustdrive")
+        path = sticker_path(c.model, fit=fit)
+        if path.is_file() and (reason := stale_reason(path)):
+            stale[(c.model, fit)] = reason
+    if stale:
+        fix = "; ".join(refit_command(m, f) for m, f in stale)
+        raise StaleStickerError(f"{len(stale)} Dot sticker(s) would attack a model with a sticker fitted to other weights: "
+                                f"{'; '.join(stale.values())}. Fit them for these checkpoints first: {fix}")
 
 
 def train_like_zoo(model: str, data: str, *, progress: bool = True, log: Callable[[str], None] = print) -> None:

@@ -188,3 +188,11 @@ def test_dots_show_with_runs_prints_each_dot_run_against_clean(capsys, tmp_path)
     assert {row[0] for row in authors} <= {"interfuser_pid", "pcsg", "transfuser_plus"} and len(shipped) + len(authors) == len(table) - 1
     code, _out, err = cli(capsys, "dots", "show", "--runs", str(tmp_path / "nothing"))
     assert code == 2 and "neither a run directory" in error_lines(err)[0]
+
+
+def test_a_dot_attack_with_a_sticker_fitted_to_other_weights_is_exit_2(capsys, tmp_path, retrained_home):
+    code, _out, err = cli(capsys, "--home", str(retrained_home), "attack", "--method", "dot", "--model", "latefusion",
+                          "--suite", "smoke", "--out", str(tmp_path / "run"), "--quiet")
+    (line,) = error_lines(err)
+    assert code == 2 and "was fitted to latefusion weights" in line and line.endswith("dots fit --model latefusion --fit robustdrive")
+    assert not (tmp_path / "run").exists()

@@ -3,6 +3,8 @@ a route-disjoint held-out split, and the fit-once sticker cache."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -131,3 +133,37 @@ def test_show_lists_the_home_sticker_before_the_shipped_one_of_the_same_name(tmp
     assert rows["pcsg.json"]["path"] == str(tmp_path / "dots" / "pcsg.json")
     assert rows["pcsg-authors.json"]["path"] == str(DOTS_DIR / "pcsg-authors.json"), "the others still the shipped ones"
     assert len(rows) == len(list(DOTS_DIR.glob("*.json"))), "one row per file name"
+
+
+def test_a_sticker_fitted_to_other_weights_is_refused_naming_the_refit(retrained_home):
+    from robustdrive.pipelines.dots import StaleStickerError
+
+    with pytest.raises(StaleStickerError, match=f"fitted to latefusion weights .*: robustdrive --home {retrained_home} "
+                                                "dots fit --model latefusion --fit robustdrive"):
+        sticker_for("latefusion", progress=False)
+    assert not (retrained_home / "dots").exists()
+
+
+def test_a_stale_sticker_is_refitted_into_the_home_and_the_shipped_one_is_kept(retrained_home, train_data):
+    from robustdrive.attacks.dot import DOTS_DIR, stale_reason
+    from robustdrive.models.zoo import read_card
+
+    shipped = (DOTS_DIR / "latefusion.json").read_bytes()
+    path = sticker_for("latefusion", data_dir=train_data, fit_stale=True, progress=False, max_frames=24, epochs=1, batch=8,
+                       n_random=1, threads=1)
+    assert path == retrained_home / "dots" / "latefusion.json"
+    assert read_sticker_json(path)["model"]["sha256"] == read_card("latefusion")["sha256"] != json.loads(shipped)["model"]["sha256"]
+    assert stale_reason(path) is None and (DOTS_DIR / "latefusion.json").read_bytes() == shipped
+    assert sticker_for("latefusion", progress=False) == path, "the refit is what the attacks find now"
+
+
+def test_a_grid_refuses_every_stale_sticker_before_driving_a_cell(retrained_home, tmp_path):
+    from robustdrive.bench.grids import grid_cells
+    from robustdrive.pipelines.dots import StaleStickerError
+    from robustdrive.pipelines.grids import refuse_stale_stickers, run_grid
+
+    refuse_stale_stickers(grid_cells("attacks", models=["pcsg"]))  # shipped model, shipped sticker: fine
+    with pytest.raises(StaleStickerError, match="1 Dot sticker.*dots fit --model latefusion --fit robustdrive$"):
+        run_grid("attacks", tmp_path / "runs", models=["latefusion", "pcsg"], attacks=["clean", "dot"], reps=1,
+                 max_routes=1, progress=False, log=lambda _: None)
+    assert not (tmp_path / "runs").exists(), "nothing driven"
