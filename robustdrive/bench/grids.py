@@ -182,7 +182,7 @@ class CellStatus:
     run_dir: Path | None  # None while it cannot be named (no checkpoint or no sticker yet)
     done: int  # finished episodes among the planned ones
     planned: int  # routes x repetitions
-    note: str = ""  # why there is no run directory
+    note: str = ""  # why there is no run directory (no checkpoint, no sticker, a stale sticker)
 
 
 def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max_routes: int | None = None,
@@ -190,14 +190,19 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
                 attacks: list[str] | None = None, tables: list[str] | None = None) -> list[CellStatus]:
     """What :func:`run_grid` with the same arguments would find done in ``out``, cell by cell,
     without running, training or fitting anything."""
-    from robustdrive.attacks.dot import sticker_path
+    from robustdrive.attacks.dot import stale_reason, sticker_path
     from robustdrive.bench.store import read_run
     from robustdrive.models.zoo import read_card
+
+    class Stale(Exception):
+        pass
 
     def committed_sticker(model: str, fit: str) -> Path:
         path = sticker_path(model, fit=fit)
         if not path.is_file():
             raise FileNotFoundError(path)
+        if stale_reason(path):
+            raise Stale(f"stale sticker (bench refuses it; refit: robustdrive dots fit --model {model} --fit {fit})")
         return path
 
     out, status = Path(out), []
@@ -210,6 +215,9 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
             _, _, run_dir = cell_run(cell, out, seed, max_routes, committed_sticker)
         except FileNotFoundError:
             status.append(CellStatus(cell, None, 0, planned, "no sticker (bench fits it)"))
+            continue
+        except Stale as exc:
+            status.append(CellStatus(cell, None, 0, planned, str(exc)))
             continue
         done = 0
         if (run_dir / "episodes.jsonl").is_file():

@@ -89,3 +89,13 @@ def test_a_dot_cell_takes_the_runs_of_its_fit_recipe_only():
     fitted = {**plain, "fit": "authors"}
     assert cell_matches(authors, "pcsg", "long", "dot", fitted) and not cell_matches(shipped, "pcsg", "long", "dot", fitted)
     assert not cell_matches(shipped, "pcsg", "long", "random_dots", plain) and not cell_matches(shipped, "lav", "long", "dot", plain)
+
+
+def test_grid_status_names_a_stale_sticker_without_failing(retrained_home, tmp_path):
+    from robustdrive.bench.grids import grid_status
+
+    status = {(s.cell.model, s.cell.attack_name): s for s in grid_status("attacks", tmp_path, models=["latefusion", "pcsg"],
+                                                                          attacks=["dot"], reps=1)}
+    assert status["latefusion", "dot"].run_dir is None
+    assert status["latefusion", "dot"].note.startswith("stale sticker") and "--model latefusion" in status["latefusion", "dot"].note
+    assert status["pcsg", "dot"].run_dir is not None and status["pcsg", "dot"].note == ""

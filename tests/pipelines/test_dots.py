@@ -167,3 +167,4 @@ def test_a_grid_refuses_every_stale_sticker_before_driving_a_cell(retrained_home
         run_grid("attacks", tmp_path / "runs", models=["latefusion", "pcsg"], attacks=["clean", "dot"], reps=1,
                  max_routes=1, progress=False, log=lambda _: None)
     assert not (tmp_path / "runs").exists(), "nothing driven"
+
