@@ -4,8 +4,11 @@ what a gradient attack pays per frame) and the training step (forward + loss + b
 batch 32; also as samples/s) on random batches built to the data contract. Prints one JSON line
 per model. ``--lockstep N`` adds what batching the N routes of a grid cell in lockstep would pay
 per frame: the forward and the forward + input gradient at batch 1 and at batch N (ms per frame).
+``NAME@shipped`` builds NAME as its shipped card records it (preset, sensors, config) rather than
+as the registry builds it now, so a changed preset is timed against the shipped one in one run.
 
     python benchmarks/bench_models.py [--models pcsg,latefusion] [--preset cpu] [--threads 2] [--batch 32] [--lockstep 10]
+    python benchmarks/bench_models.py --models lav,lav@shipped --threads 1
 
 On a shared machine, compare figures taken in the same run only: the machine's load (printed)
 moves them a lot, and more threads than free cores is much slower than one thread.
@@ -25,7 +28,7 @@ import torch
 
 from robustdrive.attacks import create_attack
 from robustdrive.models import create_model
-from robustdrive.models.zoo import learned_models
+from robustdrive.models.zoo import learned_models, read_card
 
 
 def random_batch(model, b: int) -> dict[str, torch.Tensor]:
@@ -73,8 +76,19 @@ def lockstep(model, data: dict[str, torch.Tensor], n: int, repeats: int) -> dict
     return out
 
 
-def bench(name: str, preset: str, batch: int, steps: int) -> dict:
-    model = create_model(name, preset=preset)
+def build(spec: str, preset: str):
+    """The model of ``spec``: a registry name (built with ``preset``) or ``NAME@shipped``."""
+    name, _, variant = spec.partition("@")
+    if not variant:
+        return create_model(name, preset=preset)
+    card = read_card(name) if variant == "shipped" else None
+    if card is None:
+        raise SystemExit(f"{spec}: the only variant is NAME@shipped, for a model with a shipped card")
+    return create_model(name, preset=card["preset"], sensors=card["sensors"], **card["config"])
+
+
+def bench(spec: str, preset: str, batch: int, steps: int) -> dict:
+    model = build(spec, preset)
     data = random_batch(model, batch)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     train, train_cpu = [], []
@@ -101,7 +115,7 @@ def bench(name: str, preset: str, batch: int, steps: int) -> dict:
         attack.perturb(model, one, privileged)
         fgsm.append(time.perf_counter() - t)
     step_s = statistics.median(train[1:])
-    return {"model": name, "preset": preset, "parameters": model.num_parameters(), "batch": batch,
+    return {"model": spec, "preset": model.preset, "parameters": model.num_parameters(), "batch": batch,
             "train_step_s": round(step_s, 4), "train_step_cpu_s": round(statistics.median(train_cpu[1:]), 4),
             "train_samples_per_s": round(batch / step_s, 1), "forward_ms": round(1000 * statistics.median(fwd[1:]), 2),
             "fgsm_step_ms": round(1000 * statistics.median(fgsm[1:]), 2)}
@@ -121,7 +135,7 @@ def main() -> None:
     for name in a.models.split(","):
         r = bench(name, a.preset, a.batch, a.steps)
         if a.lockstep:
-            model = create_model(name, preset=a.preset).eval()
+            model = build(name, a.preset).eval()
             r.update(lockstep(model, random_batch(model, max(a.lockstep, 1)), a.lockstep, 2 * a.steps))
         r.update(threads=a.threads, load_avg_1min=round(os.getloadavg()[0], 2))
         print(json.dumps(r), flush=True)

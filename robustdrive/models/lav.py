@@ -8,7 +8,7 @@ bins, so each cell of each bin looks up the camera's class probabilities at the 
 cell's centre, at the bin's height (``paint_heights_m``), projects through the camera of the
 policy's SensorConfig (pinhole, mount and pitch as the renderer's), weighted by the bin's return
 count; cells outside the image get nothing. A BEV network over [LiDAR, painted semantics] gives a
-metric feature map (1 m cells at the ``cpu`` preset) with LAV's detection heads (vehicle and
+metric feature map (2 m cells at the ``cpu`` preset, 1 m at ``paper``) with LAV's detection heads (vehicle and
 pedestrian centre heatmaps, box size, orientation cos/sin) and a BEV semantic head.
 
 Motion planning, the family's identity. Rotated crops of the feature map, one around the ego and one
@@ -69,13 +69,14 @@ class LAVConfig:
     """LAV-like policy; the defaults are the ``cpu`` preset."""
 
     camera_encoder: str = "lite"  # camera backbone: "lite" or resnet18/34/50 (LAV: ERFNet + ResNet-18)
-    lite_widths: tuple[int, int, int, int] = (16, 32, 64, 128)  # ResNet-lite stage widths
-    seg_channels: int = 16  # width of the camera semantics decoder
+    lite_widths: tuple[int, int, int, int] = (8, 32, 64, 128)  # ResNet-lite stage widths
+    seg_channels: int = 8  # width of the camera semantics decoder
     seg_downsample: int = 2  # camera semantics at sensor size / this
     paint_heights_m: tuple[float, float] = (0.0, 0.8)  # height looked up in the camera for LiDAR bin 0 and 1, m
-    bev_widths: tuple[int, int] = (32, 64)  # BEV network stage widths (strides 2 and 4)
-    bev_channels: int = 64  # feature map channels (stride 2; LAV 192)
-    head_channels: int = 32  # width of the shared 3x3 trunk of the detection and BEV semantic heads
+    bev_widths: tuple[int, int] = (16, 64)  # BEV network stage widths (the feature map's stride and twice it)
+    bev_stride: int = 4  # BEV pixels per feature-map cell, 2 or 4 (4: 2 m cells of the 0.5 m BEV, 16 x 16)
+    bev_channels: int = 48  # feature map channels (LAV 192)
+    head_channels: int = 16  # width of the shared 3x3 trunk of the detection and BEV semantic heads
     crop_forward_m: float = 20.0  # ROI window ahead of an agent, m (LAV: a 48 m window)
     crop_back_m: float = 4.0  # ... behind it, m
     crop_half_width_m: float = 12.0  # ... to each side, m
@@ -87,7 +88,7 @@ class LAVConfig:
     plan_iters: int = 2  # refinement iterations (LAV 5)
     other_range_m: float = 15.0  # other vehicles farther than this are not planner labels, m (LAV 15)
     max_detections: int = 8  # detected vehicles forecast at test time (LAV 20)
-    det_pool: int = 3  # max-pool window of the peak extraction, cells (LAV 7 px at 4 px/m)
+    det_pool: int = 3  # max-pool window of the peak extraction, cells (LAV 7 px at 4 px/m, here 6 m at 2 m cells)
     det_score: float = 0.2  # detection score threshold (LAV 0.2)
     det_min_range_m: float = 2.0  # peaks closer than this to the ego centre are the ego itself, m
     w_plan: float = 1.0  # loss weights
@@ -102,9 +103,9 @@ class LAVConfig:
     controller: LAVControllerConfig = field(default_factory=LAVControllerConfig)
 
 
-PAPER = {"camera_encoder": "resnet18", "seg_channels": 64, "seg_downsample": 2, "bev_widths": (64, 128), "bev_channels": 192, "head_channels": 128,
-         "crop_cells": 24, "crop_channels": 64, "embed_dim": 512, "plan_hidden": 512, "plan_iters": 5, "max_detections": 20,
-         "det_pool": 7}
+PAPER = {"camera_encoder": "resnet18", "seg_channels": 64, "seg_downsample": 2, "bev_widths": (64, 128), "bev_stride": 2,
+         "bev_channels": 192, "head_channels": 128, "crop_cells": 24, "crop_channels": 64, "embed_dim": 512, "plan_hidden": 512,
+         "plan_iters": 5, "max_detections": 20, "det_pool": 7}
 PAPER_SENSORS = SensorConfig(camera_height_px=288, camera_width_px=768, camera_fov_deg=120.0, bev_height_px=256, bev_width_px=256)
 # LAV: three 256 x 288 front cameras at yaw 0 and +-60 deg stitched (here one 120-degree camera of that size), a BEV at 8 px/m
 
@@ -134,14 +135,17 @@ def paint_grid(sensors: SensorConfig, height_m: float) -> Tensor:
 
 
 class BEVNet(nn.Module):
-    """[LiDAR, painted semantics] -> a feature map at stride 2: a stride-2 stem and block, a
-    stride-2 block, upsampled and concatenated back (LAV's multi-stride PointPillars CNN, scaled)."""
+    """[LiDAR, painted semantics] -> a feature map at ``stride`` (2 or 4): a stride-2 stem, a block
+    (stride ``stride / 2``), a stride-2 block upsampled and concatenated back (LAV's multi-stride
+    PointPillars CNN, scaled)."""
 
-    def __init__(self, in_channels: int, widths: tuple[int, int], out_channels: int):
+    def __init__(self, in_channels: int, widths: tuple[int, int], out_channels: int, stride: int = 2):
         super().__init__()
+        if stride not in (2, 4):
+            raise ValueError(f"BEV feature stride must be 2 or 4, got {stride}")
         a, b = widths
         self.stem = nn.Sequential(nn.Conv2d(in_channels, a, 3, 2, 1, bias=False), nn.BatchNorm2d(a), nn.ReLU(inplace=True))
-        self.block1 = BasicBlock(a, a)
+        self.block1 = BasicBlock(a, a, stride=stride // 2)
         self.block2 = BasicBlock(a, b, stride=2)
         self.fuse = nn.Sequential(nn.Conv2d(a + b, out_channels, 1, bias=False), nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))
 
@@ -221,7 +225,7 @@ class LAV(DrivingPolicy):
                                      n_up=max(0, round(math.log2(stage3_stride / ds))))
         self.brake_head = MLP([self.camera.out_channels, 64, 1])
         self.register_buffer("paint", torch.stack([paint_grid(sensors, h) for h in cfg.paint_heights_m]), persistent=False)
-        self.bev = BEVNet(2 + 2 * N_SEG_CLASSES, cfg.bev_widths, cfg.bev_channels)
+        self.bev = BEVNet(2 + 2 * N_SEG_CLASSES, cfg.bev_widths, cfg.bev_channels, cfg.bev_stride)
         c = cfg.bev_channels
         self.bev_heads = ConvHead(c, cfg.head_channels, sum(BEV_HEADS.values()))  # one 3x3 trunk, a 1x1 per output
         with torch.no_grad():
@@ -262,12 +266,13 @@ class LAV(DrivingPolicy):
         c = bev.shape[1]
         return out.view(b, c, n, cs, cs).transpose(1, 2).reshape(b * n, c, cs, cs)
 
-    def cast_agents(self, bev: Tensor, xy: Tensor, yaw: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """The shared planner on agents at ``xy`` (B, N, 2), ``yaw`` (B, N) of the feature map ``bev``
-        (the ``bev_features`` output): embeddings (B, N, E), casts in each agent's own frame
-        (B, N, K, T, 2) and command logits (B, N, K)."""
+    def cast_agents(self, crop_map: Tensor, xy: Tensor, yaw: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The shared planner on agents at ``xy`` (B, N, 2), ``yaw`` (B, N) of ``crop_map`` (the
+        ``crop_features`` output: the feature map through ``crop_reduce``, computed once for the ego
+        and every other agent): embeddings (B, N, E), casts in each agent's own frame (B, N, K, T, 2)
+        and command logits (B, N, K)."""
         b, n = yaw.shape
-        e = self.crop_net(self.crops(self.crop_reduce(bev), xy, yaw))
+        e = self.crop_net(self.crops(crop_map, xy, yaw))
         casts, logits = self.cast(e)
         return e.view(b, n, e.shape[-1]), casts.view(b, n, *casts.shape[1:]), logits.view(b, n, logits.shape[-1])
 
@@ -297,18 +302,19 @@ class LAV(DrivingPolicy):
         heatmap, orientation = maps["heatmap"], maps["orientation"]
         b = bev.shape[0]
         zero = bev.new_zeros(b, 1)
-        ego_e, ego_cast, ego_logits = self.cast_agents(bev, bev.new_zeros(b, 1, 2), zero)
+        crop_map = self.crop_reduce(bev)
+        ego_e, ego_cast, ego_logits = self.cast_agents(crop_map, bev.new_zeros(b, 1, 2), zero)
         command = feats["command"].float()
         cast_at_command = (ego_cast[:, 0] * command[:, :, None, None]).sum(dim=1)
         plans = self.plan_head(ego_e[:, 0], cast_at_command, feats["target_point"].float(), cfg.plan_iters)
         out = {"waypoints": plans[-1], "p_brake": p_brake}
         if not self.training:  # the controller's forecasts of the detected vehicles (training crops the labelled boxes)
             det = self.detect(heatmap.detach(), orientation.detach())
-            _e, det_cast, det_logits = self.cast_agents(bev, det[..., 1:3], det[..., 3])
+            _e, det_cast, det_logits = self.cast_agents(crop_map, det[..., 1:3], det[..., 3])
             out.update({"detections": det, "forecast": rotate(det_cast, det[..., 3, None]) + det[..., None, None, 1:3],
                         "forecast_p": torch.sigmoid(det_logits)})
         if aux:
-            out.update({"seg_front": seg, "bev_features": bev, **maps, "ego_cast": ego_cast[:, 0],
+            out.update({"seg_front": seg, "crop_features": crop_map, **maps, "ego_cast": ego_cast[:, 0],
                         "ego_command_logits": ego_logits[:, 0], "plans": torch.stack(plans, dim=1)})
         return out
 
@@ -349,7 +355,7 @@ class LAV(DrivingPolicy):
         cast_at_command = (out["ego_cast"] * command[:, :, None, None]).sum(dim=1)
         terms["cast"] = cfg.w_cast * L.waypoint_l1(cast_at_command, gt)
         boxes, futures, valid = self.other_vehicles(batch)
-        _e, casts, logits = self.cast_agents(out["bev_features"], boxes[..., 1:3], boxes[..., 3])
+        _e, casts, logits = self.cast_agents(out["crop_features"], boxes[..., 1:3], boxes[..., 3])
         other, other_cmd, _w = self.other_vehicle_loss(casts, logits, boxes, futures, valid)
         terms["other"] = cfg.w_other * other
         ego_cmd = F.binary_cross_entropy_with_logits(out["ego_command_logits"], command)
@@ -386,7 +392,7 @@ class LAV(DrivingPolicy):
         """Open-loop quality of the parts LAV adds: ``other_min_ade_m`` (the best branch's mean
         error on the other vehicles' futures, m), ``brake_accuracy`` of the brake classifier."""
         boxes, futures, valid = self.other_vehicles(batch)
-        _e, casts, _l = self.cast_agents(out["bev_features"], boxes[..., 1:3], boxes[..., 3])
+        _e, casts, _l = self.cast_agents(out["crop_features"], boxes[..., 1:3], boxes[..., 3])
         local = rotate(futures - boxes[..., None, 1:3], -boxes[..., 3])
         ade = (casts - local[:, :, None]).norm(dim=-1).mean(dim=-1).min(dim=-1).values
         brake_ok = ((out["p_brake"] > self.config.controller.brake_prob).float() == self.brake_target(batch)).float()
