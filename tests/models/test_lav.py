@@ -43,6 +43,18 @@ def test_both_presets_run_forward_and_backward_with_the_contract_shapes(preset, 
     assert all(torch.equal(drive[k], full[k]) for k in drive)
     if preset == "paper":
         assert model.sensors.camera_width_px == 768 and model.sensors.bev_height_px == 256 and model.config.plan_iters == 5
+    cell_m = model.sensors.bev_forward_m / full["heatmap"].shape[-2]  # the detection grid: 2 m cells on cpu, 0.25 m on paper
+    assert full["heatmap"].shape[-2:] == full["crop_features"].shape[-2:] == full["seg_bev"].shape[-2:]
+    assert cell_m == {"cpu": 2.0, "paper": 0.25}[preset]
+
+
+def test_the_bev_network_takes_stride_2_or_4_only():
+    from robustdrive.models.lav import BEVNet
+
+    assert BEVNet(10, (8, 16), 16, stride=2)(torch.zeros(1, 10, 64, 64)).shape == (1, 16, 32, 32)
+    assert BEVNet(10, (8, 16), 16, stride=4)(torch.zeros(1, 10, 64, 64)).shape == (1, 16, 16, 16)
+    with pytest.raises(ValueError, match="stride must be 2 or 4, got 8"):
+        BEVNet(10, (8, 16), 16, stride=8)
 
 
 def test_the_all_vehicle_loss_takes_the_best_branch_of_each_vehicle_in_its_own_frame():
