@@ -190,19 +190,16 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
                 attacks: list[str] | None = None, tables: list[str] | None = None) -> list[CellStatus]:
     """What :func:`run_grid` with the same arguments would find done in ``out``, cell by cell,
     without running, training or fitting anything."""
-    from robustdrive.attacks.dot import stale_reason, sticker_path
+    from robustdrive.attacks.dot import StaleStickerError, stale_error, sticker_path
     from robustdrive.bench.store import read_run
     from robustdrive.models.zoo import read_card
-
-    class Stale(Exception):
-        pass
 
     def committed_sticker(model: str, fit: str) -> Path:
         path = sticker_path(model, fit=fit)
         if not path.is_file():
             raise FileNotFoundError(path)
-        if stale_reason(path):
-            raise Stale(f"stale sticker (bench refuses it; refit: robustdrive dots fit --model {model} --fit {fit})")
+        if err := stale_error(path, model, fit):
+            raise err
         return path
 
     out, status = Path(out), []
@@ -216,8 +213,8 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
         except FileNotFoundError:
             status.append(CellStatus(cell, None, 0, planned, "no sticker (bench fits it)"))
             continue
-        except Stale as exc:
-            status.append(CellStatus(cell, None, 0, planned, str(exc)))
+        except StaleStickerError as exc:
+            status.append(CellStatus(cell, None, 0, planned, f"stale sticker (bench refuses it; refit: {exc.refit})"))
             continue
         done = 0
         if (run_dir / "episodes.jsonl").is_file():

@@ -5,7 +5,6 @@ grid's Dot cells through :func:`sticker_for`)."""
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,15 +23,12 @@ from robustdrive.attacks.dot import (
     compare,
     model_info,
     read_sticker_json,
+    stale_error,
     stale_reason,
     sticker_path,
 )
-from robustdrive.config import HOME_ENV, artifact_dir, artifact_dirs, find_artifact
+from robustdrive.config import artifact_dir, artifact_dirs, find_artifact
 from robustdrive.models.contract import FEATURE_KEYS
-
-
-class StaleStickerError(ValueError):
-    """A zoo model's sticker was fitted to other weights than the checkpoint the zoo now holds."""
 
 
 def _evaluation_towns() -> set[str]:
@@ -149,13 +145,6 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
     return path
 
 
-def refit_command(model_name: str, fit: str) -> str:
-    """The command that fits ``model_name``'s ``fit`` sticker for the checkpoint the lookup finds now
-    (under the same ``--home``)."""
-    home = os.environ.get(HOME_ENV)
-    return f"robustdrive{f' --home {home}' if home else ''} dots fit --model {model_name} --fit {fit}"
-
-
 def sticker_for(model_name: str, *, data_dir: str | Path = "data/train", dots_dir: str | Path | None = None,
                 fit: str = "robustdrive", refit: bool = False, fit_stale: bool = False, progress: bool = True,
                 **fit_kw: Any) -> Path:
@@ -169,12 +158,11 @@ def sticker_for(model_name: str, *, data_dir: str | Path = "data/train", dots_di
     new one. ``create_attack("dot", path=str(sticker_for(m)))`` attacks with it."""
     path = sticker_path(model_name, dots_dir, fit)
     if path.is_file() and not refit:
-        reason = stale_reason(path)
-        if reason is None:
+        err = stale_error(path, model_name, fit)
+        if err is None:
             return path
         if not fit_stale:
-            raise StaleStickerError(f"{reason}: a Dot attack with it would not be fitted to the model it attacks; fit "
-                                    f"one for these weights with: {refit_command(model_name, fit)}")
+            raise err
     out = path if dots_dir is not None else artifact_dir("dots") / path.name
     return fit_sticker(model_name, out, data_dir=data_dir, fit=fit, progress=progress, **fit_kw)
 

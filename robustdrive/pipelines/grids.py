@@ -69,24 +69,18 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
 
 
 def refuse_stale_stickers(cells: list[Cell]) -> None:
-    """:class:`~robustdrive.pipelines.dots.StaleStickerError` naming every Dot cell whose sticker
-    was fitted to other weights than its model's checkpoint, before any cell is driven (a missing
-    sticker is fitted when its cell comes)."""
-    from robustdrive.attacks.dot import stale_reason, sticker_path
-    from robustdrive.pipelines.dots import StaleStickerError, refit_command
+    """:class:`~robustdrive.attacks.dot.StaleStickerError` naming every Dot sticker of ``cells`` fitted
+    to other weights than its model's checkpoint, before any cell is driven (a missing sticker is
+    fitted when its cell comes)."""
+    from robustdrive.attacks.dot import StaleStickerError, stale_error, sticker_path
 
-    stale = {}
-    for c in cells:
-        if c.attack is None or c.attack["name"] != "dot" or {"path", "sticker"} & set(c.attack["params"]):
-            continue
-        fit = c.attack["params"].get("fit", "robustdrive")
-        path = sticker_path(c.model, fit=fit)
-        if path.is_file() and (reason := stale_reason(path)):
-            stale[(c.model, fit)] = reason
+    recipes = {(c.model, c.attack["params"].get("fit", "robustdrive")) for c in cells
+               if c.attack is not None and c.attack["name"] == "dot" and not {"path", "sticker"} & set(c.attack["params"])}
+    stale = [err for m, fit in sorted(recipes) if (p := sticker_path(m, fit=fit)).is_file() and (err := stale_error(p, m, fit))]
     if stale:
-        fix = "; ".join(refit_command(m, f) for m, f in stale)
+        reason, refit = "; ".join(e.reason for e in stale), "; ".join(e.refit for e in stale)
         raise StaleStickerError(f"{len(stale)} Dot sticker(s) would attack a model with a sticker fitted to other weights: "
-                                f"{'; '.join(stale.values())}. Fit them for these checkpoints first: {fix}")
+                                f"{reason}. Fit them for these checkpoints first: {refit}", reason, refit)
 
 
 def train_like_zoo(model: str, data: str, *, progress: bool = True, log: Callable[[str], None] = print) -> None:

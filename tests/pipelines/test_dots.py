@@ -136,7 +136,7 @@ def test_show_lists_the_home_sticker_before_the_shipped_one_of_the_same_name(tmp
 
 
 def test_a_sticker_fitted_to_other_weights_is_refused_naming_the_refit(retrained_home):
-    from robustdrive.pipelines.dots import StaleStickerError
+    from robustdrive.attacks.dot import StaleStickerError
 
     with pytest.raises(StaleStickerError, match=f"fitted to latefusion weights .*: robustdrive --home {retrained_home} "
                                                 "dots fit --model latefusion --fit robustdrive"):
@@ -158,8 +158,8 @@ def test_a_stale_sticker_is_refitted_into_the_home_and_the_shipped_one_is_kept(r
 
 
 def test_a_grid_refuses_every_stale_sticker_before_driving_a_cell(retrained_home, tmp_path):
+    from robustdrive.attacks.dot import StaleStickerError
     from robustdrive.bench.grids import grid_cells
-    from robustdrive.pipelines.dots import StaleStickerError
     from robustdrive.pipelines.grids import refuse_stale_stickers, run_grid
 
     refuse_stale_stickers(grid_cells("attacks", models=["pcsg"]))  # shipped model, shipped sticker: fine

@@ -54,8 +54,10 @@ from robustdrive.attacks.dot.attack import (
 from robustdrive.attacks.dot.files import (
     DOTS_DIR,
     FORMAT,
+    StaleStickerError,
     model_info,
     read_sticker_json,
+    stale_error,
     stale_reason,
     sticker_path,
 )
@@ -113,5 +115,5 @@ __all__ = [
     "PARAM_NAMES", "PCSG_ALPHA_MAX", "PRESETS", "REFERENCE_ROWS", "R_MAX_REF_PX", "R_MIN_PX", "RandomDots",
     "RandomDotsConfig", "Sticker", "as_frames", "blend", "blend_masks", "compare", "dot_bounds", "dot_masks",
     "fit_dots", "fit_objective", "gaussian_blur_masks", "held_out_objective", "model_info", "plot_curve",
-    "plot_preview", "read_sticker_json", "stale_reason", "sticker_path",
+    "plot_preview", "read_sticker_json", "StaleStickerError", "stale_error", "stale_reason", "sticker_path",
 ]

@@ -5,11 +5,12 @@ artifact lookup of :mod:`robustdrive.config`) and whether one still matches its 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
 from robustdrive.attacks.dot.fit import FIT_PRESETS
-from robustdrive.config import find_artifact, shipped_dirs
+from robustdrive.config import HOME_ENV, find_artifact, shipped_dirs
 
 FORMAT = 1  # layout of the sticker JSON
 # the committed stickers of the zoo models: the installed package's robustdrive/dots, else the checkout's attacks/dots
@@ -53,6 +54,27 @@ def stale_reason(path: str | Path) -> str | None:
         return None
     return (f"{path} was fitted to {model['name']} weights {str(model.get('sha256'))[:12]}, the zoo now holds "
             f"{str(card.get('sha256'))[:12]}")
+
+
+class StaleStickerError(ValueError):
+    """A zoo model's sticker was fitted to other weights than the checkpoint the lookup finds now:
+    ``reason`` says which, ``refit`` is the command that fits one for them."""
+
+    def __init__(self, message: str, reason: str, refit: str):
+        super().__init__(message)
+        self.reason, self.refit = reason, refit
+
+
+def stale_error(path: str | Path, model_name: str, fit: str) -> StaleStickerError | None:
+    """The :class:`StaleStickerError` of the sticker at ``path`` (``model_name``'s, recipe ``fit``),
+    naming the refit under the same ``--home``; None while it matches the model's weights."""
+    reason = stale_reason(path)
+    if reason is None:
+        return None
+    home = os.environ.get(HOME_ENV)
+    refit = f"robustdrive{f' --home {home}' if home else ''} dots fit --model {model_name} --fit {fit}"
+    return StaleStickerError(f"{reason}: a Dot attack with it would not be fitted to the model it attacks; fit one "
+                             f"for these weights with: {refit}", reason, refit)
 
 
 def sticker_path(model_name: str, dots_dir: str | Path | None = None, fit: str = "robustdrive") -> Path:
