@@ -47,11 +47,17 @@ def _write_route_xml(names: list[str], out: Path) -> int:
     return EXIT_OK
 
 
-def _zoo_lookup() -> str:
-    """Where the zoo's checkpoints are read from, for ``robustdrive zoo``."""
+def _zoo_lookup(rows: list[dict]) -> str:
+    """Where the zoo's checkpoints are read from, for ``robustdrive zoo`` (numbered as the table's
+    ``from`` column when the rows come from more than one)."""
     from robustdrive.config import artifact_dirs
+    from robustdrive.models.zoo_table import zoo_sources
 
-    dirs = ", ".join(map(str, artifact_dirs("models"))) or "nowhere (no zoo shipped with this install)"
+    sources = zoo_sources(rows)
+    if len(sources) > 1:
+        dirs = ", ".join(f"{i} {d}" for i, d in enumerate(sources, 1))
+    else:
+        dirs = ", ".join(map(str, artifact_dirs("models"))) or "nowhere (no zoo shipped with this install)"
     return f"checkpoints from: {dirs} (first match wins; --home DIR or ${HOME_ENV}=DIR looks in DIR/models and DIR/dots first)"
 
 
@@ -62,7 +68,7 @@ def cmd_zoo(args: argparse.Namespace) -> int:
         writable_file(args.markdown, "--markdown")
     rows = zoo_rows()
     print(format_zoo(rows))
-    print(_zoo_lookup())
+    print(_zoo_lookup(rows))
     if args.markdown:
         Path(args.markdown).write_text(format_zoo(rows, markdown=True) + "\n")
         print(f"wrote {args.markdown}")

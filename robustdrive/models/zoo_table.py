@@ -5,19 +5,23 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 from typing import Any
 
+from robustdrive.config import artifact_dirs
 from robustdrive.models._registry import list_models
 from robustdrive.models._zoo import SHARED_WEIGHTS, checkpoint_paths, read_card, require_own_checkpoint, write_card
 
 
 def zoo_rows() -> list[dict[str, Any]]:
-    """Parameters, training and validation figures, and clean closed-loop scores per model."""
+    """Parameters, training and validation figures, clean closed-loop scores and the zoo directory
+    (``dir``: where its card was found, first match of :func:`~robustdrive.config.artifact_dirs`) per model."""
     rows = []
     for name in list_models():
         card = None if name == "expert" else read_card(name)
         row: dict[str, Any] = {"model": name, "trained": card is not None or name == "expert"}
         if card:
+            row["dir"] = checkpoint_paths(name)[1].parent
             val = card.get("validation") or {}
             train = card.get("training") or {}
             row.update({"params_m": card.get("parameters", 0) / 1e6, "epochs": train.get("epochs"), "train_min": (train.get("time_s") or 0) / 60,
@@ -28,8 +32,11 @@ def zoo_rows() -> list[dict[str, Any]]:
 
 
 def format_zoo(rows: list[dict[str, Any]], markdown: bool = False) -> str:
-    """The rows as an aligned text table or a Markdown table."""
+    """The rows as an aligned text table or a Markdown table. When the checkpoints come from more
+    than one zoo directory (a ``--home`` beside the shipped zoo), a last column numbers each row's
+    directory in the order they are searched (1 first, as :func:`zoo_sources` lists them)."""
     head = ["model", "params (M)", "epochs", "train (min)", "frames", "val ADE (m)", "val FDE (m)", "clean DS", "RC", "IS", "suite x reps"]
+    sources = zoo_sources(rows)
 
     def cells(r: dict[str, Any]) -> list[str]:
         if r["model"] == "expert":
@@ -48,10 +55,19 @@ def format_zoo(rows: list[dict[str, Any]], markdown: bool = False) -> str:
                 f"{cl['suite']} x {cl['reps']}" if cl else "-"]
 
     table = [cells(r) for r in rows]
+    if len(sources) > 1:
+        head.append("from")
+        table = [[*c, str(sources.index(r["dir"]) + 1) if "dir" in r else ""] for c, r in zip(table, rows)]
     if markdown:
         return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(c) + " |" for c in table])
     widths = [max(len(x) for x in col) for col in zip(head, *table)]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in [head, *table])
+
+
+def zoo_sources(rows: list[dict[str, Any]]) -> list[Path]:
+    """The zoo directories the rows' checkpoints come from, in the order they are searched."""
+    used = {r["dir"] for r in rows if "dir" in r}
+    return [d for d in artifact_dirs("models") if d in used] + sorted(used - set(artifact_dirs("models")))
 
 
 def record_closed_loop(name: str, summary_row: dict[str, Any], command: str) -> None:

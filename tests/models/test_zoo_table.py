@@ -29,3 +29,21 @@ def test_zoo_rows_read_cards_and_record_closed_loop(tmp_path, monkeypatch):
     line = next(x for x in format_zoo(zoo_rows(), markdown=True).splitlines() if x.startswith("| latefusion "))
     assert "| 61.5 | 80.0 | 0.700 | long x 1 |" in line, "one repetition has no spread to show"
     assert any(x.startswith("| pcsg | not trained") for x in md)
+
+
+def test_zoo_table_numbers_each_checkpoints_directory_when_a_home_is_searched(retrained_home):
+    from robustdrive.config import shipped_dirs
+
+    rows = zoo_rows()
+    by_name = {r["model"]: r for r in rows}
+    assert by_name["latefusion"]["dir"] == retrained_home / "models"
+    assert by_name["pcsg"]["dir"] == shipped_dirs("models")[0]
+    lines = format_zoo(rows).splitlines()
+    assert lines[0].split()[-1] == "from"
+    assert next(x for x in lines if x.startswith("latefusion ")).split()[-1] == "1"
+    assert next(x for x in lines if x.startswith("pcsg ")).split()[-1] == "2"
+    assert next(x for x in lines if x.startswith("expert ")).split()[-1] == "privileged", "the expert has no checkpoint"
+
+
+def test_zoo_table_has_no_directory_column_for_one_zoo():
+    assert "from" not in format_zoo(zoo_rows()).splitlines()[0].split()
