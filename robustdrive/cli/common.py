@@ -87,14 +87,23 @@ def writable_dir(path: str | Path, what: str) -> Path:
 
 
 def writable_file(path: str, flag: str, suffixes: tuple[str, ...] = ()) -> Path:
-    """``path`` as a file this process can write (its directory as :func:`writable_dir`), with one
-    of ``suffixes`` when given; checked before the work that makes it."""
+    """``path`` as a file this process can write (its directory as :func:`writable_dir`, which may
+    not exist yet: write it with :func:`write_file`), with one of ``suffixes`` when given; checked
+    before the work that makes it."""
     p = Path(path)
     if suffixes and p.suffix.lower() not in suffixes:
         raise UsageError(f"{flag} must end in {' or '.join(suffixes)}, got {path!r}")
     if p.is_dir():
         raise UsageError(f"{flag} {path} is a directory; name a file")
     writable_dir(p.parent, f"{flag} {path}")
+    return p
+
+
+def write_file(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` (checked by :func:`writable_file`), creating its directories."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(text)
     return p
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from robustdrive.cli.common import EXIT_OK, UsageError, suite_named, writable_file
+from robustdrive.cli.common import EXIT_OK, UsageError, suite_named, writable_file, write_file
 from robustdrive.config import HOME_ENV
 
 
@@ -70,7 +70,7 @@ def cmd_zoo(args: argparse.Namespace) -> int:
     print(format_zoo(rows))
     print(_zoo_lookup(rows))
     if args.markdown:
-        Path(args.markdown).write_text(format_zoo(rows, markdown=True) + "\n")
+        write_file(args.markdown, format_zoo(rows, markdown=True) + "\n")
         print(f"wrote {args.markdown}")
     return EXIT_OK
 

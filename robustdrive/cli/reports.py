@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from robustdrive import __version__
-from robustdrive.cli.common import EXIT_OK, UsageError, run_dirs_in, run_dirs_of, writable_dir, writable_file
+from robustdrive.cli.common import EXIT_OK, UsageError, run_dirs_in, run_dirs_of, writable_dir, writable_file, write_file
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -54,7 +54,7 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
         raise UsageError("no attacked model with its clean run beside it in the inputs: nothing to rank")
     text = leaderboard(cards, command=shlex.join(["robustdrive", "leaderboard", *args.inputs]) + (f" --cards {shlex.quote(args.cards)}" if args.cards else ""))
     if args.out:
-        Path(args.out).write_text(text)
+        write_file(args.out, text)
         print(f"wrote {args.out}")
     else:
         print(text, end="")

@@ -85,6 +85,18 @@ def test_an_unusable_output_path_is_one_line_exit_2_and_nothing_written(capsys, 
     assert tree(tmp_path) == before, "nothing is driven or written"
 
 
+@pytest.mark.parametrize("argv", [
+    lambda out: ["zoo", "--markdown", f"{out}/zoo.md"],
+    lambda out: ["leaderboard", str(COMMITTED_RUN.parent), "--out", f"{out}/leaderboard.md"],
+], ids=["zoo --markdown", "leaderboard --out"])
+def test_a_file_output_goes_into_directories_not_there_yet(capsys, tmp_path, argv):
+    out = tmp_path / "not" / "there"
+    code, _out, err = cli(capsys, *argv(str(out)))
+    assert code == 0, err
+    (written,) = out.iterdir()
+    assert written.name == Path(argv(str(out))[-1]).name and "|" in written.read_text(), "a Markdown table"
+
+
 def test_render_refuses_a_directory_or_a_wrong_extension_before_driving(capsys, tmp_path):
     (tmp_path / "video.mp4").mkdir()
     for out, says in ((tmp_path / "video.mp4", "is a directory; name a file"), (tmp_path / "video.avi", "--out must end in .mp4 or .gif")):
