@@ -145,11 +145,10 @@ def evaluate(model: str, suite: str = "long", *, attack: Any = None, routes: lis
     Bad input raises ValueError naming the valid choices.
     """
     from robustdrive.attacks import Attack, create_attack
-    from robustdrive.models import is_model, list_models, load_model
+    from robustdrive.models import list_models, load_model, require_model
     from robustdrive.sim.routes import load_suite
 
-    if not is_model(model):
-        raise ValueError(f"unknown model {model!r}; valid models: {', '.join(list_models())} (or a .safetensors path)")
+    require_model(model)
     policy = load_model(model)  # fail here, once, on a missing or corrupt checkpoint rather than in every worker
     if isinstance(attack, Mapping):
         attack = create_attack(attack["name"], attack.get("params") or {})

@@ -125,6 +125,18 @@ def run_dirs_of(paths: list[str]) -> list[Path]:
     return found
 
 
+def model_named(name: str, paths: bool = True) -> str:
+    """``name`` if it names a model (registered, or with ``paths`` a ``.safetensors`` checkpoint), else a
+    UsageError listing them."""
+    from robustdrive.models import require_model
+
+    try:
+        require_model(name, paths)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return name
+
+
 def suite_named(name: str):
     from robustdrive.sim.routes import load_suite
 

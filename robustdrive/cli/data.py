@@ -14,6 +14,7 @@ from robustdrive.cli.common import (
     command_line,
     executor_args,
     exit_status,
+    model_named,
     non_negative_int,
     positive_int,
     positive_ints,
@@ -75,11 +76,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from robustdrive.models import is_model, list_models
     from robustdrive.training.trainer import TrainConfig, train
 
-    if not is_model(args.model):
-        raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
+    model_named(args.model, paths=False)
     writable_dir(args.out, f"--out {args.out}")
     command = command_line(args, ["--model", "--data", "--epochs", "--batch", "--lr", "--out", "--seed", "--val-fraction",
                                    "--augment", "--threads"])
@@ -103,11 +102,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_dagger(args: argparse.Namespace) -> int:
-    from robustdrive.models import is_model, list_models
     from robustdrive.pipelines.dagger import DaggerConfig, publish, run_dagger
 
-    if not is_model(args.model):
-        raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
+    model_named(args.model, paths=False)
     writable_dir(args.out, f"--out {args.out}")
     if args.publish is not None:
         writable_dir(args.publish, f"--publish {args.publish}")

@@ -15,6 +15,7 @@ from robustdrive.cli.common import (
     add_executor_flags,
     executor_args,
     exit_status,
+    model_named,
     non_negative_int,
     positive_float,
     positive_int,
@@ -47,6 +48,7 @@ def cmd_attack(args: argparse.Namespace) -> int:
     """Drive the attacked run, then (unless --no-clean) the clean baseline of the same model,
     routes, reps, seed, scoring and lockstep width in its default run directory (reused when it
     exists), and print the attacked row under the clean one with ΔDS."""
+    model_named(args.model)
     _check_run_out(args.out)  # before a Dot sticker may be fitted
     if not args.no_clean:
         _check_run_out(None)
@@ -132,12 +134,11 @@ def cmd_merge(args: argparse.Namespace) -> int:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from robustdrive.models import is_model, list_models, load_model
+    from robustdrive.models import load_model
     from robustdrive.pipelines.video import render_episode
     from robustdrive.sim.video import write_video
 
-    if not is_model(args.model):
-        raise UsageError(f"unknown model {args.model!r}; valid models: {', '.join(list_models())}")
+    model_named(args.model)
     suite = suite_named(args.suite)
     route = route_named(suite, args.route)
     out = writable_file(args.out, "--out", suffixes=(".mp4", ".gif"))

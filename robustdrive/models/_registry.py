@@ -58,6 +58,13 @@ def is_checkpoint_path(name: str) -> bool:
     return str(name).endswith(".safetensors")
 
 
+def require_model(name: str, paths: bool = True) -> None:
+    """Raise a ValueError naming the valid models unless ``name`` is registered, or with ``paths``
+    a checkpoint's path (:func:`is_model`; training needs a registered name)."""
+    if not (is_model(name) if paths else name in _MODELS or name in _MODULE_OF):
+        raise ValueError(f"unknown model {name!r}; valid models: {', '.join(list_models())}" + (" (or a .safetensors path)" if paths else ""))
+
+
 def _factory(name: str) -> Callable[..., Any]:
     if name not in _MODELS and name in _MODULE_OF:
         importlib.import_module(_MODULE_OF[name])

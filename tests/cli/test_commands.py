@@ -69,6 +69,12 @@ def test_eval_bad_input_is_exit_2_with_one_line(capsys, tmp_path, args, message)
     assert not out_dir.exists()  # nothing was run or written
 
 
+def test_attack_on_an_unknown_model_is_one_line_before_the_attack_is_built(capsys, tmp_path):
+    code, out, err = cli(capsys, "attack", "--model", "nope", "--method", "fgsm", "--out", str(tmp_path / "run"), "--quiet")
+    assert code == 2 and out == "", "nothing printed before the error (was: the attack's repr)"
+    assert error_lines(err)[0].startswith("robustdrive: error: unknown model 'nope'; valid models: expert")
+
+
 def test_eval_bad_executor_is_exit_2(capsys, tmp_path):
     code, _, err = cli(capsys, *eval_args(tmp_path / "run", "--executor", "bogus"))
     assert code == 2

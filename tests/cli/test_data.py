@@ -101,6 +101,7 @@ def test_train_aggregates_several_data_directories(capsys, smoke_data, tmp_path,
 
 @pytest.mark.parametrize("args, message", [
     (["--model", "resnet"], "unknown model 'resnet'; valid models: expert, interfuser"),
+    (["--model", "m.safetensors"], "unknown model 'm.safetensors'; valid models: expert, interfuser"),  # a checkpoint is no recipe
     (["--model", "pcsg", "--rounds", "9600,0"], "argument --rounds: expected comma-separated integers >= 1, got '9600,0'"),
     (["--model", "interfuser_pid"], "cannot train interfuser_pid: it drives the interfuser checkpoint"),
     (["--model", "pcsg", "--data", "no/such/data"], "data directory no/such/data does not exist"),
