@@ -35,7 +35,7 @@ def cmd_dots(args: argparse.Namespace) -> int:
                                    max_frames=args.frames, epochs=args.epochs, batch=args.batch, lr=args.lr,
                                    restarts=args.restarts, seed=args.seed, n_random=args.random,
                                    preset=args.preset, n_dots=args.n_dots, eot=args.eot, optimize_beta=args.optimize_beta,
-                                   threads=args.threads, progress=not args.quiet)
+                                   threads=args.threads, start=args.start, progress=not args.quiet)
             except (ValueError, FileNotFoundError) as exc:
                 raise UsageError(str(exc)) from None
             print(f"{m}: {path} ({time.perf_counter() - t0:.0f} s)", flush=True)
@@ -72,7 +72,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--epochs", type=positive_int, default=5)
     f.add_argument("--batch", type=positive_int, default=None, help="default: the recipe's")
     f.add_argument("--lr", type=float, default=None, help="default: the recipe's")
-    f.add_argument("--restarts", type=positive_int, default=1, help="stickers fitted from random starts; the best is kept")
+    f.add_argument("--restarts", type=positive_int, default=1,
+                   help="stickers fitted, the first from the initial grid (or --start), the others from random stickers; "
+                        "the best on the held-out frames is kept")
+    f.add_argument("--start", default=None, metavar="JSON",
+                   help="start the first restart from this sticker (same preset and dot count), e.g. one fitted to an "
+                        "earlier checkpoint of the model, where ascent from the grid stalls")
     f.add_argument("--seed", type=non_negative_int, default=0)
     f.add_argument("--random", type=non_negative_int, default=5, help="random-dot control stickers measured on the held-out frames")
     f.add_argument("--preset", default="pcsg", choices=PRESET_CHOICES)

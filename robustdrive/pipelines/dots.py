@@ -5,6 +5,7 @@ grid's Dot cells through :func:`sticker_for`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -106,18 +107,33 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
                 fit: str = "robustdrive", epochs: int = 5, batch: int | None = None, lr: float | None = None,
                 restarts: int = 1, eot: bool = False, seed: int = 0, held_out_fraction: float = 0.2, n_random: int = 5,
                 n_dots: int = 9, preset: str = "pcsg", optimize_beta: bool = False, threads: int | None = None,
-                progress: bool = True) -> Path:
+                start: str | Path | None = None, progress: bool = True) -> Path:
     """Fit a sticker to zoo model ``model_name`` on ``max_frames`` frames of ``data_dir`` (a
     route-disjoint ``held_out_fraction`` held out) with the fit recipe ``fit`` (a
     :data:`~robustdrive.attacks.dot.FIT_PRESETS` key: ``robustdrive``, Adam on the waypoint
     objective; ``authors``, the P-CSG authors' plain gradient steps on the model's whole training
     loss; ``batch`` and ``lr`` default to the recipe's), measure the controls (:func:`compare`, on
     the waypoint objective, and on the training loss too when the fit ascended it) and save it to
-    ``out`` (JSON + PNGs). ``threads`` sets torch's CPU threads."""
+    ``out`` (JSON + PNGs). ``threads`` sets torch's CPU threads.
+
+    The first restart starts from the initial grid, or from the sticker JSON ``start`` (of the same
+    preset, dot count and image size: e.g. a sticker fitted to an earlier checkpoint of the model, a
+    transfer start where ascent from the grid stalls); the JSON records it (``start``: path, SHA-256)."""
     from robustdrive.models import load_model
+    from robustdrive.models.zoo import file_sha256
 
     if fit not in FIT_PRESETS:
         raise ValueError(f"unknown dot fit recipe {fit!r}; valid recipes: {', '.join(FIT_PRESETS)}")
+    config = DotConfig(n_dots=n_dots, preset=preset, optimize_beta=optimize_beta, fit=fit)
+    begin: dict[str, Any] = {}
+    if start is not None:
+        first = Dot.load(start)
+        given = (first.config.n_dots, first.config.preset, first.config.optimize_beta)
+        if given != (n_dots, preset, optimize_beta):
+            raise ValueError(f"--start {start} is a sticker of {given[0]} dots, preset {given[1]!r}, optimize_beta {given[2]}; "
+                             f"this fit is {n_dots} dots, preset {preset!r}, optimize_beta {optimize_beta}")
+        config = dataclasses.replace(config, sticker=first.sticker.to_dict())
+        begin = {"start": {"path": str(start), "sha256": file_sha256(Path(start))}}
     recipe = {k: v for k, v in FIT_PRESETS[fit].items() if k not in ("batch", "lr")}
     batch, lr = batch or FIT_PRESETS[fit]["batch"], lr or FIT_PRESETS[fit]["lr"]
     if threads is not None:
@@ -130,7 +146,10 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
                          f"fit it with --fit robustdrive")
     frames = load_frames(data_dir, max_frames=max_frames, seed=seed, labels=recipe["objective"] == "training", progress=progress)
     fit_frames, held = split_frames(frames, held_out_fraction, seed)
-    dot = Dot(DotConfig(n_dots=n_dots, preset=preset, optimize_beta=optimize_beta, fit=fit))
+    if start is not None and tuple(config.sticker["image_size"]) != fit_frames.image_size:
+        raise ValueError(f"--start {start} is a sticker for {tuple(config.sticker['image_size'])} px images; "
+                         f"{data_dir}'s camera is {fit_frames.image_size}")
+    dot = Dot(config)
     res = dot.fit(policy, fit_frames, held_out=held, epochs=epochs, batch=batch, lr=lr, eot=eot, seed=seed, restarts=restarts,
                   progress=progress, **recipe)
     controls = compare(policy, held, dot, n_random=n_random, seed=seed)
@@ -139,9 +158,9 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
     command = (f"robustdrive dots fit --model {model_name} --data {data_dir} --frames {max_frames} --fit {fit} "
                f"--epochs {epochs} --batch {batch} --lr {lr:g} --restarts {restarts} --seed {seed} --random {n_random} "
                f"--preset {preset} --n-dots {n_dots}{' --eot' if eot else ''}{' --optimize-beta' if optimize_beta else ''}"
-               f"{f' --threads {threads}' if threads else ''}")
+               f"{f' --threads {threads}' if threads else ''}{f' --start {start}' if start is not None else ''}")
     path = dot.save(out, model=model_info(model_name, policy), controls=controls, command=command,
-                    wall_s={"fit": res.wall_s, "total": time.perf_counter() - t0})
+                    wall_s={"fit": res.wall_s, "total": time.perf_counter() - t0}, **begin)
     return path
 
 
@@ -200,9 +219,21 @@ def format_summary(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         rnd = f"{fmt(r['random_mean'])}+-{fmt(r['random_std'])}" if r["random_mean"] is not None else "-"
         fit_s = "-" if r["fit_s"] is None else f"{r['fit_s']:.0f}"
+        notes = ([f"STALE: {r['stale']}"] if r["stale"] else []) + ([STALLED] if stalled(r) else [])
         lines.append(f"{r['model']!s:<26} {fmt(r['clean']):>7} {fmt(r['initial']):>8} {rnd:>15} {fmt(r['fitted']):>7} "
-                     f"{r['best_epoch']!s:>5} {fit_s:>6}" + (f"  STALE: {r['stale']}" if r["stale"] else ""))
+                     f"{r['best_epoch']!s:>5} {fit_s:>6}" + "".join(f"  {n}" for n in notes))
     return "\n".join(lines)
+
+
+STALLED = "NO BETTER THAN RANDOM DOTS: a stalled fit? refit with --restarts N or --start JSON"
+
+
+def stalled(row: dict[str, Any], k: float = 2.0) -> bool:
+    """Whether a :func:`summary_rows` row's fitted sticker is within ``k`` std of its random-dot
+    controls on the held-out frames: the fit found no more than chance does (false for no controls)."""
+    if row["fitted"] is None or row["random_mean"] is None or not row["random_std"]:
+        return False
+    return row["fitted"] <= row["random_mean"] + k * row["random_std"]
 
 
 def closed_loop_rows(run_dirs: Sequence[str | Path]) -> list[dict[str, Any]]:

@@ -168,3 +168,36 @@ def test_a_grid_refuses_every_stale_sticker_before_driving_a_cell(retrained_home
                  max_routes=1, progress=False, log=lambda _: None)
     assert not (tmp_path / "runs").exists(), "nothing driven"
 
+
+
+def test_a_fit_starts_from_the_given_sticker_and_records_it(train_data, tmp_path):
+    from robustdrive.attacks.dot import DOTS_DIR, Dot, DotConfig, held_out_objective
+    from robustdrive.models import load_model
+    from robustdrive.models.zoo import file_sha256
+
+    start = DOTS_DIR / "latefusion.json"
+    path = sticker_for("latefusion", data_dir=train_data, dots_dir=tmp_path, progress=False, max_frames=24, epochs=1,
+                       batch=8, n_random=1, threads=1, start=start)
+    rec = read_sticker_json(path)
+    assert rec["start"] == {"path": str(start), "sha256": file_sha256(start)} and f"--start {start}" in rec["command"]
+    _fit, held = split_frames(load_frames(train_data, max_frames=24, seed=0), 0.2, seed=0)
+    from_start = held_out_objective(load_model("latefusion"), held, Dot.load(start).apply)
+    from_grid = held_out_objective(load_model("latefusion"), held, Dot(DotConfig()).sticker_for_size(H, W).apply)
+    assert rec["initial_held_out_loss"] == pytest.approx(from_start, rel=1e-5) and from_start != pytest.approx(from_grid, rel=1e-3)
+
+
+def test_a_start_of_another_dot_count_is_refused_before_any_work(tmp_path):
+    from robustdrive.attacks.dot import DOTS_DIR
+
+    with pytest.raises(ValueError, match="--start .* 9 dots.* this fit is 5 dots"):
+        sticker_for("latefusion", data_dir=tmp_path / "no-data", dots_dir=tmp_path, progress=False, n_dots=5,
+                    start=DOTS_DIR / "latefusion.json")
+
+
+@pytest.mark.parametrize("fitted, flagged", [(0.2731, True), (0.2785, True), (0.2790, False), (None, False)])
+def test_show_flags_a_sticker_no_better_than_its_random_dots(fitted, flagged):
+    from robustdrive.pipelines.dots import STALLED, format_summary
+
+    row = {"model": "lav", "clean": 0.2704, "initial": 0.2719, "random_mean": 0.2731, "random_std": 0.0027, "fitted": fitted,
+           "best_epoch": 4, "fit_s": 250.0, "stale": None}
+    assert (STALLED in format_summary([row])) is flagged
