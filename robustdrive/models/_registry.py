@@ -51,7 +51,11 @@ def list_models(filter: str = "") -> list[str]:
 
 def is_model(name: str) -> bool:
     """A registered name, or the path of a ``.safetensors`` checkpoint (its card beside it)."""
-    return name in _MODELS or name in _MODULE_OF or is_checkpoint_path(name)
+    return _registered(name) or is_checkpoint_path(name)
+
+
+def _registered(name: str) -> bool:
+    return name in _MODELS or name in _MODULE_OF
 
 
 def is_checkpoint_path(name: str) -> bool:
@@ -61,8 +65,9 @@ def is_checkpoint_path(name: str) -> bool:
 def require_model(name: str, paths: bool = True) -> None:
     """Raise a ValueError naming the valid models unless ``name`` is registered, or with ``paths``
     a checkpoint's path (:func:`is_model`; training needs a registered name)."""
-    if not (is_model(name) if paths else name in _MODELS or name in _MODULE_OF):
-        raise ValueError(f"unknown model {name!r}; valid models: {', '.join(list_models())}" + (" (or a .safetensors path)" if paths else ""))
+    if _registered(name) or (paths and is_checkpoint_path(name)):
+        return
+    raise ValueError(f"unknown model {name!r}; valid models: {', '.join(list_models())}" + (" (or a .safetensors path)" if paths else ""))
 
 
 def _factory(name: str) -> Callable[..., Any]:

@@ -67,7 +67,7 @@ def format_zoo(rows: list[dict[str, Any]], markdown: bool = False) -> str:
 def zoo_sources(rows: list[dict[str, Any]]) -> list[Path]:
     """The zoo directories the rows' checkpoints come from, in the order they are searched."""
     used = {r["dir"] for r in rows if "dir" in r}
-    return [d for d in artifact_dirs("models") if d in used] + sorted(used - set(artifact_dirs("models")))
+    return [d for d in artifact_dirs("models") if d in used]
 
 
 def record_closed_loop(name: str, summary_row: dict[str, Any], command: str) -> None:
