@@ -93,7 +93,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
                    else "beyond noise" if lo > 0 or hi < 0 else "within noise")
         a, b = pair.means[m]
         print(f"{m:4}{a:9.{d}f}{b:9.{d}f}{mean:+10.{d}f}  {f'[{lo:+.{d}f}, {hi:+.{d}f}]':<20}{verdict}")
-    if pair.cpus[0] != pair.cpus[1]:
+    if pair.identical:
+        print(f"{pair.identical} of {pair.pairs} pairs drove identically (same frames, events and scores)"
+              + (": B reproduces A" if pair.identical == pair.pairs else ""))
+    if pair.cpus[0] != pair.cpus[1] and pair.identical < pair.pairs:
         print("note: A and B ran at different SIMD levels; float32 outputs differ at ~1e-7 across them and a closed-loop "
               "route amplifies that into another drive, so part of the difference is the machines'")
     return EXIT_OK

@@ -354,6 +354,14 @@ class RunPair:
     means: dict[str, tuple[float, float]]  # metric -> (a, b), over the pairs
     diffs: dict[str, tuple[float, float, float]]  # metric -> (b - a, lo, hi)
     cpus: tuple[list[str], list[str]]  # SIMD levels of a's and b's episodes (episode_cpus)
+    identical: int  # pairs that drove alike (same_drive): a rerun elsewhere that reproduced its episodes
+
+
+def same_drive(a: EpisodeResult, b: EpisodeResult) -> bool:
+    """Whether two episodes drove alike: the same frames, infraction events and scores (their
+    wall times aside). Two machines whose numerics agree give it for every episode; a ~1e-7
+    difference anywhere in a drive of thousands of frames almost never does."""
+    return a.scores == b.scores and a.events == b.events and a.timings.get("frames") == b.timings.get("frames")
 
 
 def pair_runs(a: Run, b: Run) -> RunPair:
@@ -370,7 +378,7 @@ def pair_runs(a: Run, b: Run) -> RunPair:
     ra, rb = ([d[k] for k in keys] for d in done)
     means = {m: (float(np.mean([r.scores[s] for r in ra])), float(np.mean([r.scores[s] for r in rb]))) for m, s in PAIRED_SCORES.items()}
     diffs = {m: paired_difference(rb, ra, s, planned=len(keys)) for m, s in PAIRED_SCORES.items()}
-    return RunPair(len(keys), means, diffs, (episode_cpus(ra), episode_cpus(rb)))
+    return RunPair(len(keys), means, diffs, (episode_cpus(ra), episode_cpus(rb)), sum(map(same_drive, ra, rb)))
 
 
 def paired_against(groups: dict[GroupKey, list[EpisodeResult]], reference: str) -> pd.DataFrame:

@@ -227,5 +227,9 @@ def test_compare_prints_b_minus_a_paired_with_intervals_and_the_cpu_note(capsys)
     ds = next(line.split() for line in out.splitlines() if line.startswith("DS "))
     assert ds[:4] == ["DS", "59.27", "66.41", "+7.14"] and ds[-2:] == ["within", "noise"]
     assert "ran at different SIMD levels" in out, "the shipped cell ran on AVX-512, the retrained one on AVX2"
+    assert "drove identically" not in out
+    code, out, _err = cli(capsys, "compare", str(fair.parent / "lav-clean-long-f5706d93"), str(runs / "fair_zoo/checks/lav-clean-long-avx2-profile"))
+    assert code == 0 and "5 of 5 pairs drove identically (same frames, events and scores): B reproduces A" in out
+    assert "ran at different SIMD levels" not in out, "no part of an identical drive is the machines'"
     code, _out, err = cli(capsys, "compare", str(shipped), str(runs / "no_such_run"))
     assert code == 2 and "no_such_run is not a run directory" in err and err.count("\n") == 1

@@ -195,8 +195,24 @@ def test_pair_runs_of_two_checkpoints_on_the_same_episodes():
     (a, b), (diff, lo, hi) = pair.means["DS"], pair.diffs["DS"]
     assert (round(a, 2), round(b, 2)) == (35.91, 63.64) and diff == pytest.approx(b - a), "every episode pairs: the difference of the means"
     assert 0 < lo < diff < hi, "the retrained pcsg is ahead on dense beyond noise"
+    assert pair.identical == 0, "another checkpoint drives otherwise"
     same = pair_runs(fair, fair)
-    assert all(d == (0.0, 0.0, 0.0) for d in same.diffs.values())
+    assert all(d == (0.0, 0.0, 0.0) for d in same.diffs.values()) and same.identical == 30
+
+
+def test_the_avx2_profile_on_an_avx512_cpu_reproduces_native_avx2_drives():
+    """Five episodes of the fair lav's clean long cell (driven natively on an AVX2 AMD EPYC) driven
+    again under ``--portable avx2`` on an AVX-512 AMD EPYC: the same drives, wall time aside."""
+    from robustdrive.report.data import pair_runs, same_drive
+
+    native = _committed_run("fair_zoo/runs/lav-clean-long-f5706d93")
+    rerun = _committed_run("fair_zoo/checks/lav-clean-long-avx2-profile")
+    assert {r.host["numerics"] for r in rerun.results} == {"avx2"} and {r.host["numerics"] for r in native.results} == {"native"}
+    pair = pair_runs(native, rerun)
+    assert pair.pairs == 5 and pair.identical == 5 and pair.cpus == (["AVX2"], ["AVX2 (avx2 profile)"])
+    a = next(r for r in native.results if r.spec.route_id == "long_01" and r.spec.repetition == 0)
+    b = next(r for r in native.results if r.spec.route_id == "long_01" and r.spec.repetition == 1)
+    assert not same_drive(a, b), "another repetition of the route is another drive"
 
 
 def test_pair_runs_refuses_two_suites_naming_both():
