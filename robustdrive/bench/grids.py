@@ -89,30 +89,59 @@ def list_grids() -> list[str]:
     return list(GRIDS)
 
 
+def cell_selector(cell: Cell, among: list[Cell]) -> str:
+    """What ``--attacks`` names ``cell`` by in a grid of cells ``among``: its attack's name, with
+    ``:param=value`` for each parameter on which the grid's cells of that attack differ
+    (``fgsm:loss=authors_ref`` and ``fgsm:loss=expert_l1`` in the paper grid; a plain ``pgd``
+    where the grid has one PGD)."""
+    if cell.attack is None:
+        return "clean"
+    same = [c.attack["params"] for c in among if c.attack and c.attack["name"] == cell.attack["name"]]
+    varying = [k for k in dict.fromkeys(k for params in same for k in params)
+               if len({json.dumps(params.get(k), sort_keys=True) for params in same}) > 1]
+    return ":".join([cell.attack["name"], *(f"{k}={cell.attack['params'].get(k)}" for k in varying)])
+
+
+def _selects(selector: str, cell: Cell) -> bool:
+    """Whether ``--attacks`` entry ``selector`` (a name, or ``name:param=value[:...]``) takes ``cell``."""
+    name, *options = selector.split(":")
+    if cell.attack_name != name:
+        return False
+    params = cell.attack["params"] if cell.attack else {}
+    return all(k in params and str(params[k]) == v for k, _, v in (o.partition("=") for o in options))
+
+
 def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None = None,
                attacks: list[str] | None = None, tables: list[str] | None = None) -> list[Cell]:
     """The distinct cells of grid ``name`` (a cell in two tables runs once, under the first),
     optionally on another ``suite`` or restricted to ``models``, to ``attacks`` (names; "clean" for
-    the clean cells) and to ``tables`` (e.g. ``["T4"]``: its cells all run, those it shares too).
-    A name the grid does not have, or names that select no cell together, is a ``ValueError``
-    naming what the grid has."""
+    the clean cells, or :func:`cell_selector`'s ``name:param=value`` for one variant) and to
+    ``tables`` (e.g. ``["T4"]``: its cells all run, those it shares too). A name the grid does not
+    have, or names that select no cell together, is a ``ValueError`` naming what the grid has."""
     if name not in GRIDS:
         raise ValueError(f"unknown grid {name!r}; valid grids: {', '.join(GRIDS)}")
     every = GRIDS[name]()
-    for what, asked, valid in (("model", models, [c.model for c in every]),
-                               ("attack", attacks, [c.attack_name for c in every]),
-                               ("table", tables, [c.table for c in every])):
-        unknown = [a for a in asked or () if a not in valid]
-        if unknown:
-            raise ValueError(f"grid {name!r} has no {what} {', '.join(map(repr, unknown))}; "
-                             f"its {what}s: {', '.join(dict.fromkeys(valid))}")
+    variants: dict[str, list[str]] = {}  # attack name -> the selectors of its variants, where it has several
+    for c in every:
+        variants.setdefault(c.attack_name, [])
+        if (selector := cell_selector(c, every)) != c.attack_name and selector not in variants[c.attack_name]:
+            variants[c.attack_name].append(selector)
+    valid = {"model": list(dict.fromkeys(c.model for c in every)),
+             "attack": [f"{a} ({' or '.join(v)})" if v else a for a, v in variants.items()],
+             "table": list(dict.fromkeys(c.table for c in every))}
+    unknown = {"model": [m for m in models or () if m not in valid["model"]],
+               "attack": [a for a in attacks or () if not any(_selects(a, c) for c in every)],
+               "table": [t for t in tables or () if t not in valid["table"]]}
+    for what, names in unknown.items():
+        if names:
+            raise ValueError(f"grid {name!r} has no {what} {', '.join(map(repr, names))}; its {what}s: {', '.join(valid[what])}")
     out, seen = [], set()
     for c in every:
         if suite:
             c = Cell(c.table, c.model, suite, c.attack)
         if models and c.model not in models:
             continue
-        if attacks and c.attack_name not in attacks:
+        if attacks and not any(_selects(a, c) for a in attacks):
             continue
         if tables and c.table not in tables:
             continue

@@ -52,10 +52,11 @@ def _print_grid_status(args: argparse.Namespace, out: Path, models: list[str] | 
                                    suite=args.suite, models=models, attacks=attacks, tables=tables)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    every = grids.GRIDS[args.grid]()
     for st in status:
         c = st.cell
         where = st.run_dir if st.run_dir is not None else st.note
-        print(f"{c.table:<7} {c.model:<18} {c.attack_name:<12} {c.suite:<6} "
+        print(f"{c.table:<7} {c.model:<18} {grids.cell_selector(c, every):<22} {c.suite:<6} "
               f"{st.done:>4}/{st.planned:<4} {where}")
     done, planned = sum(st.done for st in status), sum(st.planned for st in status)
     complete = sum(st.done == st.planned for st in status)
@@ -72,7 +73,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--max-routes", type=positive_int, default=None, help="only the first N routes of each suite")
     s.add_argument("--suite", default=None, help="run every cell on this suite instead of the grid's")
     s.add_argument("--models", default=None, help="comma-separated subset of the grid's models")
-    s.add_argument("--attacks", default=None, help="comma-separated subset of the grid's attacks (names; clean for the clean cells)")
+    s.add_argument("--attacks", default=None, help="comma-separated subset of the grid's attacks: names (clean for the clean cells), or name:param=value "
+                   "for one variant, e.g. fgsm:loss=authors_ref (--status lists each cell's)")
     s.add_argument("--tables", default=None, help="comma-separated subset of the grid's tables, e.g. T4 (with the cells it shares)")
     s.add_argument("--no-train", action="store_true", help="skip models without a checkpoint instead of training them")
     s.add_argument("--data", default="data/train", help="training data for missing checkpoints (default data/train)")

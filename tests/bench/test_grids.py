@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from robustdrive.bench.grids import (
     ABLATION,
     DOT,
     DOT_AUTHORS,
+    GRIDS,
     LONGEST6_ONLY,
     TABLE4_MODELS,
     ZOO,
     Cell,
     cell_matches,
+    cell_selector,
     grid_cells,
     list_grids,
 )
@@ -62,6 +66,20 @@ def test_a_grid_narrows_to_attacks_and_models():
     assert [c.attack["params"]["loss"] for c in cells if c.attack_name == "fgsm"] == ["authors_ref", "expert_l1"]
 
 
+def test_an_attack_variant_is_selected_by_the_parameter_that_tells_it_apart():
+    """The paper grid has two FGSM cells and two Dot cells a model: ``--attacks fgsm`` takes both,
+    ``fgsm:loss=authors_ref`` the authors' alone; every cell's selector selects that cell alone."""
+    every = grid_cells("paper", tables=["T4"], models=["pcsg"])
+    assert [cell_selector(c, GRIDS["paper"]()) for c in every] == [
+        "clean", "fgsm:loss=authors_ref", "fgsm:loss=expert_l1", "dot:fit=authors", "dot:fit=robustdrive"]
+    for c in every:
+        assert grid_cells("paper", tables=["T4"], models=["pcsg"], attacks=[cell_selector(c, GRIDS["paper"]())]) == [c]
+    assert len(grid_cells("paper", tables=["T4"], models=["pcsg"], attacks=["fgsm"])) == 2
+    curve = grid_cells("curve", attacks=["pgd:eps=0.02"])
+    assert [(c.attack["name"], c.attack["params"]["eps"]) for c in curve] == [("pgd", 0.02)]
+    assert cell_selector(grid_cells("attacks", models=["lav"], attacks=["pgd"])[0], GRIDS["attacks"]()) == "pgd"
+
+
 def test_a_table_runs_with_the_cells_it_shares():
     t4 = grid_cells("paper", tables=["T4"])
     # pcsg and transfuser_plus clean are Table 1's cells in the whole grid, but Table 4 alone needs them
@@ -72,11 +90,13 @@ def test_a_table_runs_with_the_cells_it_shares():
 
 @pytest.mark.parametrize(("narrow", "message"), [
     ({"models": ["pcsg", "resnet"]}, "grid 'paper' has no model 'resnet'; its models: pcsg, transfuser,"),
-    ({"attacks": ["pgd"]}, "grid 'paper' has no attack 'pgd'; its attacks: clean, fgsm, dot"),
+    ({"attacks": ["pgd"]}, "grid 'paper' has no attack 'pgd'; its attacks: clean, fgsm (fgsm:loss=authors_ref or "
+                           "fgsm:loss=expert_l1), dot (dot:fit=authors or dot:fit=robustdrive)"),
+    ({"attacks": ["fgsm:loss=deviation"]}, "grid 'paper' has no attack 'fgsm:loss=deviation'; its attacks: clean, fgsm ("),
     ({"tables": ["T5"]}, "grid 'paper' has no table 'T5'; its tables: T1, T2, T3, T4"),
 ])
 def test_a_name_the_grid_lacks_is_refused_with_the_valid_ones(narrow, message):
-    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+    with pytest.raises(ValueError, match=re.escape(message)):
         grid_cells("paper", **narrow)
 
 

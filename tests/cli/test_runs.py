@@ -124,7 +124,8 @@ def test_bench_status_lists_the_cells_and_runs_nothing(capsys, tmp_path):
     assert code == 0
     lines = out.splitlines()
     assert len(lines) == 19 and lines[-1] == f"0 of 18 cells complete; 0 of 36 episodes in {tmp_path / 'grid'} (1 repetition(s))"
-    assert lines[0].split()[:5] == ["curve", "pcsg", "fgsm", "smoke", "0/2"]
+    assert lines[0].split()[:5] == ["curve", "pcsg", "fgsm:eps=0.0", "smoke", "0/2"]
+    assert len({line.split()[2] for line in lines[:-1]}) == 18, "each cell is listed by the selector that takes it alone"
     assert not (tmp_path / "grid").exists(), "a status run writes nothing"
 
 
