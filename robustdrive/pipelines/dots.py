@@ -287,14 +287,15 @@ def compare_stickers(paths: Sequence[str | Path], data_dir: str | Path, *, max_f
     frames = load_frames(data_dir, max_frames=max_frames, seed=seed, labels=True)
     _fit, held = split_frames(frames, held_out_fraction, seed)
     rows, policies = [], {}
-    for p in map(Path, paths):
+    paths = list(map(Path, paths))
+    for p, name in zip(paths, distinct_names(paths), strict=True):
         rec = read_sticker_json(p)
         model = (rec.get("model") or {}).get("name")
         if model is None:
             raise ValueError(f"{p} does not name the model it was fitted to")
         policy = policies.setdefault(model, load_model(model))
         dot = Dot.load(p)
-        row = {"sticker": p.name, "model": model, "fit_recipe": rec.get("fit_recipe", "robustdrive"),
+        row = {"sticker": name, "stale": stale_reason(p) is not None, "model": model, "fit_recipe": rec.get("fit_recipe", "robustdrive"),
                "fit_loss": rec.get("loss", "expert_l1"), "held_out_frames": len(held), "data": str(data_dir),
                "training": None}  # stays None where the frames cannot give the loss (wor's action values)
         for objective in ("expert_l1", "training") if policy.trains_on_frames else ("expert_l1",):
@@ -304,17 +305,32 @@ def compare_stickers(paths: Sequence[str | Path], data_dir: str | Path, *, max_f
     return rows
 
 
+def distinct_names(paths: Sequence[Path]) -> list[str]:
+    """Each path by its file name, or by as many of its last folders as tell it from the others
+    (``attacks/dots/pcsg.json`` beside ``fair_zoo/dots/pcsg.json``)."""
+    for depth in range(1, max((len(p.parts) for p in paths), default=1) + 1):
+        tails = ["/".join(p.parts[-depth:]) for p in paths]
+        if len(set(tails)) == len(tails):
+            return tails
+    return [str(p) for p in paths]  # the same path twice
+
+
 def format_comparison(rows: list[dict[str, Any]]) -> str:
-    """:func:`compare_stickers` as the aligned text table ``robustdrive dots compare`` prints."""
-    head = (f"{'sticker':<28} {'recipe':<12} {'clean':>7} {'random':>15} {'sticker':>8}   "
+    """:func:`compare_stickers` as the aligned text table ``robustdrive dots compare`` prints; a
+    sticker fitted to other weights of its model than the ones measured is marked "(stale)"."""
+    names = [r["sticker"] + (" (stale)" if r.get("stale") else "") for r in rows]
+    width = max([28, *map(len, names)])
+    head = (f"{'sticker':<{width}} {'recipe':<12} {'clean':>7} {'random':>15} {'sticker':>8}   "
             f"{'clean':>7} {'random':>15} {'sticker':>8}")
-    lines = [f"{'':<41}{'expert_l1 (m)':^32}   {'training loss':^32}", head]
-    for r in rows:
+    lines = [f"{'':<{width + 13}}{'expert_l1 (m)':^32}   {'training loss':^32}", head]
+    for name, r in zip(names, rows, strict=True):
         cells = []
         for objective in ("expert_l1", "training"):
             v = r[objective]
             cells.append("-".center(32) if v is None else
                          f"{v['clean']:>7.4f} {v['random_mean']:>8.4f}+-{v['random_std']:<5.3f} {v['fitted']:>8.4f}")
-        lines.append(f"{r['sticker']:<28} {r['fit_recipe']:<12} " + "   ".join(cells))
+        lines.append(f"{name:<{width}} {r['fit_recipe']:<12} " + "   ".join(cells))
     lines.append(f"held-out frames: {rows[0]['held_out_frames']} of {rows[0]['data']}" if rows else "no stickers")
+    if any(r.get("stale") for r in rows):
+        lines.append("(stale): fitted to other weights of its model than the ones measured here")
     return "\n".join(lines)

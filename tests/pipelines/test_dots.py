@@ -4,11 +4,13 @@ a route-disjoint held-out split, and the fit-once sticker cache."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
 
 from robustdrive.attacks.dot import read_sticker_json
+from robustdrive.config import HOME_ENV
 from robustdrive.pipelines.dots import load_frames, split_frames, sticker_for
 from robustdrive.training.collect import CollectConfig, collect
 
@@ -70,6 +72,23 @@ def test_compare_measures_every_sticker_on_the_same_held_out_frames(train_data):
         assert row[objective]["fitted"] == pytest.approx(held_out_objective(policy, held, Dot.load(path).apply, objective=objective))
         assert row[objective]["clean"] == pytest.approx(held_out_objective(policy, held, None, objective=objective))
     assert row["held_out_frames"] == len(held) and "latefusion.json" in format_comparison([row])
+    assert not row["stale"] and "(stale)" not in format_comparison([row])
+
+
+def test_compare_tells_two_stickers_of_one_file_name_apart_and_marks_a_stale_one(train_data, monkeypatch):
+    """The shipped pcsg sticker beside the fair zoo's, both measured on the fair pcsg: the table
+    names each by its folder, and the shipped one as fitted to other weights."""
+    from robustdrive.attacks.dot import DOTS_DIR
+    from robustdrive.pipelines.dots import compare_stickers, distinct_names, format_comparison
+
+    fair = DOTS_DIR.parents[1] / "reports" / "fair_zoo"
+    monkeypatch.setenv(HOME_ENV, str(fair))
+    rows = compare_stickers([DOTS_DIR / "pcsg.json", fair / "dots" / "pcsg.json"], train_data, max_frames=24, n_random=1)
+    assert [(r["sticker"], r["stale"]) for r in rows] == [("attacks/dots/pcsg.json", True), ("fair_zoo/dots/pcsg.json", False)]
+    lines = format_comparison(rows).splitlines()
+    assert lines[2].startswith("attacks/dots/pcsg.json (stale) ") and lines[3].startswith("fair_zoo/dots/pcsg.json ")
+    assert lines[-1].startswith("(stale): fitted to other weights")
+    assert distinct_names([Path("a/x.json"), Path("b/y.json")]) == ["x.json", "y.json"]
 
 
 def _run(root, model: str, label: str, attack: dict | None, ds: list[float]):
