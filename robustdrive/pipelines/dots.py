@@ -118,9 +118,13 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
 
     The first restart starts from the initial grid, or from the sticker JSON ``start`` (of the same
     preset, dot count and image size: e.g. a sticker fitted to an earlier checkpoint of the model, a
-    transfer start where ascent from the grid stalls); the JSON records it (``start``: path, SHA-256)."""
+    transfer start where ascent from the grid stalls); the JSON records it (``start``: path, SHA-256).
+    A drive variant (``interfuser_pid``) is fitted as its owner's network, the one its sticker file
+    is named by and checked against."""
     from robustdrive.models import load_model
-    from robustdrive.models.zoo import file_sha256
+    from robustdrive.models.zoo import file_sha256, weights_owner
+
+    model_name = weights_owner(model_name)
 
     if fit not in FIT_PRESETS:
         raise ValueError(f"unknown dot fit recipe {fit!r}; valid recipes: {', '.join(FIT_PRESETS)}")

@@ -29,6 +29,15 @@ def test_load_frames_reads_the_training_dataset(train_data):
     assert torch.equal(load_frames(train_data, max_frames=30, seed=0).tensors["rgb"], frames.tensors["rgb"])
 
 
+def test_a_drive_variant_is_fitted_as_its_owners_network(train_data, tmp_path):
+    """interfuser_pid drives interfuser's checkpoint: its sticker is interfuser's, named and recorded so."""
+    path = sticker_for("interfuser_pid", data_dir=train_data, dots_dir=tmp_path, progress=False, max_frames=24, epochs=1,
+                       batch=8, n_random=2, threads=1)
+    rec = read_sticker_json(path)
+    assert path == tmp_path / "interfuser.json" and rec["model"]["name"] == "interfuser"
+    assert rec["command"].startswith("robustdrive dots fit --model interfuser ")
+
+
 def test_load_frames_refuses_the_evaluation_town(tmp_path):
     root = collect(CollectConfig(suite="smoke", frames=4, shard_frames=2, every=5), tmp_path / "smoke", executor="serial",
                    progress=False).root
