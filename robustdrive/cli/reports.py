@@ -96,7 +96,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if pair.identical:
         print(f"{pair.identical} of {pair.pairs} pairs drove identically (same frames, events and scores)"
               + (": B reproduces A" if pair.identical == pair.pairs else ""))
-    if pair.cpus[0] != pair.cpus[1] and pair.identical < pair.pairs:
+    if not pair.same_level and pair.identical < pair.pairs:
         print("note: A and B ran at different SIMD levels; float32 outputs differ at ~1e-7 across them and a closed-loop "
               "route amplifies that into another drive, so part of the difference is the machines'")
     return EXIT_OK

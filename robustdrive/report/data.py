@@ -355,6 +355,7 @@ class RunPair:
     diffs: dict[str, tuple[float, float, float]]  # metric -> (b - a, lo, hi)
     cpus: tuple[list[str], list[str]]  # SIMD levels of a's and b's episodes (episode_cpus)
     identical: int  # pairs that drove alike (same_drive): a rerun elsewhere that reproduced its episodes
+    same_level: bool  # both ran at one SIMD level (host.cpu_capability), whatever profile pinned it
 
 
 def same_drive(a: EpisodeResult, b: EpisodeResult) -> bool:
@@ -378,7 +379,9 @@ def pair_runs(a: Run, b: Run) -> RunPair:
     ra, rb = ([d[k] for k in keys] for d in done)
     means = {m: (float(np.mean([r.scores[s] for r in ra])), float(np.mean([r.scores[s] for r in rb]))) for m, s in PAIRED_SCORES.items()}
     diffs = {m: paired_difference(rb, ra, s, planned=len(keys)) for m, s in PAIRED_SCORES.items()}
-    return RunPair(len(keys), means, diffs, (episode_cpus(ra), episode_cpus(rb)), sum(map(same_drive, ra, rb)))
+    levels = [{r.host.get("cpu_capability", "unrecorded") for r in rs} for rs in (ra, rb)]
+    return RunPair(len(keys), means, diffs, (episode_cpus(ra), episode_cpus(rb)), sum(map(same_drive, ra, rb)),
+                   levels[0] == levels[1] and len(levels[0]) == 1)
 
 
 def paired_against(groups: dict[GroupKey, list[EpisodeResult]], reference: str) -> pd.DataFrame:

@@ -231,5 +231,7 @@ def test_compare_prints_b_minus_a_paired_with_intervals_and_the_cpu_note(capsys)
     code, out, _err = cli(capsys, "compare", str(fair.parent / "lav-clean-long-f5706d93"), str(runs / "fair_zoo/checks/lav-clean-long-avx2-profile"))
     assert code == 0 and "5 of 5 pairs drove identically (same frames, events and scores): B reproduces A" in out
     assert "ran at different SIMD levels" not in out, "no part of an identical drive is the machines'"
+    code, out, _err = cli(capsys, "compare", str(fair.parent / "lav-clean-long-f5706d93"), str(fair.parent / "lav-dot,preset=pcsg-long-d5c406b1"))
+    assert code == 0 and "AVX2 (avx2 profile)" in out and "SIMD levels" not in out, "native AVX2 and the avx2 profile: one level"
     code, _out, err = cli(capsys, "compare", str(shipped), str(runs / "no_such_run"))
     assert code == 2 and "no_such_run is not a run directory" in err and err.count("\n") == 1

@@ -209,7 +209,7 @@ def test_the_avx2_profile_on_an_avx512_cpu_reproduces_native_avx2_drives():
     rerun = _committed_run("fair_zoo/checks/lav-clean-long-avx2-profile")
     assert {r.host["numerics"] for r in rerun.results} == {"avx2"} and {r.host["numerics"] for r in native.results} == {"native"}
     pair = pair_runs(native, rerun)
-    assert pair.pairs == 5 and pair.identical == 5 and pair.cpus == (["AVX2"], ["AVX2 (avx2 profile)"])
+    assert pair.pairs == 5 and pair.identical == 5 and pair.cpus == (["AVX2"], ["AVX2 (avx2 profile)"]) and pair.same_level
     a = next(r for r in native.results if r.spec.route_id == "long_01" and r.spec.repetition == 0)
     b = next(r for r in native.results if r.spec.route_id == "long_01" and r.spec.repetition == 1)
     assert not same_drive(a, b), "another repetition of the route is another drive"
