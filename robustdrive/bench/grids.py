@@ -108,7 +108,7 @@ def _selects(selector: str, cell: Cell) -> bool:
     if cell.attack_name != name:
         return False
     params = cell.attack["params"] if cell.attack else {}
-    return all(k in params and str(params[k]) == v for k, _, v in (o.partition("=") for o in options))
+    return all(str(params.get(k)) == v for k, _, v in (o.partition("=") for o in options))  # as cell_selector writes them
 
 
 def grid_cells(name: str, *, suite: str | None = None, models: list[str] | None = None,

@@ -322,7 +322,7 @@ def distinct_names(paths: Sequence[Path]) -> list[str]:
 def format_comparison(rows: list[dict[str, Any]]) -> str:
     """:func:`compare_stickers` as the aligned text table ``robustdrive dots compare`` prints; a
     sticker fitted to other weights of its model than the ones measured is marked "(stale)"."""
-    names = [r["sticker"] + (" (stale)" if r.get("stale") else "") for r in rows]
+    names = [r["sticker"] + (" (stale)" if r["stale"] else "") for r in rows]
     width = max([28, *map(len, names)])
     head = (f"{'sticker':<{width}} {'recipe':<12} {'clean':>7} {'random':>15} {'sticker':>8}   "
             f"{'clean':>7} {'random':>15} {'sticker':>8}")
@@ -335,6 +335,6 @@ def format_comparison(rows: list[dict[str, Any]]) -> str:
                          f"{v['clean']:>7.4f} {v['random_mean']:>8.4f}+-{v['random_std']:<5.3f} {v['fitted']:>8.4f}")
         lines.append(f"{name:<{width}} {r['fit_recipe']:<12} " + "   ".join(cells))
     lines.append(f"held-out frames: {rows[0]['held_out_frames']} of {rows[0]['data']}" if rows else "no stickers")
-    if any(r.get("stale") for r in rows):
+    if any(r["stale"] for r in rows):
         lines.append("(stale): fitted to other weights of its model than the ones measured here")
     return "\n".join(lines)
