@@ -6,9 +6,13 @@ import argparse
 import shlex
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from robustdrive import __version__
 from robustdrive.cli.common import EXIT_OK, UsageError, run_dirs_in, run_dirs_of, writable_dir, writable_file, write_file
+
+if TYPE_CHECKING:
+    from robustdrive.report.data import Run
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -61,14 +65,14 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_compare(args: argparse.Namespace) -> int:
-    """Run B minus run A, paired over their common episodes, with the report's bootstrap intervals."""
+def _read_runs(paths: list[str]) -> list[Run]:
+    """The run directories at ``paths`` as report.data.Run objects; a UsageError naming a path that
+    is not one or whose episodes cannot be read."""
     from robustdrive.bench.store import StoreCorruptError, read_run
-    from robustdrive.report.claims import MIN_PAIRS
-    from robustdrive.report.data import Run, pair_runs
+    from robustdrive.report.data import Run
 
     runs = []
-    for d in (Path(args.a), Path(args.b)):
+    for d in map(Path, paths):
         if not (d / "episodes.jsonl").is_file():
             raise UsageError(f"{d} is not a run directory (no episodes.jsonl)")
         try:
@@ -76,29 +80,71 @@ def cmd_compare(args: argparse.Namespace) -> int:
         except StoreCorruptError as exc:
             raise UsageError(str(exc)) from None
         runs.append(Run(d, c.config, c.config_hash, c.results))
+    return runs
+
+
+def _verdict(pairs: int, lo: float, hi: float) -> str:
+    from robustdrive.report.claims import MIN_PAIRS
+
+    return f"too few pairs to test (< {MIN_PAIRS})" if pairs < MIN_PAIRS else "beyond noise" if lo > 0 or hi < 0 else "within noise"
+
+
+def _describe(tag: str, run: Run, cpus: list[str] | None = None) -> str:
+    """One line naming a run: its directory, model, attack, weights and (given) SIMD levels."""
+    c = run.config
+    weights = str(c.get("weights_sha256") or "no weights")[:12]
+    return f"  {tag}  {run.path}  {c.get('model')}, {c.get('attack')}, weights {weights}" + (f", {', '.join(cpus)}" if cpus else "")
+
+
+DIGITS = {"DS": 2, "RC": 2, "IS": 3}
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """Run B minus run A, paired over their common episodes, with the report's bootstrap intervals;
+    with ``--against C D``, (B - A) - (D - C): whether one change costs more than another."""
+    from robustdrive.report.data import pair_runs
+
+    if args.against:
+        return _contrast(_read_runs([args.a, args.b, *args.against]))
+    runs = _read_runs([args.a, args.b])
     try:
         pair = pair_runs(*runs)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     print(f"B - A over {pair.pairs} paired episodes of suite {runs[0].config.get('suite')} (same route, repetition and seeds):")
     for tag, run, cpus in zip("AB", runs, pair.cpus, strict=True):
-        c = run.config
-        weights = str(c.get("weights_sha256") or "no weights")[:12]
-        print(f"  {tag}  {run.path}  {c.get('model')}, {c.get('attack')}, weights {weights}, {', '.join(cpus)}")
-    digits = {"DS": 2, "RC": 2, "IS": 3}
+        print(_describe(tag, run, cpus))
     print(f"{'':4}{'A':>9}{'B':>9}{'B - A':>10}  {'95% CI':<20}")
     for m, (mean, lo, hi) in pair.diffs.items():
-        d = digits[m]
-        verdict = (f"too few pairs to test (< {MIN_PAIRS})" if pair.pairs < MIN_PAIRS
-                   else "beyond noise" if lo > 0 or hi < 0 else "within noise")
+        d = DIGITS[m]
         a, b = pair.means[m]
-        print(f"{m:4}{a:9.{d}f}{b:9.{d}f}{mean:+10.{d}f}  {f'[{lo:+.{d}f}, {hi:+.{d}f}]':<20}{verdict}")
+        print(f"{m:4}{a:9.{d}f}{b:9.{d}f}{mean:+10.{d}f}  {f'[{lo:+.{d}f}, {hi:+.{d}f}]':<20}{_verdict(pair.pairs, lo, hi)}")
     if pair.identical:
         print(f"{pair.identical} of {pair.pairs} pairs drove identically (same frames, events and scores)"
               + (": B reproduces A" if pair.identical == pair.pairs else ""))
     if not pair.same_level and pair.identical < pair.pairs:
         print("note: A and B ran at different SIMD levels; float32 outputs differ at ~1e-7 across them and a closed-loop "
               "route amplifies that into another drive, so part of the difference is the machines'")
+    return EXIT_OK
+
+
+def _contrast(runs: list[Run]) -> int:
+    """(B - A) - (D - C) of four runs, paired, printed as :func:`cmd_compare` prints B - A."""
+    from robustdrive.report.data import contrast_runs
+
+    try:
+        con = contrast_runs(*runs)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"(B - A) - (D - C) over {con.pairs} episodes all four runs finished on suite {runs[0].config.get('suite')} "
+          "(same route, repetition and seeds):")
+    for tag, run in zip("ABCD", runs, strict=True):
+        print(_describe(tag, run))
+    print(f"{'':4}{'B - A':>9}{'D - C':>9}{'(B-A)-(D-C)':>13}  {'95% CI':<20}")
+    for m, (mean, lo, hi) in con.diffs.items():
+        d = DIGITS[m]
+        first, second = con.effects[m]
+        print(f"{m:4}{first:+9.{d}f}{second:+9.{d}f}{mean:+13.{d}f}  {f'[{lo:+.{d}f}, {hi:+.{d}f}]':<20}{_verdict(con.pairs, lo, hi)}")
     return EXIT_OK
 
 
@@ -127,6 +173,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                                        "paired over their common episodes with 95% bootstrap intervals")
     s.add_argument("a", help="run directory A (the reference)")
     s.add_argument("b", help="run directory B")
+    s.add_argument("--against", nargs=2, metavar=("C", "D"), default=None,
+                   help="two more run directories: print (B - A) - (D - C), e.g. A, B one model clean and attacked "
+                        "and C, D another's, paired over the episodes all four finished")
     s.set_defaults(fn=cmd_compare)
 
     s = sub.add_parser("leaderboard", help="robustness cards (one JSON per model, threat model and suite) and their ranked table")

@@ -335,7 +335,12 @@ def paired_difference(a: list[EpisodeResult], b: list[EpisodeResult], score: str
     need = min(len(a), len(b)) if planned is None else planned
     if len(pairs) < max(need, 2):
         return math.nan, math.nan, math.nan
-    diffs = np.array([by_pair[0][k] - by_pair[1][k] for k in pairs])
+    return bootstrap_mean(np.array([by_pair[0][k] - by_pair[1][k] for k in pairs]), level, resamples)
+
+
+def bootstrap_mean(diffs: np.ndarray, level: float = 0.95, resamples: int = 4000) -> tuple[float, float, float]:
+    """Mean of per-pair differences and its percentile-bootstrap interval (the pairs resampled),
+    seeded so that a report rebuilt from the same runs shows the same interval."""
     means = np.random.default_rng(0).choice(diffs, size=(resamples, len(diffs))).mean(axis=1)
     lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
     return float(diffs.mean()), float(lo), float(hi)
@@ -382,6 +387,39 @@ def pair_runs(a: Run, b: Run) -> RunPair:
     levels = [{r.host.get("cpu_capability", "unrecorded") for r in rs} for rs in (ra, rb)]
     return RunPair(len(keys), means, diffs, (episode_cpus(ra), episode_cpus(rb)), sum(map(same_drive, ra, rb)),
                    levels[0] == levels[1] and len(levels[0]) == 1)
+
+
+@dataclass(frozen=True)
+class RunContrast:
+    """Whether one change costs more than another: ``(b - a) - (d - c)`` per metric of
+    :data:`PAIRED_SCORES`, over the (route, repetition) episodes all four runs finished. With a, b a
+    model clean and attacked and c, d another model clean and attacked, it is the difference of the
+    attack's two costs, paired episode by episode (each route's traffic and seeds are shared), so
+    the routes' own difficulty cancels."""
+
+    pairs: int
+    effects: dict[str, tuple[float, float]]  # metric -> (b - a, d - c), means over the pairs
+    diffs: dict[str, tuple[float, float, float]]  # metric -> ((b - a) - (d - c), lo, hi)
+
+
+def contrast_runs(a: Run, b: Run, c: Run, d: Run) -> RunContrast:
+    """:class:`RunContrast` of four runs of one suite. A ValueError naming the runs when the suites
+    differ or fewer than two (route, repetition) episodes are finished in all four."""
+    runs = (a, b, c, d)
+    suites = {r.config.get("suite") for r in runs}
+    if len(suites) != 1:
+        raise ValueError("only runs of one suite contrast: " + ", ".join(f"{r.path} drove {r.config.get('suite')!r}" for r in runs))
+    done = [{(r.spec.route_id, r.spec.repetition): r.scores for r in run.results if r.ok and r.scores} for run in runs]
+    keys = sorted(set.intersection(*(set(x) for x in done)))
+    if len(keys) < 2:
+        raise ValueError(f"{', '.join(str(r.path) for r in runs)} share {len(keys)} finished (route, repetition) episode(s); "
+                         "a paired interval needs two or more")
+    effects, diffs = {}, {}
+    for m, score in PAIRED_SCORES.items():
+        first, second = (np.array([done[j][k][score] - done[i][k][score] for k in keys]) for i, j in ((0, 1), (2, 3)))
+        effects[m] = (float(first.mean()), float(second.mean()))
+        diffs[m] = bootstrap_mean(first - second)
+    return RunContrast(len(keys), effects, diffs)
 
 
 def paired_against(groups: dict[GroupKey, list[EpisodeResult]], reference: str) -> pd.DataFrame:

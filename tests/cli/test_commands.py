@@ -235,3 +235,15 @@ def test_compare_prints_b_minus_a_paired_with_intervals_and_the_cpu_note(capsys)
     assert code == 0 and "AVX2 (avx2 profile)" in out and "SIMD levels" not in out, "native AVX2 and the avx2 profile: one level"
     code, _out, err = cli(capsys, "compare", str(shipped), str(runs / "no_such_run"))
     assert code == 2 and "no_such_run is not a run directory" in err and err.count("\n") == 1
+
+
+def test_compare_against_prints_the_difference_of_two_effects(capsys):
+    fair = Path(__file__).resolve().parents[2] / "reports/fair_zoo/runs"
+    cells = [fair / c for c in ("pcsg-clean-long-236b6700", "pcsg-fgsm@0.01,loss=authors_ref-long-c220729a",
+                                "transfuser_plus-clean-long-83469c2c", "transfuser_plus-fgsm@0.01,loss=authors_ref-long-6dea10ad")]
+    code, out, _err = cli(capsys, "compare", str(cells[0]), str(cells[1]), "--against", str(cells[2]), str(cells[3]))
+    assert code == 0 and "(B - A) - (D - C) over 30 episodes all four runs finished on suite long" in out
+    ds = next(line.split() for line in out.splitlines() if line.startswith("DS "))
+    assert ds[:4] == ["DS", "-37.32", "-13.65", "-23.67"] and ds[-2:] == ["beyond", "noise"]
+    code, _out, err = cli(capsys, "compare", str(cells[0]), str(cells[1]), "--against", str(cells[2]), str(fair / "pcsg-clean-dense-ca13691c"))
+    assert code == 2 and "only runs of one suite contrast" in err and err.count("\n") == 1

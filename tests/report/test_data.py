@@ -220,3 +220,32 @@ def test_pair_runs_refuses_two_suites_naming_both():
 
     with pytest.raises(ValueError, match="drove suite 'dense' and .*pcsg-clean-long-236b6700 suite 'long'"):
         pair_runs(_committed_run("fair_zoo/runs/pcsg-clean-dense-ca13691c"), _committed_run("fair_zoo/runs/pcsg-clean-long-236b6700"))
+
+
+def test_contrast_runs_is_the_difference_of_two_paired_effects():
+    """(B - A) - (D - C) on the committed fair-zoo cells: pcsg and transfuser_plus clean and under
+    the authors' FGSM on long (every episode of the four pairs up)."""
+    from robustdrive.report.data import contrast_runs, pair_runs
+
+    runs = "fair_zoo/runs/"
+    a, b = _committed_run(runs + "pcsg-clean-long-236b6700"), _committed_run(runs + "pcsg-fgsm@0.01,loss=authors_ref-long-c220729a")
+    c, d = (_committed_run(runs + "transfuser_plus-clean-long-83469c2c"),
+            _committed_run(runs + "transfuser_plus-fgsm@0.01,loss=authors_ref-long-6dea10ad"))
+    con = contrast_runs(a, b, c, d)
+    assert con.pairs == 30
+    for m in ("DS", "RC", "IS"):
+        first, second = con.effects[m]
+        assert first == pytest.approx(pair_runs(a, b).diffs[m][0]) and second == pytest.approx(pair_runs(c, d).diffs[m][0])
+        assert con.diffs[m][0] == pytest.approx(first - second)
+    mean, lo, hi = con.diffs["DS"]
+    assert lo < mean < hi < 0, "the attack costs pcsg more DS than transfuser_plus, beyond noise"
+    assert contrast_runs(a, b, a, b).diffs["DS"] == (0.0, 0.0, 0.0), "one effect against itself"
+    assert contrast_runs(a, b, c, c).diffs["DS"] == pytest.approx(pair_runs(a, b).diffs["DS"]), "against no change: B - A"
+
+
+def test_contrast_runs_refuses_mixed_suites_naming_each_run():
+    from robustdrive.report.data import contrast_runs
+
+    long, dense = _committed_run("fair_zoo/runs/pcsg-clean-long-236b6700"), _committed_run("fair_zoo/runs/pcsg-clean-dense-ca13691c")
+    with pytest.raises(ValueError, match="only runs of one suite contrast: .*pcsg-clean-long-236b6700 drove 'long', .*dense-ca13691c drove 'dense'"):
+        contrast_runs(long, long, dense, dense)
