@@ -29,7 +29,7 @@ from robustdrive.bench.grids import (  # Table 1's models (claim 1), Table 4's a
 )
 from robustdrive.bench.spec import EpisodeResult
 from robustdrive.report import paper
-from robustdrive.report.data import GroupKey, dot_fit, fgsm_objective, paired_difference
+from robustdrive.report.data import GroupKey, bootstrap_mean, dot_fit, fgsm_objective, paired_difference, paired_effects
 
 REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_MEASURED = "reproduced", "not reproduced", "partly reproduced", "not measured"
 WITHIN_NOISE = "within noise"  # every comparison of the claim is within noise: neither shown nor refuted
@@ -99,6 +99,23 @@ def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, 
     noise = "within noise" if direction == 0 else "beyond noise"
     return direction, (f"; {a} - {b}: {metric} {mean:{fmt}}, 95% CI [{lo:{fmt}}, {hi:{fmt}}] over "
                        f"{n} paired episodes ({noise})")
+
+
+def _cost_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a: str, b: str, attack: str) -> str:
+    """What ``attack`` costs ``a`` minus what it costs ``b`` in DS on ``suite`` (each model's attacked
+    minus clean episode, paired over the (route, repetition) episodes of all four groups) as evidence
+    text, or "" without both clean groups or :data:`MIN_PAIRS` such episodes. The claim is about
+    levels under attack; this says whether the attack itself costs P-CSG less."""
+    keys = [(a, CLEAN, suite), (a, attack, suite), (b, CLEAN, suite), (b, attack, suite)]
+    if groups is None or any(k not in groups for k in keys):
+        return ""
+    first, second = paired_effects(*(groups[k] for k in keys))
+    if len(first) < MIN_PAIRS:
+        return ""
+    mean, lo, hi = bootstrap_mean(first - second)
+    noise = "within noise" if lo <= 0 <= hi else "beyond noise"
+    return (f"; the attack costs {a} DS {first.mean():+.2f} and {b} {second.mean():+.2f}, a difference of {mean:+.2f}, "
+            f"95% CI [{lo:+.2f}, {hi:+.2f}] over {len(first)} paired episodes ({noise})")
 
 
 def _direction(paired: int | None, ordering_holds: bool) -> int:
@@ -274,6 +291,8 @@ def claim_attacks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
             directions.append(_direction(paired, ok))
             status.append(f"{'highest' if ok else 'not highest'} {metric}")
             text_of.append(gap or _untested(paired, rows))
+            if metric == "DS":
+                text_of.append(_cost_gap(groups, suite, REFERENCE, rival.model, label))
         listed = ", ".join(f"{r.model} DS {r.DS:.2f} IS {r.IS:.3f}" for r in others.itertuples())
         also = ", ".join(f"{r.model} DS {r.DS:.2f} IS {r.IS:.3f}" for r in aside.itertuples())
         parts.append(f"{label} on {suite}: P-CSG {_ds(ours)}, {_is(ours)} — {', '.join(status)} (others: {listed})"

@@ -402,24 +402,32 @@ class RunContrast:
     diffs: dict[str, tuple[float, float, float]]  # metric -> ((b - a) - (d - c), lo, hi)
 
 
+def paired_effects(a: list[EpisodeResult], b: list[EpisodeResult], c: list[EpisodeResult], d: list[EpisodeResult],
+                   score: str = "driving_score") -> tuple[np.ndarray, np.ndarray]:
+    """Per (route, repetition) finished in all four, sorted: route ``score`` of b minus a and of d
+    minus c (two arrays of one length, maybe empty)."""
+    done = [{(r.spec.route_id, r.spec.repetition): r.scores[score] for r in group if r.ok and r.scores} for group in (a, b, c, d)]
+    keys = sorted(set.intersection(*(set(x) for x in done)))
+    first = np.array([done[1][k] - done[0][k] for k in keys], dtype=float)
+    second = np.array([done[3][k] - done[2][k] for k in keys], dtype=float)
+    return first, second
+
+
 def contrast_runs(a: Run, b: Run, c: Run, d: Run) -> RunContrast:
     """:class:`RunContrast` of four runs of one suite. A ValueError naming the runs when the suites
     differ or fewer than two (route, repetition) episodes are finished in all four."""
     runs = (a, b, c, d)
-    suites = {r.config.get("suite") for r in runs}
-    if len(suites) != 1:
+    if len({r.config.get("suite") for r in runs}) != 1:
         raise ValueError("only runs of one suite contrast: " + ", ".join(f"{r.path} drove {r.config.get('suite')!r}" for r in runs))
-    done = [{(r.spec.route_id, r.spec.repetition): r.scores for r in run.results if r.ok and r.scores} for run in runs]
-    keys = sorted(set.intersection(*(set(x) for x in done)))
-    if len(keys) < 2:
-        raise ValueError(f"{', '.join(str(r.path) for r in runs)} share {len(keys)} finished (route, repetition) episode(s); "
-                         "a paired interval needs two or more")
     effects, diffs = {}, {}
     for m, score in PAIRED_SCORES.items():
-        first, second = (np.array([done[j][k][score] - done[i][k][score] for k in keys]) for i, j in ((0, 1), (2, 3)))
+        first, second = paired_effects(*(r.results for r in runs), score=score)
+        if len(first) < 2:
+            raise ValueError(f"{', '.join(str(r.path) for r in runs)} share {len(first)} finished (route, repetition) "
+                             "episode(s); a paired interval needs two or more")
         effects[m] = (float(first.mean()), float(second.mean()))
         diffs[m] = bootstrap_mean(first - second)
-    return RunContrast(len(keys), effects, diffs)
+    return RunContrast(len(first), effects, diffs)
 
 
 def paired_against(groups: dict[GroupKey, list[EpisodeResult]], reference: str) -> pd.DataFrame:

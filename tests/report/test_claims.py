@@ -129,6 +129,26 @@ def test_the_attack_claim_compares_ds_and_is_each_with_its_best_rival():
     assert "fgsm not measured" in claim.evidence
 
 
+def test_the_attack_claim_says_what_the_attack_costs_pcsg_against_its_rival():
+    """On the committed fair-zoo cells: pcsg and transfuser_plus clean and under the authors' FGSM
+    on long. The verdict is about levels under attack; the evidence adds the paired difference of
+    the two drops, which a table without the clean episodes cannot give."""
+    from pathlib import Path
+
+    from robustdrive.report.data import load_runs, summary_table
+
+    runs = Path(__file__).resolve().parents[2] / "reports/fair_zoo/runs"
+    cells = ["pcsg-clean-long-236b6700", "pcsg-fgsm@0.01,loss=authors_ref-long-c220729a",
+             "transfuser_plus-clean-long-83469c2c", "transfuser_plus-fgsm@0.01,loss=authors_ref-long-6dea10ad"]
+    pool = load_runs([runs / c for c in cells])
+    table, groups = summary_table(pool), pool.groups()
+    evidence = claim_attacks(table, groups).evidence
+    assert ("the attack costs pcsg DS -37.32 and transfuser_plus -13.65, a difference of -23.67, 95% CI" in evidence
+            and "over 30 paired episodes (beyond noise)" in evidence)
+    attacked_only = {k: v for k, v in groups.items() if k[1] != "clean"}
+    assert "the attack costs" not in claim_attacks(table, attacked_only).evidence, "no clean episodes: no drop to compare"
+
+
 def test_the_lambda_claim_compares_pcsg_with_every_measured_lambda_row():
     assert all(is_ablation(m) for m in LAMBDA_ROWS), "lambda rows are not Table 1 rivals"
     two = _clean({"pcsg": 60.0, "pcsg_lambda1_0.3": 55.0, "pcsg_lambda3_0.7": 50.0})
