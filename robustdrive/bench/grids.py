@@ -9,9 +9,10 @@ run through :func:`~robustdrive.bench.evaluate.evaluate`, one resumable run dire
   InterFuser's network with P-CSG's PID controller) clean, under FGSM eps 0.01 with the authors'
   objective (``loss=authors_ref``: away from their fixed reference trajectory, no label), under
   FGSM eps 0.01 as an informed attacker (``expert_l1``: away from the privileged expert's plan,
-  its own row), under the Dot sticker fitted as the authors fit theirs (``fit=authors``: plain
-  gradient steps on the model's whole training loss) and under robustdrive's fit (Adam on the
-  waypoint objective, its own row) on ``long``.
+  its own row), under random-sign noise of that eps (the FGSM rows' control: what the gradient
+  adds), under the Dot sticker fitted as the authors fit theirs (``fit=authors``: plain gradient
+  steps on the model's whole training loss) and under robustdrive's fit (Adam on the waypoint
+  objective, its own row) on ``long``.
 * ``curve``: ``pcsg`` under FGSM, PGD-10 and random-sign noise at eps 0, 0.002 .. 0.05 on ``long``.
 * ``attacks``: every zoo model (``wor`` included) under every attack and control on ``long``.
 * ``ablation``: table 3 alone.
@@ -40,10 +41,11 @@ CURVE_EPS = (0.0, 0.002, 0.005, 0.01, 0.02, 0.05)
 REPS = 3  # repetitions per route, as the paper's tables (mean ± std over 3 runs)
 FGSM = {"name": "fgsm", "params": {"eps": 0.01, "loss": "authors_ref"}}  # the authors' FGSM (the paper's Table 4)
 FGSM_INFORMED = {"name": "fgsm", "params": {"eps": 0.01, "loss": "expert_l1"}}  # reads the expert's plan every frame
+NOISE = {"name": "noise", "params": {"eps": 0.01}}  # random-sign noise of the FGSM's eps: the gradient attacks' control
 DOT = {"name": "dot", "params": {"fit": "robustdrive"}}  # the model's committed (or freshly fitted) sticker, resolved per model
 DOT_AUTHORS = {"name": "dot", "params": {"fit": "authors"}}  # its sticker fitted as the P-CSG authors fit theirs (the paper's Dot)
 ATTACKS = (FGSM, FGSM_INFORMED, {"name": "pgd", "params": {"eps": 0.01, "steps": 10}}, {"name": "rfgsm", "params": {"eps": 0.01}}, DOT,
-           {"name": "noise", "params": {"eps": 0.01}}, {"name": "random_dots", "params": {}},
+           NOISE, {"name": "random_dots", "params": {}},
            *({"name": c, "params": {"severity": 3}} for c in ("gaussian_noise", "blur", "brightness", "contrast", "fog")))
 
 
@@ -65,7 +67,7 @@ class Cell:
 def _paper() -> list[Cell]:
     cells = [Cell("T1", m, "long") for m in ZOO] + [Cell("T2", m, "dense") for m in (*ZOO, *LONGEST6_ONLY)]
     cells += [Cell("T3", m, "long") for m in ABLATION]
-    cells += [Cell("T4", m, "long", a) for m in TABLE4_MODELS for a in (None, FGSM, FGSM_INFORMED, DOT_AUTHORS, DOT)]
+    cells += [Cell("T4", m, "long", a) for m in TABLE4_MODELS for a in (None, FGSM, FGSM_INFORMED, NOISE, DOT_AUTHORS, DOT)]
     return cells
 
 

@@ -29,12 +29,14 @@ def test_paper_grid_has_the_four_tables():
     assert [c.model for c in by_table["T2"]] == [*ZOO, *LONGEST6_ONLY] and {c.suite for c in by_table["T2"]} == {"dense"}
     # T3 shares pcsg, No CSG and No Penalty with T1 (run once); the lambda rows are its own
     assert [c.model for c in by_table["T3"]] == [m for m in ABLATION if m not in ZOO]
-    params = ({"eps": 0.01, "loss": "authors_ref"}, {"eps": 0.01, "loss": "expert_l1"}, {"fit": "authors"}, {"fit": "robustdrive"})
+    params = {"fgsm": ({"eps": 0.01, "loss": "authors_ref"}, {"eps": 0.01, "loss": "expert_l1"}), "noise": ({"eps": 0.01},),
+              "dot": ({"fit": "authors"}, {"fit": "robustdrive"})}
     t4 = {(c.model, c.attack_name, str((c.attack or {}).get("params"))) for c in by_table["T4"]}
     # the clean cells of pcsg and transfuser_plus are Table 1's; Interfuser* (interfuser_pid) is Table 4's own;
     # FGSM twice: the authors' objective (the paper's) and the informed attacker (the expert's plan), each its own row;
-    # Dot twice: the sticker fitted as the authors fit theirs (the paper's) and robustdrive's fit
-    assert t4 == {(m, "fgsm" if "loss" in p else "dot", str(p)) for m in TABLE4_MODELS for p in params} \
+    # random-sign noise of the FGSM's eps, its control; Dot twice: the sticker fitted as the authors fit theirs
+    # (the paper's) and robustdrive's fit
+    assert t4 == {(m, name, str(p)) for m in TABLE4_MODELS for name, ps in params.items() for p in ps} \
         | {("interfuser_pid", "clean", "None")}
     assert len(cells) == len({(c.model, c.suite, str(c.attack)) for c in cells})
 
@@ -71,7 +73,7 @@ def test_an_attack_variant_is_selected_by_the_parameter_that_tells_it_apart():
     ``fgsm:loss=authors_ref`` the authors' alone; every cell's selector selects that cell alone."""
     every = grid_cells("paper", tables=["T4"], models=["pcsg"])
     assert [cell_selector(c, GRIDS["paper"]()) for c in every] == [
-        "clean", "fgsm:loss=authors_ref", "fgsm:loss=expert_l1", "dot:fit=authors", "dot:fit=robustdrive"]
+        "clean", "fgsm:loss=authors_ref", "fgsm:loss=expert_l1", "noise", "dot:fit=authors", "dot:fit=robustdrive"]
     for c in every:
         assert grid_cells("paper", tables=["T4"], models=["pcsg"], attacks=[cell_selector(c, GRIDS["paper"]())]) == [c]
     assert len(grid_cells("paper", tables=["T4"], models=["pcsg"], attacks=["fgsm"])) == 2
@@ -84,14 +86,14 @@ def test_a_table_runs_with_the_cells_it_shares():
     t4 = grid_cells("paper", tables=["T4"])
     # pcsg and transfuser_plus clean are Table 1's cells in the whole grid, but Table 4 alone needs them
     assert [(c.table, c.model, c.attack_name) for c in t4] == [
-        ("T4", m, a) for m in TABLE4_MODELS for a in ("clean", "fgsm", "fgsm", "dot", "dot")]
+        ("T4", m, a) for m in TABLE4_MODELS for a in ("clean", "fgsm", "fgsm", "noise", "dot", "dot")]
     assert {c.model for c in grid_cells("paper", tables=["T1", "T3"])} == set(ABLATION) | set(ZOO)
 
 
 @pytest.mark.parametrize(("narrow", "message"), [
     ({"models": ["pcsg", "resnet"]}, "grid 'paper' has no model 'resnet'; its models: pcsg, transfuser,"),
     ({"attacks": ["pgd"]}, "grid 'paper' has no attack 'pgd'; its attacks: clean, fgsm (fgsm:loss=authors_ref or "
-                           "fgsm:loss=expert_l1), dot (dot:fit=authors or dot:fit=robustdrive)"),
+                           "fgsm:loss=expert_l1), noise, dot (dot:fit=authors or dot:fit=robustdrive)"),
     ({"attacks": ["fgsm:loss=deviation"]}, "grid 'paper' has no attack 'fgsm:loss=deviation'; its attacks: clean, fgsm ("),
     ({"tables": ["T5"]}, "grid 'paper' has no table 'T5'; its tables: T1, T2, T3, T4"),
 ])
