@@ -85,8 +85,9 @@ def _read_runs(paths: list[str]) -> list[Run]:
 
 def _verdict(pairs: int, lo: float, hi: float) -> str:
     from robustdrive.report.claims import MIN_PAIRS
+    from robustdrive.report.data import noise_verdict
 
-    return f"too few pairs to test (< {MIN_PAIRS})" if pairs < MIN_PAIRS else "beyond noise" if lo > 0 or hi < 0 else "within noise"
+    return f"too few pairs to test (< {MIN_PAIRS})" if pairs < MIN_PAIRS else noise_verdict(lo, hi)
 
 
 def _describe(tag: str, run: Run, cpus: list[str] | None = None) -> str:

@@ -29,7 +29,15 @@ from robustdrive.bench.grids import (  # Table 1's models (claim 1), Table 4's a
 )
 from robustdrive.bench.spec import EpisodeResult
 from robustdrive.report import paper
-from robustdrive.report.data import GroupKey, bootstrap_mean, dot_fit, fgsm_objective, paired_difference, paired_effects
+from robustdrive.report.data import (
+    GroupKey,
+    bootstrap_mean,
+    dot_fit,
+    fgsm_objective,
+    noise_verdict,
+    paired_difference,
+    paired_effects,
+)
 
 REPRODUCED, NOT_REPRODUCED, PARTLY, NOT_MEASURED = "reproduced", "not reproduced", "partly reproduced", "not measured"
 WITHIN_NOISE = "within noise"  # every comparison of the claim is within noise: neither shown nor refuted
@@ -95,10 +103,8 @@ def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, 
     n = min(len(ga), len(gb))
     if n < MIN_PAIRS:
         return 0, f"; {a} - {b}: {metric} {mean:{fmt}} over {n} paired episodes (too few to test: fewer than {MIN_PAIRS})"
-    direction = 1 if lo > 0 else -1 if hi < 0 else 0
-    noise = "within noise" if direction == 0 else "beyond noise"
-    return direction, (f"; {a} - {b}: {metric} {mean:{fmt}}, 95% CI [{lo:{fmt}}, {hi:{fmt}}] over "
-                       f"{n} paired episodes ({noise})")
+    return 1 if lo > 0 else -1 if hi < 0 else 0, (f"; {a} - {b}: {metric} {mean:{fmt}}, 95% CI [{lo:{fmt}}, {hi:{fmt}}] over "
+                                                   f"{n} paired episodes ({noise_verdict(lo, hi)})")
 
 
 def _cost_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a: str, b: str, attack: str) -> str:
@@ -113,9 +119,8 @@ def _cost_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a:
     if len(first) < MIN_PAIRS:
         return ""
     mean, lo, hi = bootstrap_mean(first - second)
-    noise = "within noise" if lo <= 0 <= hi else "beyond noise"
     return (f"; the attack costs {a} DS {first.mean():+.2f} and {b} {second.mean():+.2f}, a difference of {mean:+.2f}, "
-            f"95% CI [{lo:+.2f}, {hi:+.2f}] over {len(first)} paired episodes ({noise})")
+            f"95% CI [{lo:+.2f}, {hi:+.2f}] over {len(first)} paired episodes ({noise_verdict(lo, hi)})")
 
 
 def _direction(paired: int | None, ordering_holds: bool) -> int:

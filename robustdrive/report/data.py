@@ -346,6 +346,12 @@ def bootstrap_mean(diffs: np.ndarray, level: float = 0.95, resamples: int = 4000
     return float(diffs.mean()), float(lo), float(hi)
 
 
+def noise_verdict(lo: float, hi: float) -> str:
+    """"beyond noise" when a difference's interval excludes zero, else "within noise": the one
+    wording of the report's tables, its claims and ``robustdrive compare``."""
+    return "beyond noise" if lo > 0 or hi < 0 else "within noise"
+
+
 PAIRED_SCORES = {"DS": "driving_score", "RC": "route_completion", "IS": "infraction_penalty"}
 
 

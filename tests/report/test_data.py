@@ -8,10 +8,11 @@ import pytest
 
 from robustdrive.bench.grids import TABLE4_MODELS, ZOO
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
-from robustdrive.report.data import Pool, episode_cpus, paper_grid_cost
+from robustdrive.report.data import Pool, episode_cpus, noise_verdict, paper_grid_cost
 
 FGSM = {"name": "fgsm", "params": {"eps": 0.01, "loss": "authors_ref", "target": "left"}}  # as the run records it
 FGSM_INFORMED = {"name": "fgsm", "params": {"eps": 0.01, "loss": "expert_l1", "target": "left"}}
+NOISE = {"name": "noise", "params": {"eps": 0.01}}
 DOT = {"name": "dot", "params": {"path": "robustdrive/attacks/dots/pcsg.safetensors"}}
 DOT_AUTHORS = {"name": "dot", "params": {"path": "robustdrive/attacks/dots/pcsg-authors.safetensors", "fit": "authors"}}
 
@@ -33,17 +34,17 @@ def test_paper_grid_cost_sums_each_table_and_projects_the_whole_one():
     cost = {t.table: t for t in paper_grid_cost(_pool(part))}
     assert set(cost) == {"T1", "T2", "T3", "T4"}
     t4 = cost["T4"]
-    assert (t4.cells, t4.cells_run, t4.episodes, t4.planned) == (15, 2, 3, 450)
-    assert t4.seconds == 240.0 and math.isnan(t4.projected_s), "eps 0.03 is not Table 4's FGSM; 13 cells not run"
+    assert (t4.cells, t4.cells_run, t4.episodes, t4.planned) == (18, 2, 3, 540)
+    assert t4.seconds == 240.0 and math.isnan(t4.projected_s), "eps 0.03 is not Table 4's FGSM; 16 cells not run"
     assert (cost["T1"].cells, cost["T1"].cells_run, cost["T1"].seconds) == (len(ZOO), 1, 120.0), "the clean pcsg cell is T1's too"
     assert cost["T2"].cells_run == 0 and cost["T2"].seconds == 0.0
 
     every = [_episode(m, label, atk, 0, 10.0 * (k + 1)) for m in TABLE4_MODELS
              for k, (label, atk) in enumerate((("clean", None), ("fgsm@0.01,loss=authors_ref", FGSM),
-                                               ("fgsm@0.01", FGSM_INFORMED), ("dot[pcsg]", DOT),
+                                               ("fgsm@0.01", FGSM_INFORMED), ("noise@0.01", NOISE), ("dot[pcsg]", DOT),
                                                ("dot,preset=pcsg,fit=authors", DOT_AUTHORS)))]
     t4 = {t.table: t for t in paper_grid_cost(_pool(every))}["T4"]
-    assert t4.cells_run == 15 and t4.projected_s == pytest.approx(3 * (10 + 20 + 30 + 40 + 50) * 30), "mean episode x 30 planned, per cell"
+    assert t4.cells_run == 18 and t4.projected_s == pytest.approx(3 * (10 + 20 + 30 + 40 + 50 + 60) * 30), "mean episode x 30 planned, per cell"
 
 
 def test_episode_cpus_lists_each_simd_level_once_and_marks_older_records():
@@ -241,6 +242,7 @@ def test_contrast_runs_is_the_difference_of_two_paired_effects():
     assert lo < mean < hi < 0, "the attack costs pcsg more DS than transfuser_plus, beyond noise"
     assert contrast_runs(a, b, a, b).diffs["DS"] == (0.0, 0.0, 0.0), "one effect against itself"
     assert contrast_runs(a, b, c, c).diffs["DS"] == pytest.approx(pair_runs(a, b).diffs["DS"]), "against no change: B - A"
+    assert noise_verdict(lo, hi) == "beyond noise" and noise_verdict(*contrast_runs(a, b, a, b).diffs["DS"][1:]) == "within noise"
 
 
 def test_contrast_runs_refuses_mixed_suites_naming_each_run():
