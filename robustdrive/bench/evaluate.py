@@ -70,14 +70,19 @@ def run_config(model: str, suite: str, route_ids: list[str], seed: int, scoring:
     config = {"model": model, "attack": attack.tag if attack is not None else CLEAN, "suite": suite, "routes": route_ids,
               "seed": seed, "scoring": scoring, "format": RUN_FORMAT,
               "lockstep": lockstep or default_lockstep(route_ids), "threads": TORCH_THREADS}
-    profile = active_profile()
-    if profile != "native":
-        config["numerics"] = profile
+    config = under_profile(config, active_profile())
     if model_identity is not None:
         config.update(model_identity)
     if attack is not None:
         config["attack_spec"] = attack.to_spec()
     return config
+
+
+def under_profile(config: Mapping[str, Any], profile: str) -> dict[str, Any]:
+    """``config`` as a process under the numeric ``profile`` writes it: the same cell's run
+    header on another profile (``numerics`` absent when native)."""
+    out = {k: v for k, v in config.items() if k != "numerics"}
+    return out if profile == "native" else {**out, "numerics": profile}
 
 
 def default_run_dir(config: Mapping[str, Any], root: str | Path = "runs") -> Path:

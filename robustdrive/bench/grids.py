@@ -30,7 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from robustdrive.bench.evaluate import locate_run, run_config
+from robustdrive.bench.evaluate import locate_run, run_config, under_profile
+from robustdrive.numerics import PROFILES
 
 ZOO = ("pcsg", "transfuser", "transfuser_plus", "interfuser", "latefusion", "lav", "pcsg_no_csg", "pcsg_no_penalty")
 LONGEST6_ONLY = ("wor",)  # zoo models whose original the paper reports on Longest6 (Table 2) alone
@@ -185,9 +186,9 @@ def planned_episodes(cell: Cell, reps: int, max_routes: int | None = None) -> in
 
 
 def cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
-              dot_sticker: Callable[[str, str], Path]) -> tuple[Any, list[str] | None, Path]:
-    """(attack or None, the routes to drive (None: every route of the suite), run directory) of
-    ``cell``; ``dot_sticker(model, fit)`` gives the sticker of a Dot cell that names none."""
+              dot_sticker: Callable[[str, str], Path]) -> tuple[Any, list[str] | None, Path, dict[str, Any]]:
+    """(attack or None, the routes to drive (None: every route of the suite), run directory, run
+    header) of ``cell``; ``dot_sticker(model, fit)`` gives the sticker of a Dot cell that names none."""
     from robustdrive.attacks import create_attack
     from robustdrive.models.zoo import model_identity, read_card
     from robustdrive.sim.routes import load_suite
@@ -202,7 +203,7 @@ def cell_run(cell: Cell, out: Path, seed: int, max_routes: int | None,
     routes = every[:max_routes] if max_routes else None
     card = read_card(cell.model)
     config = run_config(cell.model, cell.suite, routes or every, seed, "lb1", attack, model_identity(card) if card else None)
-    return attack, routes, locate_run(config, root=out)[0]
+    return attack, routes, *locate_run(config, root=out)
 
 
 @dataclass(frozen=True)
@@ -213,7 +214,8 @@ class CellStatus:
     run_dir: Path | None  # None while it cannot be named (no checkpoint or no sticker yet)
     done: int  # finished episodes among the planned ones
     planned: int  # routes x repetitions
-    note: str = ""  # why there is no run directory (no checkpoint, no sticker, a stale sticker)
+    note: str = ""  # why there is no run directory (no checkpoint, no sticker, a stale sticker), or where the
+    # same cell ran under another numeric profile (another run: an episode's numerics are part of its identity)
 
 
 def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max_routes: int | None = None,
@@ -224,6 +226,11 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
     from robustdrive.attacks.dot import StaleStickerError, stale_error, sticker_path
     from robustdrive.bench.store import read_run
     from robustdrive.models.zoo import read_card
+
+    def finished(run_dir: Path) -> int:
+        if not (run_dir / "episodes.jsonl").is_file():
+            return 0
+        return sum(r.ok and r.spec.repetition < reps for r in read_run(run_dir).results)
 
     def committed_sticker(model: str, fit: str) -> Path:
         path = sticker_path(model, fit=fit)
@@ -240,15 +247,16 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
             status.append(CellStatus(cell, None, 0, planned, "no checkpoint (bench trains it)"))
             continue
         try:
-            _, _, run_dir = cell_run(cell, out, seed, max_routes, committed_sticker)
+            _, _, run_dir, config = cell_run(cell, out, seed, max_routes, committed_sticker)
         except FileNotFoundError:
             status.append(CellStatus(cell, None, 0, planned, "no sticker (bench fits it)"))
             continue
         except StaleStickerError as exc:
             status.append(CellStatus(cell, None, 0, planned, f"stale sticker (bench refuses it; refit: {exc.refit})"))
             continue
-        done = 0
-        if (run_dir / "episodes.jsonl").is_file():
-            done = sum(r.ok and r.spec.repetition < reps for r in read_run(run_dir).results)
-        status.append(CellStatus(cell, run_dir, done, planned))
+        done, note = finished(run_dir), ""
+        if done < planned:
+            others = [(p, locate_run(under_profile(config, p), root=out)[0]) for p in PROFILES if under_profile(config, p) != config]
+            note = "; ".join(f"{n}/{planned} under the {p} numeric profile in {d}" for p, d in others if (n := finished(d)))
+        status.append(CellStatus(cell, run_dir, done, planned, note))
     return status

@@ -55,7 +55,7 @@ def _print_grid_status(args: argparse.Namespace, out: Path, models: list[str] | 
     every = grids.GRIDS[args.grid]()
     for st in status:
         c = st.cell
-        where = st.run_dir if st.run_dir is not None else st.note
+        where = st.note if st.run_dir is None else f"{st.run_dir}" + (f" ({st.note})" if st.note else "")
         print(f"{c.table:<7} {c.model:<18} {grids.cell_selector(c, every):<22} {c.suite:<6} "
               f"{st.done:>4}/{st.planned:<4} {where}")
     done, planned = sum(st.done for st in status), sum(st.planned for st in status)

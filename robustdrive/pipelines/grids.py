@@ -61,7 +61,7 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
                 log(f"[{i}/{len(cells)}] skip {cell.model}: no checkpoint (rerun without --no-train to train it)")
                 continue
             train_like_zoo(cell.model, data, progress=progress, log=log)
-        attack, routes, run_dir = cell_run(cell, out, seed, max_routes, lambda m, fit: sticker_for(m, fit=fit, progress=progress))
+        attack, routes, run_dir, _ = cell_run(cell, out, seed, max_routes, lambda m, fit: sticker_for(m, fit=fit, progress=progress))
         log(f"[{i}/{len(cells)}] {cell.table}: {cell.model} {attack.tag if attack else 'clean'} on {cell.suite} -> {run_dir}")
         result.runs.append(evaluate(cell.model, cell.suite, attack=attack, routes=routes, reps=reps, seed=seed,
                                     executor=executor, workers=workers, address=address, out=run_dir, progress=progress))

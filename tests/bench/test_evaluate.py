@@ -71,3 +71,20 @@ def test_rerunning_the_command_of_a_bracketed_run_resumes_it(tmp_path, monkeypat
         assert [(r.spec.attack, r.scores["driving_score"]) for r in ev.results] == [("dot[pcsg]", 40.0)]
         assert ev.table.attack.tolist() == ["dot[pcsg]"]
     assert [p.name for p in (tmp_path / "runs").iterdir()] == [old_dir.name]
+
+
+def test_a_cell_run_under_another_numeric_profile_is_named_in_its_status(monkeypatch):
+    """The fair zoo's clean pcsg cell ran natively; a process under --portable avx2 has another run
+    of that cell (an episode's numerics are part of its identity), still empty, and its status says
+    where the native one is and how far it got."""
+    from robustdrive.bench import evaluate as evaluate_mod
+    from robustdrive.config import HOME_ENV
+
+    fair = ROOT / "reports" / "fair_zoo"
+    monkeypatch.setenv(HOME_ENV, str(fair))
+    native = grid_status("paper", fair / "runs", tables=["T1"], models=["pcsg"])[0]
+    assert native.done == 30 and native.note == "" and native.run_dir.name == "pcsg-clean-long-236b6700"
+    monkeypatch.setattr(evaluate_mod, "active_profile", lambda: "avx2")
+    portable = grid_status("paper", fair / "runs", tables=["T1"], models=["pcsg"])[0]
+    assert portable.done == 0 and portable.run_dir != native.run_dir
+    assert portable.note == f"30/30 under the native numeric profile in {native.run_dir}"
