@@ -256,7 +256,8 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
             continue
         done, note = finished(run_dir), ""
         if done < planned:
-            others = [(p, locate_run(under_profile(config, p), root=out)[0]) for p in PROFILES if under_profile(config, p) != config]
-            note = "; ".join(f"{n}/{planned} under the {p} numeric profile in {d}" for p, d in others if (n := finished(d)))
+            others = {p: under_profile(config, p) for p in PROFILES}
+            dirs = [(p, locate_run(other, root=out)[0]) for p, other in others.items() if other != config]
+            note = "; ".join(f"{n}/{planned} under the {p} numeric profile in {d}" for p, d in dirs if (n := finished(d)))
         status.append(CellStatus(cell, run_dir, done, planned, note))
     return status

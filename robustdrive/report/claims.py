@@ -103,8 +103,9 @@ def _paired_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, 
     n = min(len(ga), len(gb))
     if n < MIN_PAIRS:
         return 0, f"; {a} - {b}: {metric} {mean:{fmt}} over {n} paired episodes (too few to test: fewer than {MIN_PAIRS})"
-    return 1 if lo > 0 else -1 if hi < 0 else 0, (f"; {a} - {b}: {metric} {mean:{fmt}}, 95% CI [{lo:{fmt}}, {hi:{fmt}}] over "
-                                                   f"{n} paired episodes ({noise_verdict(lo, hi)})")
+    direction = 1 if lo > 0 else -1 if hi < 0 else 0
+    return direction, (f"; {a} - {b}: {metric} {mean:{fmt}}, 95% CI [{lo:{fmt}}, {hi:{fmt}}] over "
+                       f"{n} paired episodes ({noise_verdict(lo, hi)})")
 
 
 def _cost_gap(groups: dict[GroupKey, list[EpisodeResult]] | None, suite: str, a: str, b: str, attack: str) -> str:
