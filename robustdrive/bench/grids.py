@@ -16,6 +16,10 @@ run through :func:`~robustdrive.bench.evaluate.evaluate`, one resumable run dire
 * ``curve``: ``pcsg`` under FGSM, PGD-10 and random-sign noise at eps 0, 0.002 .. 0.05 on ``long``.
 * ``attacks``: every zoo model (``wor`` included) under every attack and control on ``long``.
 * ``ablation``: table 3 alone.
+* ``eot``: ``pcsg`` and ``pcsg_sampled`` (its weights sampling their latent on every forward pass,
+  as the official agent drives) clean and under the authors' FGSM eps 0.01 on ``long``, the
+  sampled model also with each gradient averaged over ``EOT_DRAWS`` draws of its latent (EOT):
+  whether a robustness the sampling shows is gradient masking.
 
 A cell's directory is ``<out>/<model>-<attack>-<suite>-<hash8>``, the name ``robustdrive eval``
 and ``attack`` give the same run, so a cell already run by hand is picked up and a rerun of the
@@ -38,6 +42,7 @@ LONGEST6_ONLY = ("wor",)  # zoo models whose original the paper reports on Longe
 LAMBDA_ROWS = ("pcsg_lambda1_0.3", "pcsg_lambda1_0.7", "pcsg_lambda2_0.03", "pcsg_lambda2_0.07", "pcsg_lambda3_0.3", "pcsg_lambda3_0.7")
 ABLATION = ("pcsg", "pcsg_no_csg", "pcsg_no_penalty", *LAMBDA_ROWS)
 TABLE4_MODELS = ("pcsg", "transfuser_plus", "interfuser_pid")  # the paper's Interfuser* drives with P-CSG's PID
+EOT_DRAWS = 4  # draws of pcsg_sampled's latent per FGSM gradient in the eot grid (each costs a forward and backward pass)
 CURVE_EPS = (0.0, 0.002, 0.005, 0.01, 0.02, 0.05)
 REPS = 3  # repetitions per route, as the paper's tables (mean ± std over 3 runs)
 FGSM = {"name": "fgsm", "params": {"eps": 0.01, "loss": "authors_ref"}}  # the authors' FGSM (the paper's Table 4)
@@ -85,7 +90,12 @@ def _ablation() -> list[Cell]:
     return [Cell("T3", m, "long") for m in ABLATION]
 
 
-GRIDS: dict[str, Callable[[], list[Cell]]] = {"paper": _paper, "curve": _curve, "attacks": _attacks, "ablation": _ablation}
+def _eot() -> list[Cell]:
+    plain, eot = ({"name": "fgsm", "params": {**FGSM["params"], "eot": n}} for n in (1, EOT_DRAWS))  # eot=1: the paper grid's FGSM run
+    return [Cell("eot", m, "long", a) for m, attacks in (("pcsg", (None, plain)), ("pcsg_sampled", (None, plain, eot))) for a in attacks]
+
+
+GRIDS: dict[str, Callable[[], list[Cell]]] = {"paper": _paper, "curve": _curve, "attacks": _attacks, "ablation": _ablation, "eot": _eot}
 
 
 def list_grids() -> list[str]:

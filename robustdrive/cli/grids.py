@@ -66,8 +66,8 @@ def _print_grid_status(args: argparse.Namespace, out: Path, models: list[str] | 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """The grid command."""
-    s = sub.add_parser("bench", help="run a named grid (paper, curve, attacks, ablation) and write its report")
-    s.add_argument("--grid", required=True, help="paper, curve, attacks or ablation")
+    s = sub.add_parser("bench", help="run a named grid (paper, curve, attacks, ablation, eot) and write its report")
+    s.add_argument("--grid", required=True, help="paper, curve, attacks, ablation or eot")
     s.add_argument("--reps", type=positive_int, default=grids.REPS, help=f"repetitions per route (default {grids.REPS})")
     s.add_argument("--seed", type=non_negative_int, default=0, help="base seed (default 0)")
     s.add_argument("--max-routes", type=positive_int, default=None, help="only the first N routes of each suite")

@@ -10,6 +10,8 @@ from robustdrive.bench.grids import (
     ABLATION,
     DOT,
     DOT_AUTHORS,
+    EOT_DRAWS,
+    FGSM,
     GRIDS,
     LONGEST6_ONLY,
     TABLE4_MODELS,
@@ -45,6 +47,23 @@ def test_curve_grid_sweeps_eps_for_three_attacks():
     cells = grid_cells("curve")
     assert {(c.attack["name"], c.attack["params"]["eps"]) for c in cells} == {
         (a, e) for a in ("fgsm", "pgd", "noise") for e in (0.0, 0.002, 0.005, 0.01, 0.02, 0.05)}
+
+
+def test_eot_grid_shares_the_paper_grids_fgsm_run_and_adds_the_sampled_model_with_eot(tmp_path):
+    """The eot grid's FGSM cells without EOT are the paper grid's run (eot=1 is left out of the
+    spec, so the same directory); the sampled model has a third cell averaging EOT_DRAWS draws."""
+    from robustdrive.bench.grids import cell_run
+
+    cells = grid_cells("eot")
+    assert [(c.model, cell_selector(c, GRIDS["eot"]())) for c in cells] == [
+        ("pcsg", "clean"), ("pcsg", "fgsm:eot=1"), ("pcsg_sampled", "clean"), ("pcsg_sampled", "fgsm:eot=1"),
+        ("pcsg_sampled", f"fgsm:eot={EOT_DRAWS}")]
+    assert EOT_DRAWS > 1 and {c.suite for c in cells} == {"long"}
+    paper_fgsm = Cell("T4", "pcsg", "long", FGSM)
+    no_sticker = lambda model, fit: pytest.fail("no Dot cell here")  # noqa: E731
+    assert cell_run(cells[1], tmp_path, 0, None, no_sticker)[2] == cell_run(paper_fgsm, tmp_path, 0, None, no_sticker)[2]
+    eot_attack, _, eot_dir, _ = cell_run(cells[4], tmp_path, 0, None, no_sticker)
+    assert eot_attack.config.eot == EOT_DRAWS and eot_dir.name.startswith(f"pcsg_sampled-fgsm@0.01,loss=authors_ref,eot={EOT_DRAWS}-long-")
 
 
 def test_unknown_grid_names_the_valid_ones():
