@@ -83,13 +83,6 @@ def _read_runs(paths: list[str]) -> list[Run]:
     return runs
 
 
-def _verdict(pairs: int, lo: float, hi: float) -> str:
-    from robustdrive.report.claims import MIN_PAIRS
-    from robustdrive.report.data import noise_verdict
-
-    return f"too few pairs to test (< {MIN_PAIRS})" if pairs < MIN_PAIRS else noise_verdict(lo, hi)
-
-
 def _describe(tag: str, run: Run, cpus: list[str] | None = None) -> str:
     """One line naming a run: its directory, model, attack, weights and (given) SIMD levels."""
     c = run.config
@@ -103,7 +96,8 @@ DIGITS = {"DS": 2, "RC": 2, "IS": 3}
 def cmd_compare(args: argparse.Namespace) -> int:
     """Run B minus run A, paired over their common episodes, with the report's bootstrap intervals;
     with ``--against C D``, (B - A) - (D - C): whether one change costs more than another."""
-    from robustdrive.report.data import pair_runs
+    from robustdrive.report.claims import MIN_PAIRS
+    from robustdrive.report.data import pair_runs, paired_verdict
 
     if args.against:
         return _contrast(_read_runs([args.a, args.b, *args.against]))
@@ -119,7 +113,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     for m, (mean, lo, hi) in pair.diffs.items():
         d = DIGITS[m]
         a, b = pair.means[m]
-        print(f"{m:4}{a:9.{d}f}{b:9.{d}f}{mean:+10.{d}f}  {f'[{lo:+.{d}f}, {hi:+.{d}f}]':<20}{_verdict(pair.pairs, lo, hi)}")
+        print(f"{m:4}{a:9.{d}f}{b:9.{d}f}{mean:+10.{d}f}  {f'[{lo:+.{d}f}, {hi:+.{d}f}]':<20}{paired_verdict(pair.pairs, lo, hi, MIN_PAIRS)}")
     if pair.identical:
         print(f"{pair.identical} of {pair.pairs} pairs drove identically (same frames, events and scores)"
               + (": B reproduces A" if pair.identical == pair.pairs else ""))
@@ -131,7 +125,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def _contrast(runs: list[Run]) -> int:
     """(B - A) - (D - C) of four runs, paired, printed as :func:`cmd_compare` prints B - A."""
-    from robustdrive.report.data import contrast_runs
+    from robustdrive.report.claims import MIN_PAIRS
+    from robustdrive.report.data import contrast_runs, paired_verdict
 
     try:
         con = contrast_runs(*runs)
@@ -145,7 +140,7 @@ def _contrast(runs: list[Run]) -> int:
     for m, (mean, lo, hi) in con.diffs.items():
         d = DIGITS[m]
         first, second = con.effects[m]
-        print(f"{m:4}{first:+9.{d}f}{second:+9.{d}f}{mean:+13.{d}f}  {f'[{lo:+.{d}f}, {hi:+.{d}f}]':<20}{_verdict(con.pairs, lo, hi)}")
+        print(f"{m:4}{first:+9.{d}f}{second:+9.{d}f}{mean:+13.{d}f}  {f'[{lo:+.{d}f}, {hi:+.{d}f}]':<20}{paired_verdict(con.pairs, lo, hi, MIN_PAIRS)}")
     return EXIT_OK
 
 

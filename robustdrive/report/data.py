@@ -352,6 +352,12 @@ def noise_verdict(lo: float, hi: float) -> str:
     return "beyond noise" if lo > 0 or hi < 0 else "within noise"
 
 
+def paired_verdict(pairs: int, lo: float, hi: float, min_pairs: int) -> str:
+    """:func:`noise_verdict` of a paired difference over ``pairs`` episode pairs, or "not tested"
+    below ``min_pairs`` (or without an interval): a bootstrap over a handful of pairs is no test."""
+    return f"not tested (< {min_pairs} pairs)" if pairs < min_pairs or math.isnan(lo) else noise_verdict(lo, hi)
+
+
 PAIRED_SCORES = {"DS": "driving_score", "RC": "route_completion", "IS": "infraction_penalty"}
 
 

@@ -18,7 +18,7 @@ import pandas as pd
 from robustdrive.bench.aggregate import INFRACTION_HEADERS
 from robustdrive.config import find_artifact
 from robustdrive.report import paper
-from robustdrive.report.data import INFRACTION_KEYS, INFRACTION_LABELS, METRICS, dot_fit, fgsm_objective, noise_verdict
+from robustdrive.report.data import INFRACTION_KEYS, INFRACTION_LABELS, METRICS, dot_fit, fgsm_objective, paired_verdict
 from robustdrive.report.document import Table
 
 DIGITS = {"DS": 2, "RC": 2, "IS": 3}
@@ -89,8 +89,7 @@ def against_table(paired: pd.DataFrame, suite: str, min_pairs: int) -> Table:
     header = ["model", "attack", "pairs", "ΔDS", "ΔDS 95% CI", "ΔRC", "ΔRC 95% CI", "ΔIS", "ΔIS 95% CI", "DS difference"]
     rows = []
     for r in t.itertuples():
-        verdict = (f"not tested (< {min_pairs} pairs)" if r.pairs < min_pairs or math.isnan(r.dDS_lo)
-                   else noise_verdict(r.dDS_lo, r.dDS_hi))
+        verdict = paired_verdict(r.pairs, r.dDS_lo, r.dDS_hi, min_pairs)
         rows.append([r.model, r.attack, str(r.pairs),
                      *(x for m in METRICS for x in (signed(getattr(r, f"d{m}"), DIGITS[m]),
                                                     interval(getattr(r, f"d{m}_lo"), getattr(r, f"d{m}_hi"), DIGITS[m] - 1))),

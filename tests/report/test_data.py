@@ -8,7 +8,7 @@ import pytest
 
 from robustdrive.bench.grids import TABLE4_MODELS, ZOO
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
-from robustdrive.report.data import Pool, episode_cpus, noise_verdict, paper_grid_cost
+from robustdrive.report.data import Pool, episode_cpus, noise_verdict, paired_verdict, paper_grid_cost
 
 FGSM = {"name": "fgsm", "params": {"eps": 0.01, "loss": "authors_ref", "target": "left"}}  # as the run records it
 FGSM_INFORMED = {"name": "fgsm", "params": {"eps": 0.01, "loss": "expert_l1", "target": "left"}}
@@ -243,6 +243,9 @@ def test_contrast_runs_is_the_difference_of_two_paired_effects():
     assert contrast_runs(a, b, a, b).diffs["DS"] == (0.0, 0.0, 0.0), "one effect against itself"
     assert contrast_runs(a, b, c, c).diffs["DS"] == pytest.approx(pair_runs(a, b).diffs["DS"]), "against no change: B - A"
     assert noise_verdict(lo, hi) == "beyond noise" and noise_verdict(*contrast_runs(a, b, a, b).diffs["DS"][1:]) == "within noise"
+    # the one wording of the report's against-table and compare: a handful of pairs is not a test, whatever its interval
+    assert paired_verdict(con.pairs, lo, hi, 10) == "beyond noise"
+    assert paired_verdict(9, lo, hi, 10) == paired_verdict(30, math.nan, math.nan, 10) == "not tested (< 10 pairs)"
 
 
 def test_contrast_runs_refuses_mixed_suites_naming_each_run():
