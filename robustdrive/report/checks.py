@@ -22,6 +22,10 @@ hidden; a check the runs cannot decide reads "not measured" with what it needs.
   component's; between runs at the same eps and objective, Square's objective gain is at most a
   white-box attack's and it leaves no significantly lower DS (paired interval). A black box that
   does better than the gradient means the gradient misleads (Athalye et al. 2018).
+* ``EOT no stronger``: for a model attacked with ``--eot N`` (a randomised model), the attack with
+  its gradient averaged over N draws does not leave a significantly lower DS than the same attack
+  on one draw (paired interval). If it does, the one-draw number was partly gradient masking by
+  the model's randomness (Athalye et al. 2018). Shown only for models with an EOT run.
 """
 
 from __future__ import annotations
@@ -193,7 +197,30 @@ def sanity_checks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
         out += [_eps0(model, suite, attacked, clean), _objective(model, suite, attacked), _iterative(model, suite, attacked),
                 _noise(model, suite, attacked), *_curves(model, suite, attacked, clean, table),
                 _black_box(model, suite, attacked)]
+        if any((attack_info(g[0])[1].get("eot") or 1) > 1 for g in attacked.values()):
+            out.append(_eot(model, suite, attacked))
     return out
+
+
+def _eot(model: str, suite: str, attacked: dict[str, list[EpisodeResult]]) -> Check:
+    name = "EOT no stronger"
+    info = {label: attack_info(g[0]) for label, g in attacked.items()}
+
+    def one_draw(params: dict) -> dict:
+        return {k: v for k, v in params.items() if k != "eot"}
+
+    pairs = [(e, p) for e in sorted(attacked) for p in sorted(attacked)
+             if (info[e][1].get("eot") or 1) > 1 and (info[p][1].get("eot") or 1) == 1
+             and info[e][0] == info[p][0] and one_draw(info[e][1]) == one_draw(info[p][1])]
+    if not pairs:
+        return Check(name, model, suite, NOT_MEASURED, "needs the EOT run's attack on one draw (the same attack without --eot)")
+    parts, flagged = [], False
+    for e, p in pairs:
+        d = paired_difference(attacked[e], attacked[p])  # EOT minus one draw: significantly negative = masking
+        masked = not np.isnan(d[2]) and d[2] < 0
+        flagged |= masked
+        parts.append(f"DS({e}) - DS({p}) {_fmt_interval(d)}" + (" (EOT is stronger: the one-draw number was masked)" if masked else ""))
+    return Check(name, model, suite, FLAGGED if flagged else PASS, "; ".join(parts))
 
 
 def _black_box(model: str, suite: str, attacked: dict[str, list[EpisodeResult]]) -> Check:

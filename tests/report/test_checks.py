@@ -121,3 +121,28 @@ def test_a_square_run_beating_fgsm_is_flagged(square_ds, verdict):
     checks = _checks({"clean": _group("clean", None, CLEAN_DS), "fgsm@0.01": _group("fgsm@0.01", _atk("fgsm", 0.01), fgsm, gain=(1.0, 1.4)),
                       "square100@0.01": _group("square100@0.01", _atk("square", 0.01), [d + square_ds for d in fgsm], gain=(1.0, 1.2))})
     assert checks["black box <= white box"].verdict == verdict
+
+
+@pytest.mark.parametrize("eot_ds, verdict", [(+1.0, PASS), (-25.0, FLAGGED)])
+def test_eot_stronger_than_one_draw_is_flagged_as_masking(eot_ds, verdict):
+    """A randomised model's FGSM on one draw against the same FGSM with its gradient averaged over
+    8 draws: an EOT run leaving a significantly lower DS says the one-draw number was masked."""
+    plain = [d - 10 + k % 2 for k, d in enumerate(CLEAN_DS)]
+    checks = _checks({"clean": _group("clean", None, CLEAN_DS),
+                      "fgsm@0.01,loss=authors_ref": _group("fgsm@0.01,loss=authors_ref", _atk("fgsm", 0.01, loss="authors_ref"), plain),
+                      "fgsm@0.01,loss=authors_ref,eot=8": _group("fgsm@0.01,loss=authors_ref,eot=8",
+                                                                 _atk("fgsm", 0.01, loss="authors_ref", eot=8),
+                                                                 [d + eot_ds for d in plain]),
+                      "fgsm@0.01,eot=8": _group("fgsm@0.01,eot=8", _atk("fgsm", 0.01, eot=8), [0.0] * ROUTES)})  # another objective: no pair
+    check = checks["EOT no stronger"]
+    assert check.verdict == verdict
+    assert check.evidence.startswith("DS(fgsm@0.01,loss=authors_ref,eot=8) - DS(fgsm@0.01,loss=authors_ref) ")
+    assert "DS(fgsm@0.01,eot=8)" not in check.evidence
+    assert ("masked" in check.evidence) == (verdict == FLAGGED)
+
+
+def test_the_eot_check_is_shown_for_models_with_an_eot_run_only():
+    no_eot = _checks({"clean": _group("clean", None, CLEAN_DS), "fgsm@0.01": _group("fgsm@0.01", _atk("fgsm", 0.01), CLEAN_DS)})
+    assert "EOT no stronger" not in no_eot
+    alone = _checks({"fgsm@0.01,eot=4": _group("fgsm@0.01,eot=4", _atk("fgsm", 0.01, eot=4), CLEAN_DS)})
+    assert alone["EOT no stronger"].verdict == NOT_MEASURED
