@@ -226,6 +226,7 @@ class CellStatus:
     planned: int  # routes x repetitions
     note: str = ""  # why there is no run directory (no checkpoint, no sticker, a stale sticker), or where the
     # same cell ran under another numeric profile (another run: an episode's numerics are part of its identity)
+    done_elsewhere: int = 0  # the most finished episodes of the cell under another numeric profile
 
 
 def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max_routes: int | None = None,
@@ -264,10 +265,11 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
         except StaleStickerError as exc:
             status.append(CellStatus(cell, None, 0, planned, f"stale sticker (bench refuses it; refit: {exc.refit})"))
             continue
-        done, note = finished(run_dir), ""
+        done, elsewhere = finished(run_dir), []
         if done < planned:
             others = {p: under_profile(config, p) for p in PROFILES}
             dirs = [(p, locate_run(other, root=out)[0]) for p, other in others.items() if other != config]
-            note = "; ".join(f"{n}/{planned} under the {p} numeric profile in {d}" for p, d in dirs if (n := finished(d)))
-        status.append(CellStatus(cell, run_dir, done, planned, note))
+            elsewhere = [(p, d, n) for p, d in dirs if (n := finished(d))]
+        note = "; ".join(f"{n}/{planned} under the {p} numeric profile in {d}" for p, d, n in elsewhere)
+        status.append(CellStatus(cell, run_dir, done, planned, note, max((n for *_, n in elsewhere), default=0)))
     return status

@@ -60,7 +60,10 @@ def _print_grid_status(args: argparse.Namespace, out: Path, models: list[str] | 
               f"{st.done:>4}/{st.planned:<4} {where}")
     done, planned = sum(st.done for st in status), sum(st.planned for st in status)
     complete = sum(st.done == st.planned for st in status)
-    print(f"{complete} of {len(status)} cells complete; {done} of {planned} episodes in {out} ({args.reps} repetition(s))")
+    elsewhere = sum(st.done < st.planned <= st.done_elsewhere for st in status)
+    print(f"{complete} of {len(status)} cells complete"
+          + (f" ({elsewhere} more under another numeric profile)" if elsewhere else "")
+          + f"; {done} of {planned} episodes in {out} ({args.reps} repetition(s))")
     return EXIT_OK
 
 

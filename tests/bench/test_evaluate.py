@@ -83,8 +83,8 @@ def test_a_cell_run_under_another_numeric_profile_is_named_in_its_status(monkeyp
     fair = ROOT / "reports" / "fair_zoo"
     monkeypatch.setenv(HOME_ENV, str(fair))
     native = grid_status("paper", fair / "runs", tables=["T1"], models=["pcsg"])[0]
-    assert native.done == 30 and native.note == "" and native.run_dir.name == "pcsg-clean-long-236b6700"
+    assert native.done == 30 and native.note == "" and native.done_elsewhere == 0 and native.run_dir.name == "pcsg-clean-long-236b6700"
     monkeypatch.setattr(evaluate_mod, "active_profile", lambda: "avx2")
     portable = grid_status("paper", fair / "runs", tables=["T1"], models=["pcsg"])[0]
     assert portable.done == 0 and portable.run_dir != native.run_dir
-    assert portable.note == f"30/30 under the native numeric profile in {native.run_dir}"
+    assert portable.note == f"30/30 under the native numeric profile in {native.run_dir}" and portable.done_elsewhere == 30

@@ -129,6 +129,22 @@ def test_bench_status_lists_the_cells_and_runs_nothing(capsys, tmp_path):
     assert not (tmp_path / "grid").exists(), "a status run writes nothing"
 
 
+def test_bench_status_counts_the_cells_complete_under_another_numeric_profile(capsys, monkeypatch):
+    """The fair zoo's clean long cells of pcsg and lav ran natively: under --portable avx2 they are
+    other runs, 0/30 each, and the summary says both are complete under another profile."""
+    from robustdrive.bench import evaluate as evaluate_mod
+    from robustdrive.config import HOME_ENV
+
+    fair = Path(__file__).resolve().parents[2] / "reports" / "fair_zoo"
+    monkeypatch.setenv(HOME_ENV, str(fair))
+    monkeypatch.setattr(evaluate_mod, "active_profile", lambda: "avx2")
+    code, out, _err = cli(capsys, "bench", "--grid", "paper", "--tables", "T1", "--models", "pcsg,lav", "--status",
+                          "--out", str(fair / "runs"))
+    assert code == 0
+    assert out.splitlines()[-1] == (f"0 of 2 cells complete (2 more under another numeric profile); "
+                                    f"0 of 60 episodes in {fair / 'runs'} (3 repetition(s))")
+
+
 def test_render_draws_the_attacked_camera(capsys, tmp_path):
     paths = {}
     for name, extra in (("clean", []), ("noise", ["--method", "noise", "--eps", "0.2"])):
