@@ -195,12 +195,30 @@ def _one_checkpoint_per_model(runs: list[Run]) -> None:
 def masking_notes(runs: list[Run]) -> list[str]:
     """One line per run of a randomised model (its header names its ``randomness``) under a gradient
     attack without EOT: part of the robustness it shows may be gradient masking (Athalye et al. 2018),
-    which averaging the gradient over the model's draws (``--eot N``) removes."""
+    which averaging the gradient over the model's draws (``--eot N``) removes. Where the runs hold
+    the same attack with EOT on that model and suite, the line names it and the sanity check that
+    pairs the two."""
     from robustdrive.bench.episode import attack_eot
 
-    lines = [f"{c.get('model')} under {c.get('attack')} on {c.get('suite')} was attacked without EOT: its robustness may be "
-             f"gradient masking ({c['randomness']}; attack it with --eot N)"
-             for c in (run.config for run in runs) if c.get("randomness") and attack_eot(c.get("attack_spec")) == 1]
+    def one_draw(c: dict[str, Any]) -> tuple:
+        spec = c.get("attack_spec") or {}
+        params = {k: v for k, v in (spec.get("params") or {}).items() if k != "eot"}
+        return c.get("model"), c.get("suite"), spec.get("name"), json.dumps(params, sort_keys=True)
+
+    configs = [run.config for run in runs]
+    with_eot = {}
+    for c in configs:
+        if c.get("randomness") and (attack_eot(c.get("attack_spec")) or 1) > 1:
+            with_eot.setdefault(one_draw(c), []).append(str(c.get("attack")))
+    lines = []
+    for c in configs:
+        if not c.get("randomness") or attack_eot(c.get("attack_spec")) != 1:
+            continue
+        head = f"{c.get('model')} under {c.get('attack')} on {c.get('suite')} was attacked without EOT"
+        if eot := with_eot.get(one_draw(c)):
+            lines.append(f"{head}; with EOT in {', '.join(eot)}: the sanity check 'EOT no stronger' pairs them")
+        else:
+            lines.append(f"{head}: its robustness may be gradient masking ({c['randomness']}; attack it with --eot N)")
     return list(dict.fromkeys(lines))
 
 

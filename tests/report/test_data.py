@@ -125,8 +125,12 @@ def test_a_randomised_model_attacked_by_a_gradient_attack_without_eot_is_noted(e
         dirs.append(tmp_path / f"{model}-{label}")
         with ResultStore(dirs[-1], header=config) as store:
             store.append(relabel(base, model, label, spec, [], config_hash(config)))
-    assert load_runs(dirs).notes == [f"pcsg_sampled under fgsm@0.01 on smoke was attacked without EOT: its robustness may be "
-                                     f"gradient masking ({sampled}; attack it with --eot N)"]
+    without_eot_run = [d for d in dirs if d.name != "pcsg_sampled-fgsm@0.01,eot=8"]
+    assert load_runs(without_eot_run).notes == [f"pcsg_sampled under fgsm@0.01 on smoke was attacked without EOT: its robustness may be "
+                                                f"gradient masking ({sampled}; attack it with --eot N)"]
+    # beside the same attack with EOT on the same model and suite, the note names it and the check that pairs them
+    assert load_runs(dirs).notes == ["pcsg_sampled under fgsm@0.01 on smoke was attacked without EOT; with EOT in fgsm@0.01,eot=8: "
+                                     "the sanity check 'EOT no stronger' pairs them"]
 
 
 def _scored(model: str, attack: str, route: int, rep: int, ds: float, rc: float, is_: float, status: str = "ok") -> EpisodeResult:
