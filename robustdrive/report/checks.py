@@ -37,7 +37,7 @@ import pandas as pd
 
 from robustdrive.bench.evaluate import CLEAN
 from robustdrive.bench.spec import EpisodeResult
-from robustdrive.report.data import GroupKey, attack_info, paired_difference
+from robustdrive.report.data import GroupKey, attack_info, paired_difference, without_eot
 
 PASS, FLAGGED, NOT_MEASURED = "pass", "FLAGGED", "not measured"
 GRADIENT = ("fgsm", "rfgsm", "pgd", "apgd", "auto")  # attacks that ascend an objective through the input gradient
@@ -205,13 +205,9 @@ def sanity_checks(table: pd.DataFrame, groups: dict[GroupKey, list[EpisodeResult
 def _eot(model: str, suite: str, attacked: dict[str, list[EpisodeResult]]) -> Check:
     name = "EOT no stronger"
     info = {label: attack_info(g[0]) for label, g in attacked.items()}
-
-    def one_draw(params: dict) -> dict:
-        return {k: v for k, v in params.items() if k != "eot"}
-
     pairs = [(e, p) for e in sorted(attacked) for p in sorted(attacked)
              if (info[e][1].get("eot") or 1) > 1 and (info[p][1].get("eot") or 1) == 1
-             and info[e][0] == info[p][0] and one_draw(info[e][1]) == one_draw(info[p][1])]
+             and info[e][0] == info[p][0] and without_eot(info[e][1]) == without_eot(info[p][1])]
     if not pairs:
         return Check(name, model, suite, NOT_MEASURED, "needs the EOT run's attack on one draw (the same attack without --eot)")
     parts, flagged = [], False

@@ -192,6 +192,11 @@ def _one_checkpoint_per_model(runs: list[Run]) -> None:
                              "report each checkpoint's runs separately")
 
 
+def without_eot(params: dict[str, Any]) -> dict[str, Any]:
+    """An attack's params on one draw: the same attack as ``params`` without its ``eot``."""
+    return {k: v for k, v in params.items() if k != "eot"}
+
+
 def masking_notes(runs: list[Run]) -> list[str]:
     """One line per run of a randomised model (its header names its ``randomness``) under a gradient
     attack without EOT: part of the robustness it shows may be gradient masking (Athalye et al. 2018),
@@ -202,8 +207,7 @@ def masking_notes(runs: list[Run]) -> list[str]:
 
     def one_draw(c: dict[str, Any]) -> tuple:
         spec = c.get("attack_spec") or {}
-        params = {k: v for k, v in (spec.get("params") or {}).items() if k != "eot"}
-        return c.get("model"), c.get("suite"), spec.get("name"), json.dumps(params, sort_keys=True)
+        return c.get("model"), c.get("suite"), spec.get("name"), json.dumps(without_eot(spec.get("params") or {}), sort_keys=True)
 
     configs = [run.config for run in runs]
     with_eot = {}
