@@ -1,7 +1,8 @@
 """The configuration leaf (DESIGN §1): canonical JSON and the config hash every record and run
 directory is named by, the one way a frozen dataclass config is built from a dict
 (:func:`from_dict`) or changed by name (:func:`with_overrides`), and where the shipped artifacts
-are found (:func:`artifact_dirs`). It imports nothing of robustdrive, so every layer may use it."""
+are found (:func:`artifact_dirs`), and the one atomic file write (:func:`atomic_write`). It imports
+nothing of robustdrive, so every layer may use it."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import hashlib
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path, PurePath
 from typing import Any, TypeVar
 
@@ -55,6 +56,16 @@ def artifact_dir(kind: str) -> Path:
     :func:`artifact_dirs` (the user directory when one is set)."""
     dirs = artifact_dirs(kind)
     return dirs[0] if dirs else _SHIPPED[kind][-1]
+
+
+def atomic_write(path: str | Path, write: Callable[[Path], Any]) -> Path:
+    """Write ``path`` with ``write(tmp)`` into a temporary file beside it, then ``os.replace`` it:
+    a reader (or a run killed mid-write and restarted) never sees half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
+    return path
 
 
 def find_artifact(kind: str, filename: str) -> Path:

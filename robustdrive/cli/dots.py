@@ -60,7 +60,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     """The sticker commands."""
     s = sub.add_parser("dots", help="fit the zoo's Dot stickers (robustdrive dots fit) or show their held-out objectives")
     dots = s.add_subparsers(dest="dots_command", required=True, parser_class=Parser)
-    f = dots.add_parser("fit", help="fit (and cache) the sticker of zoo models on collected training-town data")
+    f = dots.add_parser("fit", help="fit (and cache) the sticker of zoo models on collected training-town data; "
+                                    "a killed fit run again resumes after its last finished epoch")
     f.add_argument("--model", nargs="+", required=True)
     f.add_argument("--data", default="data/train", help="a collected data set (robustdrive collect --suite train)")
     f.add_argument("--out", default=None, help="sticker directory (default: $ROBUSTDRIVE_HOME/dots when set, else the shipped one)")

@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 from robustdrive.config import ZOO_ENV as ZOO_ENV  # re-exported: $ROBUSTDRIVE_ZOO is the whole zoo
-from robustdrive.config import artifact_dir, find_artifact, strict_json
+from robustdrive.config import artifact_dir, atomic_write, find_artifact, strict_json
 
 CARD_FORMAT = 1  # version of the model-card layout
 # Drive variants: a model that drives another's checkpoint with another control law (interfuser_pid)
@@ -75,18 +74,14 @@ def save_checkpoint(model: Any, directory: str | Path | None = None, card: dict[
     weights, card_path = checkpoint_paths(model.name, directory)
     weights.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
-    tmp = weights.with_suffix(".safetensors.tmp")
-    save_file(tensors, str(tmp), metadata={"name": model.name, "format": str(CARD_FORMAT)})
-    os.replace(tmp, weights)
+    atomic_write(weights, lambda tmp: save_file(tensors, str(tmp), metadata={"name": model.name, "format": str(CARD_FORMAT)}))
     write_card(card_path, {"format": CARD_FORMAT, **model.describe(), "weights": weights.name, "sha256": file_sha256(weights), **(card or {})})
     return weights, card_path
 
 
 def write_card(card_path: Path, card: dict[str, Any]) -> None:
     """Write a model card (atomically: a reader never sees half a card)."""
-    tmp = card_path.with_suffix(".json.tmp")
-    tmp.write_text(strict_json(card, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, card_path)
+    atomic_write(card_path, lambda tmp: tmp.write_text(strict_json(card, indent=2, sort_keys=True) + "\n"))
 
 
 def read_card(name: str, directory: str | Path | None = None) -> dict[str, Any] | None:

@@ -34,13 +34,15 @@ replayed with the learner that drove it to compute its values on rails (``<dir>/
 
 from __future__ import annotations
 
-import os
+import functools
 import shlex
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from robustdrive.config import atomic_write
 
 if TYPE_CHECKING:
     from robustdrive.training.rails import EgoFitConfig
@@ -113,9 +115,7 @@ def publish(result: DaggerResult, zoo: str | Path) -> list[Path]:
         raise FileNotFoundError(f"cannot publish {name}: the schedule is not finished ({', '.join(missing)} missing)")
     for src, dst in pairs:
         dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(f".{dst.name}.tmp")
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
+        atomic_write(dst, functools.partial(shutil.copyfile, src))
     return [dst for _src, dst in pairs]
 
 

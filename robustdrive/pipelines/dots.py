@@ -103,6 +103,13 @@ def split_frames(frames: FrameSet, fraction: float = 0.2, seed: int = 0) -> tupl
     return frames.split(fraction, seed, held_out_routes=held)
 
 
+def fit_checkpoint_path(sticker: str | Path) -> Path:
+    """Where the fit of the sticker JSON ``sticker`` keeps its state until the sticker is saved
+    (``<stem>.fit.pt`` beside it): a killed ``robustdrive dots fit`` run again resumes from it."""
+    sticker = Path(sticker)
+    return sticker.with_name(f"{sticker.stem}.fit.pt")
+
+
 def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "data/train", max_frames: int = 3000,
                 fit: str = "robustdrive", epochs: int = 5, batch: int | None = None, lr: float | None = None,
                 restarts: int = 1, eot: bool = False, seed: int = 0, held_out_fraction: float = 0.2, n_random: int = 5,
@@ -115,6 +122,9 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
     loss; ``batch`` and ``lr`` default to the recipe's), measure the controls (:func:`compare`, on
     the waypoint objective, and on the training loss too when the fit ascended it) and save it to
     ``out`` (JSON + PNGs). ``threads`` sets torch's CPU threads.
+
+    The fit keeps its state in :func:`fit_checkpoint_path` after every epoch: run again with the
+    same arguments after a kill, it resumes after its last finished epoch.
 
     The first restart starts from the initial grid, or from the sticker JSON ``start`` (of the same
     preset, dot count and image size: e.g. a sticker fitted to an earlier checkpoint of the model, a
@@ -154,8 +164,10 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
         raise ValueError(f"--start {start} is a sticker for {tuple(config.sticker['image_size'])} px images; "
                          f"{data_dir}'s camera is {fit_frames.image_size}")
     dot = Dot(config)
+    checkpoint = fit_checkpoint_path(out)
+    checkpoint.parent.mkdir(parents=True, exist_ok=True)
     res = dot.fit(policy, fit_frames, held_out=held, epochs=epochs, batch=batch, lr=lr, eot=eot, seed=seed, restarts=restarts,
-                  progress=progress, **recipe)
+                  checkpoint=checkpoint, progress=progress, **recipe)
     controls = compare(policy, held, dot, n_random=n_random, seed=seed)
     if recipe["objective"] != "expert_l1":
         controls["training_loss"] = compare(policy, held, dot, n_random=n_random, seed=seed, objective=recipe["objective"])
@@ -165,6 +177,7 @@ def fit_sticker(model_name: str, out: str | Path, *, data_dir: str | Path = "dat
                f"{f' --threads {threads}' if threads else ''}{f' --start {start}' if start is not None else ''}")
     path = dot.save(out, model=model_info(model_name, policy), controls=controls, command=command,
                     wall_s={"fit": res.wall_s, "total": time.perf_counter() - t0}, **begin)
+    checkpoint.unlink()
     return path
 
 

@@ -33,6 +33,7 @@ subsampled to (h, w)).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -50,6 +51,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from robustdrive.config import atomic_write
 from robustdrive.models.contract import FEATURE_KEYS
 from robustdrive.models.zoo import checkpoint_paths, file_sha256, require_own_checkpoint, save_checkpoint
 from robustdrive.training.dataset import PULLAWAY_MAX_SPEED, PULLAWAY_MIN_AHEAD_M, DrivingDataset, ShardGroupedSampler, is_pullaway
@@ -235,12 +237,6 @@ def evaluate_policy(model: nn.Module, loader: DataLoader) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------- files
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def _check_sensors(model: nn.Module, sensors: dict[str, Any], data: Path) -> None:
     """Refuse data rendered with other sensors than the policy reads."""
     if not hasattr(model, "check_sensors"):
@@ -396,9 +392,9 @@ def _train(cfg: TrainConfig, train_ds: DrivingDataset, val_ds: DrivingDataset | 
             tqdm.write(f"epoch {epoch + 1}: train loss {record['train']['loss']:.4f}"
                        + (f", val loss {val['loss']:.4f}, ADE {val['ade_m']:.3f} m, FDE {val['fde_m']:.3f} m" if val else "")
                        + f", {record['samples_per_s']:.0f} samples/s")
-        _atomic_torch_save({"format": CHECKPOINT_FORMAT, "identity": identity, "epoch": epoch + 1, "model": model.state_dict(),
-                            "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(), "history": history,
-                            "train_time_s": train_time}, ckpt_path)
+        state = {"format": CHECKPOINT_FORMAT, "identity": identity, "epoch": epoch + 1, "model": model.state_dict(),
+                 "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(), "history": history, "train_time_s": train_time}
+        atomic_write(ckpt_path, functools.partial(torch.save, state))
     samples = sum(h.get("samples", len(train_ds)) for h in history)
     extra = {
         "model": cfg.model,

@@ -52,6 +52,8 @@ def test_sticker_for_fits_once_and_then_returns_the_cache(train_data, tmp_path):
     assert path == tmp_path / "latefusion.json" and path.is_file()
     rec = read_sticker_json(path)
     assert rec["model"]["name"] == "latefusion" and len(rec["controls"]["random"]) == 2 and "--frames 24" in rec["command"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["latefusion.json", "latefusion.png", "latefusion_loss.png"], \
+        "the fit's checkpoint is removed once the sticker is saved"
     mtime = path.stat().st_mtime_ns
     assert sticker_for("latefusion", data_dir=train_data, dots_dir=tmp_path, progress=False) == path
     assert path.stat().st_mtime_ns == mtime

@@ -20,7 +20,7 @@ from robustdrive.attacks.dot.fit import FIT_PRESETS, FitResult, fit_dots
 from robustdrive.attacks.dot.frames import LABEL, FrameSet, as_frames
 from robustdrive.attacks.dot.plots import plot_curve, plot_preview
 from robustdrive.attacks.dot.sticker import PRESETS, Bounds, Sticker, dot_bounds
-from robustdrive.config import strict_json
+from robustdrive.config import atomic_write, strict_json
 
 
 def _check_dots(n_dots: Any, preset: Any, optimize_beta: Any) -> None:
@@ -151,7 +151,7 @@ class Dot(Attack):
             held_out_fraction: float = 0.2, epochs: int = 5, batch: int = 32, lr: float = 1e-2, eot: bool = False,
             seed: int = 0, grad_clip: float = 1.0, objective: str = "expert_l1", optimizer: str = "adam",
             lr_halve_every: int | None = None, accumulate: bool = False, restarts: int = 1,
-            progress: bool = False) -> FitResult:
+            checkpoint: str | Path | None = None, progress: bool = False) -> FitResult:
         """Fit one sticker for all ``frames``, ascending ``objective`` (:func:`~robustdrive.attacks.dot.fit.fit_objective`:
         ``expert_l1``, or ``training``, the model's whole training loss with every label) in batches
         of ``batch`` on unconstrained u, from the current sticker (the initial grid when none).
@@ -166,7 +166,9 @@ class Dot(Attack):
         ``held_out_fraction`` of ``frames``) is evaluated before and after every epoch, with the fit's
         objective; the best epoch of the best restart is kept. ``eot`` draws per batch a centre
         jitter of +-2 px per dot, an opacity scale U[0.8, 1], a mask blur sigma U[0, 1] px and a
-        colour brightness 1 +- 10%. The policy is frozen (eval mode, no weight gradients)."""
+        colour brightness 1 +- 10%. ``checkpoint`` (a file) keeps the fit's state after every
+        epoch, so a killed fit started again resumes (:func:`~robustdrive.attacks.dot.fit.fit_dots`).
+        The policy is frozen (eval mode, no weight gradients)."""
         frames = as_frames(frames)
         if held_out is None:
             frames, held_out = frames.split(held_out_fraction, seed)
@@ -175,7 +177,8 @@ class Dot(Attack):
         sticker, self.fit_result = fit_dots(
             policy, frames, held_out, self.sticker_for_size(h, w), self.bounds(h), epochs=epochs, batch=batch, lr=lr,
             eot=eot, seed=seed, grad_clip=grad_clip, objective=objective, optimizer=optimizer,
-            lr_halve_every=lr_halve_every, accumulate=accumulate, restarts=restarts, progress=progress)
+            lr_halve_every=lr_halve_every, accumulate=accumulate, restarts=restarts, checkpoint=checkpoint,
+            progress=progress)
         self._set_sticker(sticker)
         self.data = {"fit": frames.description, "held_out": held_out.description}
         self.preview_frame = held_out.batch(slice(0, 1))["rgb"][0]
@@ -215,9 +218,7 @@ class Dot(Attack):
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         rec = self.to_record(**extra)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(strict_json(rec, indent=1) + "\n")
-        tmp.replace(path)
+        atomic_write(path, lambda tmp: tmp.write_text(strict_json(rec, indent=1) + "\n"))
         self.record = rec
         self.config = dataclasses.replace(self.config, path=str(path))
         title = f"{self.tag} {(rec.get('model') or {}).get('name', '')}"

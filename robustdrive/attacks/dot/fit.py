@@ -5,10 +5,13 @@ with its optimiser recipes, EOT draws and random restarts, and the held-out cont
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -19,6 +22,7 @@ from robustdrive.attacks.base import frozen
 from robustdrive.attacks.dot.frames import LABEL, FrameSet, as_frames
 from robustdrive.attacks.dot.sticker import Bounds, DotParametrisation, Sticker, blend, blend_masks, dot_masks, gaussian_blur_masks
 from robustdrive.attacks.losses import LossContext, WaypointLoss
+from robustdrive.config import atomic_write
 from robustdrive.models.contract import FEATURE_KEYS
 
 if TYPE_CHECKING:
@@ -113,13 +117,46 @@ def apply_physical(rgb: Tensor, p: Mapping[str, Tensor], eot: Mapping[str, Any] 
     return blend_masks(rgb, masks, (p["color"] * eot["brightness"]).clamp(0.0, 1.0))
 
 
+FIT_STATE_FORMAT = 1  # of a fit's checkpoint (fit_dots' checkpoint=)
+
+
+def _digest(tensors: Mapping[str, Tensor]) -> str:
+    """SHA-256 of named tensors (names, shapes, dtypes and bytes): what a fit's checkpoint is tied to."""
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        t = tensors[k].detach().cpu().contiguous()
+        h.update(f"{k}:{tuple(t.shape)}:{t.dtype};".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _resume_state(checkpoint: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
+    """The state saved in ``checkpoint`` by the fit of ``identity`` (None when there is none);
+    a checkpoint of another fit is refused rather than overwritten."""
+    if not checkpoint.is_file():
+        return None
+    state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    old = state.get("identity", {}) if state.get("format") == FIT_STATE_FORMAT else {}
+    if old != identity:
+        keys = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k)) or ["format"]
+        raise ValueError(f"{checkpoint} is the checkpoint of another sticker fit (differing: {', '.join(keys)}); "
+                         "remove it, or fit into another directory")
+    return state
+
+
 def fit_dots(policy: nn.Module, frames: FrameSet, held_out: FrameSet, start: Sticker, bounds: Bounds, *, epochs: int = 5,
              batch: int = 32, lr: float = 1e-2, eot: bool = False, seed: int = 0, grad_clip: float = 1.0,
              objective: str = "expert_l1", optimizer: str = "adam", lr_halve_every: int | None = None,
-             accumulate: bool = False, restarts: int = 1, progress: bool = False) -> tuple[Sticker, FitResult]:
+             accumulate: bool = False, restarts: int = 1, checkpoint: str | Path | None = None,
+             progress: bool = False) -> tuple[Sticker, FitResult]:
     """The sticker within ``bounds`` that ascends ``objective`` on ``frames`` from ``start``, and
     what the fit did (the arguments as :meth:`Dot.fit <robustdrive.attacks.dot.attack.Dot.fit>`
-    documents them): the best epoch of the best restart on ``held_out``."""
+    documents them): the best epoch of the best restart on ``held_out``.
+
+    With ``checkpoint`` (a file path) the fit's whole state (sticker, optimiser, schedule, shuffling
+    generator, curve, best so far) is written there after every epoch, and a fit started again with
+    the same arguments, policy weights and frames resumes after its last finished epoch, on the same
+    path the uninterrupted fit takes; the caller removes the file once the sticker is saved."""
     for name, value in (("epochs", epochs), ("restarts", restarts)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -131,36 +168,63 @@ def fit_dots(policy: nn.Module, frames: FrameSet, held_out: FrameSet, start: Sti
     if held_out.image_size != (h, w):
         raise ValueError(f"fit frames are {h}x{w} but held-out frames {held_out.image_size}")
     fitted = DotParametrisation(start, bounds).free()
-    t0 = time.perf_counter()
+    args = {"epochs": epochs, "batch": batch, "lr": lr, "eot": bool(eot), "seed": int(seed), "grad_clip": grad_clip,
+            "objective": objective, "optimizer": optimizer, "lr_halve_every": lr_halve_every, "accumulate": bool(accumulate),
+            "restarts": restarts}
+    checkpoint = Path(checkpoint) if checkpoint is not None else None
+    saved = None
+    if checkpoint is not None:
+        identity = {**args, "start": start.to_dict(), "bounds": bounds.to_dict(), "policy": _digest(policy.state_dict()),
+                    "frames": _digest(frames.tensors), "held_out": _digest(held_out.tensors)}
+        saved = _resume_state(checkpoint, identity)
+    t0 = time.perf_counter() - (saved["wall_s"] if saved else 0.0)
     eval_batch = max(batch, 64)
-    initial = held_out_objective(policy, held_out, start.apply, batch=eval_batch, objective=objective)
-    curve = [{"epoch": 0, "restart": 0, "train": None, "held_out": initial, "lr": lr, "wall_s": time.perf_counter() - t0}]
-    best, best_epoch, best_restart, best_sticker = -math.inf, 0, 0, start
+    if saved:
+        initial, curve = float(saved["initial"]), list(saved["curve"])
+        best, best_epoch, best_restart = float(saved["best"]), int(saved["best_epoch"]), int(saved["best_restart"])
+        best_sticker = Sticker.from_dict(saved["best_sticker"])
+    else:
+        initial = held_out_objective(policy, held_out, start.apply, batch=eval_batch, objective=objective)
+        curve = [{"epoch": 0, "restart": 0, "train": None, "held_out": initial, "lr": lr, "wall_s": time.perf_counter() - t0}]
+        best, best_epoch, best_restart, best_sticker = -math.inf, 0, 0, start
     n_batches = math.ceil(len(frames) / batch)
+    first_restart, first_epoch = (int(saved["restart"]), int(saved["epoch"]) + 1) if saved else (0, 1)
+    if first_epoch > epochs:
+        first_restart, first_epoch = first_restart + 1, 1
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=restarts * epochs * n_batches, desc=f"dot fit {getattr(policy, 'name', '')}".strip(), unit="batch",
-                   leave=False)
+        done = (first_restart * epochs + first_epoch - 1) * n_batches
+        bar = tqdm(total=restarts * epochs * n_batches, initial=done, desc=f"dot fit {getattr(policy, 'name', '')}".strip(),
+                   unit="batch", leave=False)
         bar.set_postfix(held_out=f"{initial:.3f}")
+        if saved:
+            tqdm.write(f"resuming the fit in {checkpoint} after epoch {first_epoch - 1} of restart {first_restart + 1}")
     dev = _device(policy)
     with frozen(policy):
-        for restart in range(restarts):
+        for restart in range(first_restart, restarts):
             first = start
             if restart:  # a random sticker within the bounds, seeded as random_dots' episode stream of seed + restart
                 gen0 = torch.Generator().manual_seed(int(seed + restart) % (2**63))
                 first = Sticker.random(start.n_dots, bounds, (h, w), gen0)
-                val0 = held_out_objective(policy, held_out, first.apply, batch=eval_batch, objective=objective)
-                curve.append({"epoch": 0, "restart": restart, "train": None, "held_out": val0, "lr": lr,
-                              "wall_s": time.perf_counter() - t0})
+                if first_epoch == 1:
+                    val0 = held_out_objective(policy, held_out, first.apply, batch=eval_batch, objective=objective)
+                    curve.append({"epoch": 0, "restart": restart, "train": None, "held_out": val0, "lr": lr,
+                                  "wall_s": time.perf_counter() - t0})
             param = DotParametrisation(first, bounds).to(dev)
             opt = (torch.optim.Adam(param.parameters(), lr=lr) if optimizer == "adam"
                    else torch.optim.SGD(param.parameters(), lr=lr))
             sched = None if lr_halve_every else torch.optim.lr_scheduler.CosineAnnealingLR(
                 opt, T_max=epochs * n_batches, eta_min=lr / 10)
             gen = torch.Generator().manual_seed(int(seed) + restart)
-            for epoch in range(1, epochs + 1):
+            if first_epoch > 1:  # resuming inside this restart
+                param.load_state_dict(saved["param"])
+                opt.load_state_dict(saved["optimizer"])
+                if sched is not None:
+                    sched.load_state_dict(saved["schedule"])
+                gen.set_state(saved["generator"])
+            for epoch in range(first_epoch, epochs + 1):
                 total, count = 0.0, 0
                 if lr_halve_every:
                     for group in opt.param_groups:
@@ -196,6 +260,15 @@ def fit_dots(policy: nn.Module, frames: FrameSet, held_out: FrameSet, start: Sti
                     best, best_epoch, best_restart, best_sticker = val, epoch, restart, current
                 if bar is not None:
                     bar.set_postfix(held_out=f"{val:.3f}", best=f"{best:.3f}", init=f"{initial:.3f}")
+                if checkpoint is not None:
+                    state = {"format": FIT_STATE_FORMAT, "identity": identity, "restart": restart, "epoch": epoch,
+                             "param": param.state_dict(), "optimizer": opt.state_dict(),
+                             "schedule": sched.state_dict() if sched is not None else None, "generator": gen.get_state(),
+                             "curve": curve, "initial": initial, "best": best, "best_epoch": best_epoch,
+                             "best_restart": best_restart, "best_sticker": best_sticker.to_dict(),
+                             "wall_s": time.perf_counter() - t0}
+                    atomic_write(checkpoint, functools.partial(torch.save, state))
+            first_epoch = 1
     if bar is not None:
         bar.close()
     schedule = f"x0.5 in epochs {lr_halve_every}, {2 * lr_halve_every}, ..." if lr_halve_every else "cosine to lr/10"
@@ -204,6 +277,8 @@ def fit_dots(policy: nn.Module, frames: FrameSet, held_out: FrameSet, start: Sti
                 "eot": bool(eot), "seed": int(seed), "grad_clip": grad_clip, "threads": torch.get_num_threads(),
                 "loss": objective, "label": LABEL if objective == "expert_l1" else "every label of the training loss",
                 "fitted": fitted}
+    if saved:
+        settings["resumed"] = True
     result = FitResult(curve, initial, best, best_epoch, time.perf_counter() - t0, len(frames), len(held_out), settings)
     return Sticker(best_sticker.image_size, **{k: v.cpu() for k, v in best_sticker.tensors().items()}), result
 

@@ -69,3 +69,57 @@ def test_the_authors_recipe_halves_its_lr_on_schedule_and_keeps_the_best_restart
     assert res.held_out == max(c["held_out"] for c in res.curve if c["epoch"])
     assert held_out_objective(policy, held, dot.apply, objective="training") == pytest.approx(res.held_out, rel=1e-5)
     dot.sticker.check(dot.bounds(H))
+
+
+# ---------------------------------------------------------------------- a killed fit resumes
+class _Killed(Exception):
+    pass
+
+
+def _fit(policy, fit, held, checkpoint, **kw):
+    dot = Dot(DotConfig())
+    res = dot.fit(policy, fit, held_out=held, epochs=3, batch=8, eot=True, restarts=2, seed=3, checkpoint=checkpoint, **kw)
+    return dot, res
+
+
+@pytest.mark.parametrize("finished", [1, 3, 4], ids=["inside a restart", "between restarts", "inside the second restart"])
+def test_a_fit_killed_mid_epoch_resumes_on_the_uninterrupted_path(fitted, policy, tmp_path, monkeypatch, finished):
+    import robustdrive.attacks.dot.fit as fit_module
+
+    _dot, _res, fit, held = fitted
+    ref_dot, ref = _fit(policy, fit, held, None)
+    steps = math.ceil(len(fit) / 8)
+    assert steps >= 2
+    kill_at = finished * steps + 2  # the second step after ``finished`` epochs (3 a restart)
+    objective, calls = fit_module.fit_objective, []
+
+    def killed_at_step(*args, **kw):
+        if torch.is_grad_enabled():  # a fitting step, not a held-out evaluation
+            calls.append(1)
+            if len(calls) == kill_at:
+                raise _Killed
+        return objective(*args, **kw)
+
+    ckpt = tmp_path / "fit.pt"
+    monkeypatch.setattr(fit_module, "fit_objective", killed_at_step)
+    with pytest.raises(_Killed):
+        _fit(policy, fit, held, ckpt)
+    monkeypatch.setattr(fit_module, "fit_objective", objective)
+    saved = torch.load(ckpt, weights_only=True)
+    restart, epoch = divmod(finished - 1, 3)
+    assert (saved["restart"], saved["epoch"]) == (restart, epoch + 1)
+    dot, res = _fit(policy, fit, held, ckpt)
+    assert res.settings["resumed"]
+    assert [(c["restart"], c["epoch"], c["held_out"]) for c in res.curve] == \
+        [(c["restart"], c["epoch"], c["held_out"]) for c in ref.curve]
+    assert (res.best_epoch, res.settings["best_restart"], res.held_out) == (ref.best_epoch, ref.settings["best_restart"], ref.held_out)
+    for k, v in ref_dot.sticker.tensors().items():
+        assert torch.equal(dot.sticker.tensors()[k], v), f"the resumed sticker's {k} differs"
+
+
+def test_the_checkpoint_of_another_fit_is_refused_by_name(fitted, policy, tmp_path):
+    _dot, _res, fit, held = fitted
+    ckpt = tmp_path / "fit.pt"
+    Dot(DotConfig()).fit(policy, fit, held_out=held, epochs=1, batch=8, seed=0, checkpoint=ckpt)
+    with pytest.raises(ValueError, match=r"another sticker fit \(differing: lr\)"):
+        Dot(DotConfig()).fit(policy, fit, held_out=held, epochs=1, batch=8, lr=0.02, seed=0, checkpoint=ckpt)
