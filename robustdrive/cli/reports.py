@@ -166,7 +166,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(fn=cmd_report)
 
     s = sub.add_parser("compare", help="run B minus run A (two checkpoints, attacks or machines on one suite), DS/RC/IS "
-                                       "paired over their common episodes with 95% bootstrap intervals")
+                                       "paired over their common episodes with 95%% bootstrap intervals")
     s.add_argument("a", help="run directory A (the reference)")
     s.add_argument("b", help="run directory B")
     s.add_argument("--against", nargs=2, metavar=("C", "D"), default=None,

@@ -29,6 +29,29 @@ def eval_args(out: Path, *extra: str) -> list[str]:
     return ["eval", "--model", "expert", "--suite", "smoke", "--out", str(out), "--quiet", *extra]
 
 
+def _command_paths(parser, prefix=()) -> list[tuple[str, ...]]:
+    import argparse
+
+    paths = [prefix]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                paths += _command_paths(sub, (*prefix, name))
+    return paths
+
+
+def _all_command_paths() -> list[tuple[str, ...]]:
+    from robustdrive.cli import build_parser
+
+    return _command_paths(build_parser())
+
+
+@pytest.mark.parametrize("command", _all_command_paths(), ids=lambda c: " ".join(c) or "robustdrive")
+def test_every_commands_help_prints(capsys, command):
+    code, out, err = cli(capsys, *command, "--help")
+    assert (code, err) == (0, "") and out.startswith("usage: ")
+
+
 # ---------------------------------------------------------------------- suites
 def test_suites_lists_the_four_suites(capsys):
     code, out, _err = cli(capsys, "suites")
