@@ -23,13 +23,15 @@ def route_records(results: list[EpisodeResult]) -> list[RouteRecord]:
 
 
 HALT_KEYS = ("red_light_stops", "stop_sign_stops")  # sim.criteria.Criteria.stats: standstills before a red light, in a stop sign's zone
+CREEP_KEYS = ("creep_starts", "red_lights_creeping")  # bench.rollout.CreepMeter, for a controller with a creep rule
 
 
 def summarize(results: list[EpisodeResult], n_routes: int, mode: str = "lb1") -> pd.DataFrame:
     """One row per (model, attack, suite): DS/RC/IS mean and std over repetitions, infraction
     counts (total over all episodes) and per-km rates, halts (:data:`HALT_KEYS`, not infractions:
     how often the car stopped for a light or sign; NaN where no episode recorded them) and their
-    per-km rates, episode counts."""
+    per-km rates, the creep rule's starts and the red lights run while creeping (:data:`CREEP_KEYS`,
+    summed over the episodes that recorded them; NaN where none did), episode counts."""
     groups: dict[tuple[str, str, str], list[EpisodeResult]] = defaultdict(list)
     for r in results:
         groups[(r.spec.model, r.spec.attack, r.spec.suite)].append(r)
@@ -59,6 +61,9 @@ def summarize(results: list[EpisodeResult], n_routes: int, mode: str = "lb1") ->
         for key in HALT_KEYS:
             row[key] = float(sum(s.get(key, 0) for s in stats)) if stats else math.nan
             row[f"{key}_per_km"] = row[key] / row["km_driven"] if row["km_driven"] > 0 else math.nan
+        for key in CREEP_KEYS:
+            recorded = [s[key] for s in stats if key in s]
+            row[key] = float(sum(recorded)) if recorded else math.nan
         rows.append(row)
     return pd.DataFrame(rows)
 

@@ -76,7 +76,7 @@ def _result(spec: EpisodeSpec, slot: Slot, width: int, index: int, attack: Any) 
         "status": score.status,
         "infractions": {k: len(v) for k, v in score.infractions.items()},
         "route_length_m": record.route_length_m,
-        "stats": dict(env.criteria.stats),
+        "stats": {**env.criteria.stats, **(slot.creep.summary() if slot.creep is not None else {})},
     }
     frames = slot.frames
     timings = {"duration_game_s": env.world.time, "duration_system_s": slot.share_s, "frames": frames, "policy_s": slot.policy_s,

@@ -28,6 +28,9 @@ from typing import Any
 import numpy as np
 
 from robustdrive.models.driver import Driver, drawing_from, is_randomised, noise_generator
+from robustdrive.scoring import EventType
+
+RED_LIGHT_EVENT = EventType.TRAFFIC_LIGHT_INFRACTION.value  # an event's "type" in info["events"]
 
 
 def stack_rows(rows: Sequence[Mapping[str, Any] | None]) -> dict[str, np.ndarray]:
@@ -139,6 +142,31 @@ def attack_statistics(driver: Driver, plan: FramePlan, privileged: Mapping[str, 
     return {k: v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v for k, v in stats.items() if v is not None}
 
 
+class CreepMeter:
+    """How an episode's creep rule acted, for a controller whose ``debug`` says when it creeps
+    (the PID agents' crawl after a long standstill unless the traffic-light head says red,
+    robustdrive.models.controllers): how often it began to creep, and how many red lights the car
+    ran while creeping, the infraction a blinded traffic-light head lets through."""
+
+    KEYS = ("creep_starts", "red_lights_creeping")
+
+    def __init__(self) -> None:
+        self.starts = 0
+        self.red_lights = 0
+        self._creeping = False
+
+    def add(self, creeping: bool, events: Sequence[Mapping[str, Any]]) -> None:
+        """One frame: whether the controller crept in it, and the events the env emitted in it."""
+        if creeping and not self._creeping:
+            self.starts += 1
+        self._creeping = creeping
+        if creeping:
+            self.red_lights += sum(e["type"] == RED_LIGHT_EVENT for e in events)
+
+    def summary(self) -> dict[str, int]:
+        return dict(zip(self.KEYS, (int(self.starts), int(self.red_lights)), strict=True))
+
+
 @dataclass
 class Slot:
     """One episode of a rollout, in its fixed slot."""
@@ -150,6 +178,7 @@ class Slot:
     attack_state: Any = None
     noise: Any = None  # the torch generator a randomised driver's plans draw from in this episode
     meter: AttackMeter | None = None
+    creep: CreepMeter | None = None  # for a controller with a creep rule
     frames: int = 0
     share_s: float = 0.0  # this episode's share of the group's wall time (a frame's time / its live slots)
     policy_s: float = 0.0  # its share of the driver's (and attack's) time
@@ -250,6 +279,10 @@ class Rollout:
                 control = s.controller.step({k: v[i] for k, v in outs.items()}, float(np.asarray(s.obs["speed"])),
                                             np.asarray(s.obs["lidar_bev"]) if "lidar_bev" in s.obs else None)
                 s.obs, _reward, terminated, truncated, s.info = s.env.step(control)
+                creeping = getattr(s.controller, "debug", {}).get("creeping")
+                if creeping is not None:
+                    s.creep = s.creep or CreepMeter()
+                    s.creep.add(bool(creeping), s.info["events"])
                 s.done = bool(terminated or truncated)
                 s.frames += 1
             except Exception:

@@ -170,7 +170,9 @@ class PIDController(Controller):
             throttle = 0.0
         if brake or creeping:
             steer *= c.brake_steer_damping
-        self.debug = {"desired_speed": desired, "creeping": float(creeping)}
+        self.debug = {"desired_speed": desired}
+        if c.creep_after_s > 0:  # a controller with the creep rule says when it creeps (bench.rollout.CreepMeter)
+            self.debug["creeping"] = float(creeping)
         return np.array([steer, throttle, float(brake)], dtype=np.float32)
 
 

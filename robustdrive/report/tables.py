@@ -102,20 +102,30 @@ def against_table(paired: pd.DataFrame, suite: str, min_pairs: int) -> Table:
 
 
 HALT_LABELS = {"red_light_stops": "red-light halts", "stop_sign_stops": "stop-sign halts"}  # aggregate.HALT_KEYS
+CREEP_LABELS = {"creep_starts": "creep starts", "red_lights_creeping": "red lights creeping"}  # aggregate.CREEP_KEYS
+
+
+def _per_km(row: dict, key: str) -> str:
+    return f"{int(row[key])} ({fmt(row[f'{key}_per_km'], 2)}/km)"
 
 
 def infractions_table(table: pd.DataFrame, suite: str) -> Table:
     t = table[table.suite == suite]
-    header = ["model", "attack", "km driven", *(INFRACTION_LABELS[k] for k in INFRACTION_KEYS), *HALT_LABELS.values()]
+    header = ["model", "attack", "km driven", *(INFRACTION_LABELS[k] for k in INFRACTION_KEYS), *HALT_LABELS.values(),
+              *CREEP_LABELS.values()]
     rows = []
     for r in t.itertuples():
         row = r._asdict()
-        halts = ["—" if math.isnan(row.get(k, math.nan)) else f"{int(row[k])} ({fmt(row[f'{k}_per_km'], 2)}/km)" for k in HALT_LABELS]
-        rows.append([r.model, r.attack, f"{r.km_driven:.2f}",
-                     *(f"{int(row[k])} ({fmt(row[f'{k}_per_km'], 2)}/km)" for k in INFRACTION_KEYS), *halts])
+        halts = ["—" if math.isnan(row.get(k, math.nan)) else _per_km(row, k) for k in HALT_LABELS]
+        recorded = not math.isnan(row.get("creep_starts", math.nan))
+        creep = [str(int(row["creep_starts"])), f"{int(row['red_lights_creeping'])} of {int(row['red_light'])}"] if recorded else ["—", "—"]
+        rows.append([r.model, r.attack, f"{r.km_driven:.2f}", *(_per_km(row, k) for k in INFRACTION_KEYS), *halts, *creep])
     return Table(header, rows, set(), f"Suite `{suite}`: infraction counts over all episodes (per km driven). Halts are "
                                       "not infractions: the standstills before a red light and in a stop sign's zone, how "
-                                      "often the car stopped for them (— where the runs did not record them).")
+                                      "often the car stopped for them. Creep starts: how often a controller with the creep "
+                                      "rule (crawl after 55 s at a standstill unless the traffic-light head says red) began "
+                                      "to creep; red lights creeping: the red lights of the red column it ran while creeping "
+                                      "(— where the runs did not record them, or the controller has no creep rule).")
 
 
 def _paper_pair(p: tuple[float, float] | None, digits: int) -> str:

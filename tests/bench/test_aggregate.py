@@ -74,3 +74,18 @@ def test_the_halt_counters_are_the_ones_the_criteria_keep():
     route = load_suite("smoke").route(0)
     world = World(make_town(route.town), route, TrafficConfig(n_vehicles=0, n_walkers=0), seed=0)
     assert tuple(Criteria(world).stats) == HALT_KEYS
+
+
+def test_the_creep_meter_is_summed_where_recorded_and_nan_where_not():
+    from robustdrive.bench.aggregate import CREEP_KEYS
+
+    run, _table = summary("pcsg-clean-long-*")
+    results = read_run(run).results
+    assert all(k not in r.scores["stats"] for r in results if r.ok for k in CREEP_KEYS), "runs made before the meter"
+    assert summarize(results, n_routes=10)[list(CREEP_KEYS)].isna().all().all(), "unrecorded, not zero"
+    for k, r in enumerate(r for r in results if r.ok):
+        if k % 2 == 0:
+            r.scores["stats"].update(creep_starts=2, red_lights_creeping=1)
+    row = summarize(results, n_routes=10).iloc[0]
+    recorded = -(-sum(r.ok for r in results) // 2)
+    assert (row.creep_starts, row.red_lights_creeping) == (2 * recorded, recorded)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pandas as pd
 
@@ -79,3 +80,20 @@ def test_the_against_table_says_beyond_noise_only_over_enough_pairs():
     assert [r[0] for r in t.rows] == ["lav", "wor", "transfuser"]
     assert [r[-1] for r in t.rows] == ["beyond noise", "not tested (< 10 pairs)", "within noise"]
     assert t.rows[0][3:5] == ["-5.00", "[-8.0, -2.0]"] and "`pcsg`" in t.caption
+
+
+def test_the_infraction_table_shows_the_creep_meter_where_recorded():
+    from robustdrive.bench.aggregate import summarize
+    from robustdrive.bench.store import read_run
+    from robustdrive.report.tables import infractions_table
+
+    run = next((Path(__file__).resolve().parents[2] / "reports" / "paper_t4" / "runs").glob("pcsg-clean-long-*"))
+    results = read_run(run).results
+    before = infractions_table(summarize(results, n_routes=10), "long")
+    assert before.header[-2:] == ["creep starts", "red lights creeping"] and before.rows[0][-2:] == ["—", "—"]
+    for r in results:
+        if r.ok:
+            r.scores["stats"].update(creep_starts=1, red_lights_creeping=0)
+    red = sum(r.scores["infractions"].get("red_light", 0) for r in results if r.ok)
+    after = infractions_table(summarize(results, n_routes=10), "long")
+    assert after.rows[0][-2:] == [str(sum(r.ok for r in results)), f"0 of {red}"]
