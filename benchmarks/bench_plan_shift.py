@@ -2,9 +2,11 @@
 collected training-town data set (the frames a Dot fit holds out), the mean waypoint step (m per
 0.5 s step: the planned speed), the distance of the first waypoint and the mean lateral offset
 (m, left positive), clean and under FGSM eps 0.01 with each objective (and each ``--stickers``
-Dot sticker), over all frames and over the frames whose light is red; for a model with a
-red-light head (``p_red``), its mean probability of a red light on those frames. Prints one JSON
-line per (model, attack); one torch thread.
+Dot sticker), over all frames, over the frames whose light is red, and over those of them where
+the expert halts (its labelled waypoint step under ``HALT_STEP_M``: the car waits at the line);
+for a model with a red-light head (``p_red``), its mean probability of a red light on the red-light
+frames, and the share of halting frames where the model's own plan halts too. Prints one JSON line
+per (model, attack); one torch thread.
 
     python benchmarks/bench_plan_shift.py [--data data/train] [--frames 1500]
         [--models interfuser_pid,transfuser_plus,pcsg] [--losses authors_ref,expert_l1] [--eps 0.01]
@@ -26,6 +28,7 @@ from robustdrive.models import load_model
 from robustdrive.pipelines.dots import load_frames, split_frames
 from robustdrive.sim.actors import LightState
 
+HALT_STEP_M = 0.25  # a plan whose mean waypoint step (m per 0.5 s) is under this stands (< 0.5 m/s)
 FEATURES = ("rgb", "lidar_bev", "speed", "target_point", "command", "prev_control")
 BATCH = 32
 
@@ -47,9 +50,14 @@ def plans(policy: torch.nn.Module, batch: dict[str, torch.Tensor], attack_desc: 
     return {k: torch.cat(v) for k, v in out.items()}
 
 
+def steps(w: torch.Tensor) -> torch.Tensor:
+    """Mean waypoint step of each plan in ``w`` (N, T, 2), m per 0.5 s."""
+    return (w[:, 1:] - w[:, :-1]).norm(dim=-1).mean(dim=-1)
+
+
 def shape(w: torch.Tensor) -> dict[str, float]:
     """Mean waypoint step, first-waypoint distance and lateral offset of plans ``w`` (N, T, 2), m."""
-    return {"step_m": float((w[:, 1:] - w[:, :-1]).norm(dim=-1).mean()), "first_m": float(w[:, 0].norm(dim=-1).mean()),
+    return {"step_m": float(steps(w).mean()), "first_m": float(w[:, 0].norm(dim=-1).mean()),
             "lateral_m": float(w[:, :, 1].mean())}
 
 
@@ -66,6 +74,7 @@ def main() -> None:
     _fit, held = split_frames(load_frames(args.data, max_frames=args.frames, seed=0, labels=True), 0.2, 0)
     batch = held.batch(slice(0, len(held)))
     red = batch["light_state"] == int(LightState.RED)
+    halt = red & (steps(batch["waypoints"]) < HALT_STEP_M)  # red, and the expert waits at the line
     attacks = {"clean": None, **{f"fgsm@{args.eps:g},loss={loss}": {"name": "fgsm", "params": {"eps": args.eps, "loss": loss}}
                                  for loss in args.losses.split(",")},
                **{f"dot:{path}": {"name": "dot", "params": {"path": path}} for path in filter(None, args.stickers.split(","))}}
@@ -75,7 +84,8 @@ def main() -> None:
             pred = plans(policy, batch, desc)
             w = pred["waypoints"]
             row = {"model": model, "attack": label, "frames": len(w), "red_light_frames": int(red.sum()),
-                   "all": shape(w), "red_light": shape(w[red])}
+                   "all": shape(w), "red_light": shape(w[red]), "red_light_halt_frames": int(halt.sum()),
+                   "red_light_halt": {**shape(w[halt]), "plan_halts": float((steps(w[halt]) < HALT_STEP_M).float().mean())}}
             if "p_red" in pred:
                 row["red_light"]["p_red"] = float(pred["p_red"][red].mean())
             print(json.dumps(row), flush=True)
