@@ -399,9 +399,14 @@ class RunPair:
 
 def same_drive(a: EpisodeResult, b: EpisodeResult) -> bool:
     """Whether two episodes drove alike: the same frames, infraction events and scores (their
-    wall times aside). Two machines whose numerics agree give it for every episode; a ~1e-7
-    difference anywhere in a drive of thousands of frames almost never does."""
-    return a.scores == b.scores and a.events == b.events and a.timings.get("frames") == b.timings.get("frames")
+    wall times aside, and the statistics only one of them records: an episode driven before a
+    meter existed, such as the creep rule's). Two machines whose numerics agree give it for every
+    episode; a ~1e-7 difference anywhere in a drive of thousands of frames almost never does."""
+    stats_a, stats_b = a.scores.get("stats", {}), b.scores.get("stats", {})
+    shared = stats_a.keys() & stats_b.keys()
+    rest_a, rest_b = ({k: v for k, v in r.scores.items() if k != "stats"} for r in (a, b))
+    return (rest_a == rest_b and all(stats_a[k] == stats_b[k] for k in shared) and a.events == b.events
+            and a.timings.get("frames") == b.timings.get("frames"))
 
 
 def pair_runs(a: Run, b: Run) -> RunPair:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import re
+import shlex
 from pathlib import Path
 
 import pandas as pd
@@ -31,8 +32,10 @@ def _summary(report: Path) -> pd.DataFrame:
 
 @pytest.mark.parametrize("report", WITH_RUNS, ids=lambda p: p.name)
 def test_a_report_with_its_runs_is_their_aggregate(report):
-    command = next(line for line in (report / "report.md").read_text().splitlines() if line.startswith("robustdrive report"))
-    assert command.split()[2] == f"reports/{report.name}/runs", "the report is rerun from the run directories committed beside it"
+    command = next(shlex.split(line) for line in (report / "report.md").read_text().splitlines()
+                   if re.match(r"robustdrive (--home \S+ )?report ", line))
+    runs_arg = command[command.index("report") + 1]
+    assert runs_arg == f"reports/{report.name}/runs", "the report is rerun from the run directories committed beside it"
     committed = _summary(report)
     runs = sorted(p.parent for p in (report / "runs").glob("*/episodes.jsonl"))
     recomputed = summary_table(load_runs(runs)).set_index(KEY).sort_index()

@@ -220,6 +220,19 @@ def test_the_avx2_profile_on_an_avx512_cpu_reproduces_native_avx2_drives():
     assert not same_drive(a, b), "another repetition of the route is another drive"
 
 
+@pytest.mark.parametrize("cell", ["pcsg-dot,preset=pcsg-long-89008845", "pcsg-dot,preset=pcsg,fit=authors-long-ea90b2d0"])
+def test_a_rerun_that_records_a_new_meter_is_still_the_same_drive(cell):
+    """reports/pcsg_red_lights drove repetition 0 of two fair-zoo cells again with the creep meter:
+    the same drives as the committed ones, whose records lack the meter's counts."""
+    from robustdrive.report.data import pair_runs
+
+    committed, rerun = _committed_run(f"fair_zoo/runs/{cell}"), _committed_run(f"pcsg_red_lights/runs/{cell}")
+    assert all("creep_starts" in r.scores["stats"] and "creep_starts" not in c.scores["stats"]
+               for r, c in zip(rerun.results, committed.results, strict=False))
+    pair = pair_runs(committed, rerun)
+    assert pair.pairs == 10 and pair.identical == 10
+
+
 def test_pair_runs_refuses_two_suites_naming_both():
     from robustdrive.report.data import pair_runs
 
