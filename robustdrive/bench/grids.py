@@ -29,12 +29,14 @@ grid resumes instead of recomputing.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from robustdrive.bench.evaluate import locate_run, run_config, under_profile
+from robustdrive.config import HOME_ENV, artifact_dirs
 from robustdrive.numerics import PROFILES
 
 ZOO = ("pcsg", "transfuser", "transfuser_plus", "interfuser", "latefusion", "lav", "pcsg_no_csg", "pcsg_no_penalty")
@@ -233,10 +235,11 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
                 suite: str | None = None, models: list[str] | None = None,
                 attacks: list[str] | None = None, tables: list[str] | None = None) -> list[CellStatus]:
     """What :func:`run_grid` with the same arguments would find done in ``out``, cell by cell,
-    without running, training or fitting anything."""
+    without running, training or fitting anything. Under a user zoo (``$ROBUSTDRIVE_HOME``) a cell
+    whose model has no checkpoint there says so: it would drive the shipped one."""
     from robustdrive.attacks.dot import StaleStickerError, stale_error, sticker_path
     from robustdrive.bench.store import read_run
-    from robustdrive.models.zoo import read_card
+    from robustdrive.models.zoo import checkpoint_paths, read_card
 
     def finished(run_dir: Path) -> int:
         if not (run_dir / "episodes.jsonl").is_file():
@@ -250,6 +253,13 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
         if err := stale_error(path, model, fit):
             raise err
         return path
+
+    home = artifact_dirs("models")[0] if os.environ.get(HOME_ENV) else None
+
+    def outside_home(model: str) -> str:
+        """A note for a cell that a user zoo would drive with a shipped checkpoint (none of its own there)."""
+        card = checkpoint_paths(model)[1]
+        return "" if home is None or card.parent.resolve() == home.resolve() else f"{model}'s checkpoint from {card.parent}, none in {home}"
 
     out, status = Path(out), []
     for cell in grid_cells(name, suite=suite, models=models, attacks=attacks, tables=tables):
@@ -270,6 +280,7 @@ def grid_status(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, 
             others = {p: under_profile(config, p) for p in PROFILES}
             dirs = [(p, locate_run(other, root=out)[0]) for p, other in others.items() if other != config]
             elsewhere = [(p, d, n) for p, d in dirs if (n := finished(d))]
-        note = "; ".join(f"{n}/{planned} under the {p} numeric profile in {d}" for p, d, n in elsewhere)
+        note = "; ".join([*filter(None, [outside_home(cell.model)]),
+                          *(f"{n}/{planned} under the {p} numeric profile in {d}" for p, d, n in elsewhere)])
         status.append(CellStatus(cell, run_dir, done, planned, note, max((n for *_, n in elsewhere), default=0)))
     return status

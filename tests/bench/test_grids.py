@@ -134,9 +134,13 @@ def test_a_dot_cell_takes_the_runs_of_its_fit_recipe_only():
 
 def test_grid_status_names_a_stale_sticker_without_failing(retrained_home, tmp_path):
     from robustdrive.bench.grids import grid_status
+    from robustdrive.config import shipped_dirs
 
     status = {(s.cell.model, s.cell.attack_name): s for s in grid_status("attacks", tmp_path, models=["latefusion", "pcsg"],
                                                                           attacks=["dot"], reps=1)}
     assert status["latefusion", "dot"].run_dir is None
     assert status["latefusion", "dot"].note.startswith("stale sticker") and "--model latefusion" in status["latefusion", "dot"].note
-    assert status["pcsg", "dot"].run_dir is not None and status["pcsg", "dot"].note == ""
+    assert status["pcsg", "dot"].run_dir is not None
+    shipped = shipped_dirs("models")[0]
+    assert status["pcsg", "dot"].note == f"pcsg's checkpoint from {shipped}, none in {retrained_home / 'models'}", \
+        "a cell of the home's zoo that would drive a shipped checkpoint says so"
