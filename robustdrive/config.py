@@ -60,11 +60,16 @@ def artifact_dir(kind: str) -> Path:
 
 def atomic_write(path: str | Path, write: Callable[[Path], Any]) -> Path:
     """Write ``path`` with ``write(tmp)`` into a temporary file beside it, then ``os.replace`` it:
-    a reader (or a run killed mid-write and restarted) never sees half a file."""
+    a reader (or a run killed mid-write and restarted) never sees half a file, and a write that
+    fails leaves the old file and no temporary one."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 

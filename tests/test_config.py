@@ -128,3 +128,21 @@ def test_a_wheel_install_finds_the_zoo_and_the_stickers_from_any_directory(tmp_p
     out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, env=env, capture_output=True, text=True, check=True).stdout.split()
     site = tmp_path / "site" / "robustdrive"
     assert out == [str(site / "__init__.py"), str(site / "dots" / "pcsg.json"), str(site / "zoo" / "latefusion.safetensors"), "9", "latefusion"]
+
+
+def test_an_atomic_write_that_fails_leaves_the_old_file_whole(tmp_path):
+    from robustdrive.config import atomic_write
+
+    target = tmp_path / "card.json"
+    assert atomic_write(target, lambda tmp: tmp.write_text("old")) == target and target.read_text() == "old"
+
+    def half_written(tmp: Path) -> None:
+        tmp.write_text("half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(target, half_written)
+    assert target.read_text() == "old", "a reader never sees the half-written file"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["card.json"], "nor its temporary file"
+    atomic_write(target, lambda tmp: tmp.write_text("new"))
+    assert target.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["card.json"]
