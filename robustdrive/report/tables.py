@@ -121,8 +121,9 @@ def infractions_table(table: pd.DataFrame, suite: str) -> Table:
         creep = [str(int(row["creep_starts"])), f"{int(row['red_lights_creeping'])} of {int(row['red_light'])}"] if recorded else ["—", "—"]
         rows.append([r.model, r.attack, f"{r.km_driven:.2f}", *(_per_km(row, k) for k in INFRACTION_KEYS), *halts, *creep])
     return Table(header, rows, set(), f"Suite `{suite}`: infraction counts over all episodes (per km driven). Halts are "
-                                      "not infractions: the standstills before a red light and in a stop sign's zone, how "
-                                      "often the car stopped for them. Creep starts: how often a controller with the creep "
+                                      "not infractions: the standstills before a red light and in a stop sign's zone (each time "
+                                      "the speed falls below 0.1 m/s there, so a car inching up to the line halts "
+                                      "several times). Creep starts: how often a controller with the creep "
                                       "rule (crawl after 55 s at a standstill unless the traffic-light head says red) began "
                                       "to creep; red lights creeping: the red lights of the red column it ran while creeping "
                                       "(— where the runs did not record them, or the controller has no creep rule).")
