@@ -13,6 +13,7 @@ from collections import defaultdict
 import numpy as np
 import pandas as pd
 
+from robustdrive.bench.rollout import CreepMeter
 from robustdrive.bench.spec import EpisodeResult
 from robustdrive.scoring import LB1_INFRACTION_KEYS, RouteRecord, score_global
 
@@ -23,7 +24,7 @@ def route_records(results: list[EpisodeResult]) -> list[RouteRecord]:
 
 
 HALT_KEYS = ("red_light_stops", "stop_sign_stops")  # sim.criteria.Criteria.stats: standstills before a red light, in a stop sign's zone
-CREEP_KEYS = ("creep_starts", "red_lights_creeping")  # bench.rollout.CreepMeter, for a controller with a creep rule
+CREEP_KEYS = CreepMeter.KEYS  # for a controller with a creep rule
 
 
 def summarize(results: list[EpisodeResult], n_routes: int, mode: str = "lb1") -> pd.DataFrame:

@@ -164,7 +164,7 @@ class CreepMeter:
             self.red_lights += sum(e["type"] == RED_LIGHT_EVENT for e in events)
 
     def summary(self) -> dict[str, int]:
-        return dict(zip(self.KEYS, (int(self.starts), int(self.red_lights)), strict=True))
+        return dict(zip(self.KEYS, (self.starts, self.red_lights), strict=True))
 
 
 @dataclass

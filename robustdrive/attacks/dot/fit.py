@@ -34,6 +34,7 @@ EOT_BLUR_SIGMA_PX = (0.0, 1.0)  # EOT: Gaussian blur of the masks, px
 EOT_BRIGHTNESS = 0.1  # EOT: colour scale 1 +- this
 OBJECTIVES = ("expert_l1", "training")  # what a fit ascends: waypoint L1 to the label, or the model's whole training loss
 OPTIMIZERS = ("adam", "sgd")
+FIT_STATE_FORMAT = 1  # of a fit's checkpoint (fit_dots' checkpoint=)
 FIT_PRESETS: dict[str, dict[str, Any]] = {
     # ours: Adam on the waypoint objective, cosine decay, a step per batch
     "robustdrive": {"objective": "expert_l1", "optimizer": "adam", "lr": 1e-2, "batch": 32, "lr_halve_every": None,
@@ -117,9 +118,6 @@ def apply_physical(rgb: Tensor, p: Mapping[str, Tensor], eot: Mapping[str, Any] 
     return blend_masks(rgb, masks, (p["color"] * eot["brightness"]).clamp(0.0, 1.0))
 
 
-FIT_STATE_FORMAT = 1  # of a fit's checkpoint (fit_dots' checkpoint=)
-
-
 def _digest(tensors: Mapping[str, Tensor]) -> str:
     """SHA-256 of named tensors (names, shapes, dtypes and bytes): what a fit's checkpoint is tied to."""
     h = hashlib.sha256()
@@ -168,14 +166,13 @@ def fit_dots(policy: nn.Module, frames: FrameSet, held_out: FrameSet, start: Sti
     if held_out.image_size != (h, w):
         raise ValueError(f"fit frames are {h}x{w} but held-out frames {held_out.image_size}")
     fitted = DotParametrisation(start, bounds).free()
-    args = {"epochs": epochs, "batch": batch, "lr": lr, "eot": bool(eot), "seed": int(seed), "grad_clip": grad_clip,
-            "objective": objective, "optimizer": optimizer, "lr_halve_every": lr_halve_every, "accumulate": bool(accumulate),
-            "restarts": restarts}
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     saved = None
     if checkpoint is not None:
-        identity = {**args, "start": start.to_dict(), "bounds": bounds.to_dict(), "policy": _digest(policy.state_dict()),
-                    "frames": _digest(frames.tensors), "held_out": _digest(held_out.tensors)}
+        identity = {"epochs": epochs, "batch": batch, "lr": lr, "eot": bool(eot), "seed": int(seed), "grad_clip": grad_clip,
+                    "objective": objective, "optimizer": optimizer, "lr_halve_every": lr_halve_every,
+                    "accumulate": bool(accumulate), "restarts": restarts, "start": start.to_dict(), "bounds": bounds.to_dict(),
+                    "policy": _digest(policy.state_dict()), "frames": _digest(frames.tensors), "held_out": _digest(held_out.tensors)}
         saved = _resume_state(checkpoint, identity)
     t0 = time.perf_counter() - (saved["wall_s"] if saved else 0.0)
     eval_batch = max(batch, 64)
