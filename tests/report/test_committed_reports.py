@@ -1,11 +1,10 @@
-"""The committed reports are what their runs give, and the README's headline table is the reference
+"""The committed reports are what their runs give, and the README's headline tables are the reference
 report's: no number in either is typed by hand.
 
 A report that commits its run directories (``reports/<name>/runs``) is checked against them: its
-summary is their aggregate and its command names them. The reference report (reports/paper) made
-its runs in the ignored ``runs/``, lost with that machine; they cannot be remade bit for bit
-elsewhere (an episode depends on the CPU's SIMD level, robustdrive.bench.host), so its README
-headline is checked against its summary only."""
+summary is their aggregate and its command names them. The reference report is reports/fair_zoo
+(the paper grid on the zoo trained on equal terms): every row of its summary is a row of the
+README's headline tables, with the same counts and scores."""
 
 from __future__ import annotations
 
@@ -23,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 WITH_RUNS = sorted({p.parents[2] for p in (ROOT / "reports").glob("*/runs/*/episodes.jsonl")})
 KEY = ["model", "attack", "suite"]
 COUNTS = ["reps", "episodes", "failed", "red_light", "stop_infraction", "collisions_vehicle", "collisions_pedestrian"]
+REFERENCE = "fair_zoo"  # the report the README's headline tables are
 SCORES = ["DS", "DS_std", "RC", "RC_std", "IS", "IS_std", "km_driven", "dDS", "dDS_lo", "dDS_hi"]
 
 
@@ -46,7 +46,7 @@ def test_a_report_with_its_runs_is_their_aggregate(report):
 
 
 def test_the_readme_headline_is_the_report():
-    committed = _summary(ROOT / "reports" / "paper")
+    committed = _summary(ROOT / "reports" / REFERENCE)
     readme = (ROOT / "README.md").read_text()
     headline = readme[readme.index("## Headline results"):readme.index("## Reference numbers")]
     suite, rows = None, 0
@@ -65,3 +65,13 @@ def test_the_readme_headline_is_the_report():
                 assert std[0] == f"{row[f'{metric}_std']:.{digits}f}", (cells[:2], suite, metric)
         rows += 1
     assert rows == len(committed.drop(index="expert", level="model", errors="ignore")), "every report row is in the headline"
+
+
+def test_the_readme_claims_are_the_report_verdicts():
+    report = (ROOT / "reports" / REFERENCE / "report.md").read_text()
+    claims = report[report.index("### The paper's claims"):]
+    verdicts = dict(re.findall(r"^\| (\d) \|.*\| \*\*([a-z ]+)\*\* \|$", claims, flags=re.M))
+    readme = (ROOT / "README.md").read_text()
+    headline = readme[readme.index("## Headline results"):readme.index("## Reference numbers")]
+    stated = dict((n, v.strip("* ")) for n, v in re.findall(r"^\| (\d) \| [^|]+ \| ([^|]+) \|", headline, flags=re.M))
+    assert verdicts and stated == verdicts
