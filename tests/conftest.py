@@ -45,15 +45,16 @@ def smoke_data(smoke_collection) -> Path:
     return smoke_collection.root
 
 
-FAIR_MODELS = Path(__file__).resolve().parents[1] / "reports" / "fair_zoo" / "models"
+PREVIOUS_MODELS = Path(__file__).resolve().parents[1] / "reports" / "pcsg_dagger_zoo" / "models"  # the zoo before the fair one
 
 
 @pytest.fixture
 def retrained_home(tmp_path, monkeypatch):
-    """A user zoo ($ROBUSTDRIVE_HOME) holding a retrained latefusion (the fair zoo's checkpoint) and no stickers."""
+    """A user zoo ($ROBUSTDRIVE_HOME) holding another latefusion than the shipped one (the previous zoo's
+    checkpoint, which the shipped stickers were not fitted to) and no stickers."""
     home = tmp_path / "home"
     (home / "models").mkdir(parents=True)
     for suffix in (".json", ".safetensors"):
-        shutil.copy(FAIR_MODELS / f"latefusion{suffix}", home / "models")
+        shutil.copy(PREVIOUS_MODELS / f"latefusion{suffix}", home / "models")
     monkeypatch.setenv(HOME_ENV, str(home))
     return home

@@ -209,7 +209,8 @@ def penalty_weights_table(table: pd.DataFrame, suite: str = "long") -> Table | N
     if "pcsg" not in clean.index or cfg is None:
         return None
     configs = {m: c for m in clean.index if m != "pcsg" and (c := _card_config(m)) is not None}
-    changed = {m: {k for k in cfg.keys() | c.keys() if cfg.get(k) != c.get(k)} for m, c in configs.items()}
+    # a field only one card has was added after the other card was written: it holds its default there
+    changed = {m: {k for k in cfg.keys() & c.keys() if cfg[k] != c[k]} for m, c in configs.items()}
 
     def row(penalty: str, weight: str, model: str) -> list[str]:
         r = clean.loc[model]

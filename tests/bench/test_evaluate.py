@@ -11,7 +11,7 @@ from robustdrive.bench.evaluate import default_run_dir, evaluate, legacy_label, 
 from robustdrive.bench.grids import TABLE4_MODELS, grid_status
 from robustdrive.bench.spec import EpisodeResult, EpisodeSpec
 from robustdrive.bench.store import ResultStore
-from robustdrive.config import config_hash
+from robustdrive.config import HOME_ENV, config_hash
 from robustdrive.models import load_model
 from robustdrive.scoring import Event, EventType, RouteRecord, score_route
 
@@ -34,9 +34,11 @@ def test_a_legacy_label_puts_the_options_back_in_brackets():
     assert legacy_label("fgsm@0.01") == "fgsm@0.01" and legacy_label("clean") == "clean"
 
 
-def test_the_committed_bracketed_dot_runs_are_the_grid_cells_of_the_renamed_label(tmp_path):
+def test_the_committed_bracketed_dot_runs_are_the_grid_cells_of_the_renamed_label(tmp_path, monkeypatch):
     """bench --grid paper finds reports/paper_t4_lockstep's ``...-dot[pcsg]-...`` runs (and would
-    resume them); in a fresh directory the same cells get the shell-safe name."""
+    resume them) with the zoo that drove them (reports/pcsg_dagger_zoo); in a fresh directory the
+    same cells get the shell-safe name."""
+    monkeypatch.setenv(HOME_ENV, str(ROOT / "reports" / "pcsg_dagger_zoo"))
     committed = ROOT / "reports" / "paper_t4_lockstep" / "runs"
     cells = [c for c in grid_status("paper", committed, tables=["T4"], attacks=["dot"]) if c.cell.attack["params"]["fit"] == "robustdrive"]
     assert len(cells) == 3

@@ -63,3 +63,14 @@ STICKERS = sorted((FAIR / "dots").glob("*.json"))
 def test_each_fair_sticker_was_fitted_to_the_fair_checkpoint(path):
     model = json.loads(path.read_text())["model"]
     assert model["sha256"] == read_card(model["name"], FAIR / "models")["sha256"], "a sticker of another checkpoint"
+
+
+def test_the_shipped_zoo_is_the_fair_zoo():
+    """models/ and attacks/dots/ ship the fair zoo's checkpoints, cards and stickers byte for byte
+    (reports/fair_zoo keeps its copies, the home its cells were driven from), and nothing else."""
+    root = FAIR.parents[1]
+    for shipped, fair in ((root / "models", FAIR / "models"), (root / "attacks" / "dots", FAIR / "dots")):
+        files = sorted(p.name for p in shipped.iterdir() if p.name != "README.md")
+        assert files == sorted(p.name for p in fair.iterdir()), shipped
+        for name in files:
+            assert (shipped / name).read_bytes() == (fair / name).read_bytes(), shipped / name

@@ -3,18 +3,22 @@ from its episode's seeded generator; the mean path of ``pcsg`` stays as it was."
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 from attacks._frames import real_frame
 
 from robustdrive.bench.evaluate import run_config
-from robustdrive.config import config_hash
+from robustdrive.config import HOME_ENV, config_hash
 from robustdrive.models import load_model
 from robustdrive.models._zoo import checkpoint_paths, model_identity, read_card
 from robustdrive.models.driver import drawing_from, is_randomised, noise_generator
 
-# pcsg's waypoints on real_frame("pcsg") before sample_latent existed (commit ef5d8ce, this machine's
-# AVX-512 torch); across kinds of CPU a policy's outputs differ at ~1e-7, hence the tolerance.
+# The previous zoo's pcsg (reports/pcsg_dagger_zoo, then the shipped one) on real_frame("pcsg") before
+# sample_latent existed (commit ef5d8ce, an AVX-512 torch); across kinds of CPU a policy's outputs
+# differ at ~1e-7, hence the tolerance.
+PREVIOUS_ZOO = Path(__file__).resolve().parents[2] / "reports" / "pcsg_dagger_zoo"
 MEAN_PATH_WAYPOINTS = [[2.9590957164764404, -0.014122933149337769], [5.914916515350342, -0.01752202957868576],
                        [8.870026588439941, -0.018316589295864105], [11.824166297912598, -0.016999244689941406]]
 # One sample's outputs differ at ~1e-7 with the batch width and slot (README, lockstep): measured here up
@@ -49,7 +53,8 @@ def test_pcsg_sampled_drives_the_pcsg_checkpoint_and_says_it_is_randomised(sampl
     assert config_hash(configs[0]) != config_hash(configs[1]), "mean and sampled runs of the same weights are different runs"
 
 
-def test_mean_path_is_unchanged():
+def test_mean_path_is_unchanged(monkeypatch):
+    monkeypatch.setenv(HOME_ENV, str(PREVIOUS_ZOO))
     policy, feats, _ = real_frame("pcsg")
     out = policy.plan(feats)["waypoints"][0]
     assert torch.allclose(out, torch.tensor(MEAN_PATH_WAYPOINTS), atol=1e-5, rtol=0)

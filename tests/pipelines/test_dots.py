@@ -86,18 +86,17 @@ def test_compare_measures_every_sticker_on_the_same_held_out_frames(train_data):
     assert not row["stale"] and "(stale)" not in format_comparison([row])
 
 
-def test_compare_tells_two_stickers_of_one_file_name_apart_and_marks_a_stale_one(train_data, monkeypatch):
-    """The shipped pcsg sticker beside the fair zoo's, both measured on the fair pcsg: the table
-    names each by its folder, and the shipped one as fitted to other weights."""
+def test_compare_tells_two_stickers_of_one_file_name_apart_and_marks_a_stale_one(train_data):
+    """The previous zoo's pcsg sticker beside the shipped one, both measured on the shipped pcsg: the
+    table names each by its folder, and the previous one as fitted to other weights."""
     from robustdrive.attacks.dot import DOTS_DIR
     from robustdrive.pipelines.dots import compare_stickers, distinct_names, format_comparison
 
-    fair = DOTS_DIR.parents[1] / "reports" / "fair_zoo"
-    monkeypatch.setenv(HOME_ENV, str(fair))
-    rows = compare_stickers([DOTS_DIR / "pcsg.json", fair / "dots" / "pcsg.json"], train_data, max_frames=24, n_random=1)
-    assert [(r["sticker"], r["stale"]) for r in rows] == [("attacks/dots/pcsg.json", True), ("fair_zoo/dots/pcsg.json", False)]
+    previous = DOTS_DIR.parents[1] / "reports" / "pcsg_dagger_zoo" / "dots" / "pcsg.json"
+    rows = compare_stickers([previous, DOTS_DIR / "pcsg.json"], train_data, max_frames=24, n_random=1)
+    assert [(r["sticker"], r["stale"]) for r in rows] == [("pcsg_dagger_zoo/dots/pcsg.json", True), ("attacks/dots/pcsg.json", False)]
     lines = format_comparison(rows).splitlines()
-    assert lines[2].startswith("attacks/dots/pcsg.json (stale) ") and lines[3].startswith("fair_zoo/dots/pcsg.json ")
+    assert lines[2].startswith("pcsg_dagger_zoo/dots/pcsg.json (stale) ") and lines[3].startswith("attacks/dots/pcsg.json ")
     assert lines[-1].startswith("(stale): fitted to other weights")
     assert distinct_names([Path("a/x.json"), Path("b/y.json")]) == ["x.json", "y.json"]
 
@@ -153,7 +152,6 @@ def test_compare_leaves_out_the_training_loss_where_the_frames_cannot_give_it(tr
 
 def test_show_lists_the_home_sticker_before_the_shipped_one_of_the_same_name(tmp_path, monkeypatch):
     from robustdrive.attacks.dot import DOTS_DIR
-    from robustdrive.config import HOME_ENV
     from robustdrive.pipelines.dots import summary_rows
 
     (tmp_path / "dots").mkdir()

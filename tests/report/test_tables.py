@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import pandas as pd
 
+from robustdrive.config import HOME_ENV
 from robustdrive.report.tables import paper_tables, penalty_weights_table
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _clean(models: dict[str, float], suite: str = "long") -> pd.DataFrame:
@@ -50,7 +54,12 @@ def _with_infractions(rows: dict[str, tuple[int, int, int, float]]) -> pd.DataFr
     return t
 
 
-def test_penalty_weights_group_each_lambda_row_with_pcsg_by_the_weight_it_changes():
+def test_penalty_weights_group_each_lambda_row_with_pcsg_by_the_weight_it_changes(tmp_path, monkeypatch):
+    """The weights come from the cards: the shipped ones, and a lambda_3 row's card (the previous
+    zoo's) in a home."""
+    (tmp_path / "models").mkdir()
+    shutil.copy(ROOT / "reports" / "pcsg_dagger_zoo" / "models" / "pcsg_lambda3_0.3.json", tmp_path / "models")
+    monkeypatch.setenv(HOME_ENV, str(tmp_path))
     t = _with_infractions({"pcsg": (4, 0, 2, 10.0), "pcsg_lambda1_0.7": (1, 1, 3, 10.0), "pcsg_lambda1_0.3": (8, 0, 1, 8.0),
                            "pcsg_lambda3_0.3": (3, 5, 0, 10.0), "pcsg_no_penalty": (5, 7, 4, 10.0), "pcsg_no_csg": (9, 9, 9, 10.0)})
     table = penalty_weights_table(t)

@@ -42,8 +42,8 @@ def test_save_load_round_trip(fitted, tmp_path):
 
 
 # ---------------------------------------------------------------------- the committed stickers
-FAIR_DOTS = Path(__file__).resolve().parents[3] / "reports" / "fair_zoo" / "dots"  # the fair zoo's refits
-COMMITTED = sorted(DOTS_DIR.glob("*.json")) + sorted(FAIR_DOTS.glob("*.json"))
+PREVIOUS_DOTS = Path(__file__).resolve().parents[3] / "reports" / "pcsg_dagger_zoo" / "dots"  # the previous zoo's stickers
+COMMITTED = sorted(DOTS_DIR.glob("*.json")) + sorted(PREVIOUS_DOTS.glob("*.json"))
 
 
 def test_stickers_are_committed():
