@@ -10,7 +10,7 @@ import torch
 from attacks._frames import real_frame
 
 from robustdrive.bench.evaluate import run_config
-from robustdrive.config import HOME_ENV, config_hash
+from robustdrive.config import config_hash
 from robustdrive.models import load_model
 from robustdrive.models._zoo import checkpoint_paths, model_identity, read_card
 from robustdrive.models.driver import drawing_from, is_randomised, noise_generator
@@ -53,9 +53,9 @@ def test_pcsg_sampled_drives_the_pcsg_checkpoint_and_says_it_is_randomised(sampl
     assert config_hash(configs[0]) != config_hash(configs[1]), "mean and sampled runs of the same weights are different runs"
 
 
-def test_mean_path_is_unchanged(monkeypatch):
-    monkeypatch.setenv(HOME_ENV, str(PREVIOUS_ZOO))
-    policy, feats, _ = real_frame("pcsg")
+def test_mean_path_is_unchanged():
+    _, feats, _ = real_frame("pcsg")  # the same architecture's inputs
+    policy = load_model("pcsg", zoo_dir=PREVIOUS_ZOO / "models")
     out = policy.plan(feats)["waypoints"][0]
     assert torch.allclose(out, torch.tensor(MEAN_PATH_WAYPOINTS), atol=1e-5, rtol=0)
     with drawing_from(policy, [noise_generator(3)]):
