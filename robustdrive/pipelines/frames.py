@@ -87,7 +87,8 @@ def _draw(img: np.ndarray, pts: list[tuple[int, int]], color, radius: int) -> No
 
 
 def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DEFAULT_ATTACKS, *, suite: str = "long",
-                   seed: int = 0, warmup_frames: int = 40, notes: list[str] | None = None) -> bytes:
+                   seed: int = 0, warmup_frames: int = 40, notes: list[str] | None = None,
+                   weights_sha256: str | None = None) -> bytes:
     """PNG bytes of a figure: columns clean, then one per attack; rows camera and BEV, with the
     policy's predicted waypoints (red) and the expert's (green).
 
@@ -97,7 +98,8 @@ def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DE
     ``(name, params)`` pairs or ``{"name", "params"}`` dicts. An attack that cannot be built or
     run gets an empty column saying why (also appended to ``notes``). Raises
     :class:`ExampleFramesUnavailable` when nothing can be shown: ``robustdrive.attacks`` missing,
-    the model has no checkpoint or is not attackable.
+    the model has no checkpoint or is not attackable, or its checkpoint is not ``weights_sha256``
+    (the weights a report's runs drove: another checkpoint's frames would show another model).
     """
     notes = notes if notes is not None else []
     if any(not hasattr(spec, "perturb") for spec in attacks):
@@ -107,6 +109,7 @@ def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DE
             raise ExampleFramesUnavailable(f"robustdrive.attacks is not available ({exc})") from exc
     from robustdrive.bench.rollout import Rollout, plan_frame, stack_rows
     from robustdrive.models import load_model
+    from robustdrive.models.zoo import read_card
     from robustdrive.sim.env import TownEnv
     from robustdrive.sim.video import bev_panel
 
@@ -116,6 +119,11 @@ def example_frames(model: str, route: str | int = 0, attacks: Sequence[Any] = DE
         raise ExampleFramesUnavailable(f"model {model!r} could not be loaded ({type(exc).__name__}: {exc})") from exc
     if not policy.attackable:
         raise ExampleFramesUnavailable(f"model {model!r} is privileged (no camera input to attack)")
+    found = (read_card(model) or {}).get("sha256")
+    if weights_sha256 is not None and found != weights_sha256:
+        raise ExampleFramesUnavailable(
+            f"the runs drove {model} weights {weights_sha256[:12]}, the checkpoint found here is "
+            f"{str(found)[:12]}: rebuild with robustdrive --home DIR report ..., DIR/models holding the runs' checkpoint")
     policy.eval()
     env = TownEnv(config={"suite": suite, "route": route, "sensors": policy.sensors.to_dict()})
     warmup = Rollout(load_model("expert"), 1)

@@ -27,7 +27,7 @@ class SimScenes:
         return TownMap(g.rgb, tuple(g.origin_xy), g.resolution_m, lines)
 
     def example_frames(self, model: str, route: str, attacks: Sequence[Any], *, suite: str,
-                       notes: list[str]) -> bytes:
+                       notes: list[str], weights_sha256: str | None = None) -> bytes:
         from robustdrive.pipelines.frames import example_frames
 
-        return example_frames(model, route, attacks, suite=suite, notes=notes)
+        return example_frames(model, route, attacks, suite=suite, notes=notes, weights_sha256=weights_sha256)

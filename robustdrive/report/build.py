@@ -81,8 +81,9 @@ def _version() -> str:
         return "unknown"
 
 
-def _frames_choice(pool: Pool, table: pd.DataFrame) -> tuple[str, str, str, list[dict]] | None:
-    """(model, suite, route, attacks) for the example frames, or None when no learned model ran."""
+def _frames_choice(pool: Pool, table: pd.DataFrame) -> tuple[str, str, str, list[dict], str | None] | None:
+    """(model, suite, route, attacks, the weights' SHA-256 the model's runs drove) for the example
+    frames, or None when no learned model ran."""
     learned = [m for m in dict.fromkeys(table.model) if m != "expert"]
     if not learned:
         return None
@@ -96,7 +97,9 @@ def _frames_choice(pool: Pool, table: pd.DataFrame) -> tuple[str, str, str, list
         if name in ("fgsm", "dot") and name not in attacks:
             attacks[name] = {"name": name, "params": params}
     chosen = [attacks.get(d["name"], d) for d in DEFAULT_ATTACKS]
-    return model, suite, route, chosen
+    weights = next((r.config["weights_sha256"] for r in pool.runs
+                    if r.config.get("model") == model and r.config.get("weights_sha256")), None)
+    return model, suite, route, chosen, weights
 
 
 def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, command: str | None = None,
@@ -264,9 +267,9 @@ def write_report(run_dirs: list[Path], out: Path, *, title: str | None = None, c
     elif scenes is None:
         doc.append(Para(NO_SCENES))
     else:
-        model, suite, route, attacks = choice
+        model, suite, route, attacks, weights = choice
         try:
-            png = scenes.example_frames(model, route, attacks, suite=suite, notes=frame_notes)
+            png = scenes.example_frames(model, route, attacks, suite=suite, notes=frame_notes, weights_sha256=weights)
         except ExampleFramesUnavailable as exc:
             frame_notes.append(f"example frames not drawn: {exc}")
         except Exception as exc:  # a bug in a model or an attack must not cost the whole report

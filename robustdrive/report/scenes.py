@@ -52,6 +52,7 @@ class Scenes(Protocol):
         """The town of the first of ``route_ids`` (routes of ``suite``) with those of its routes."""
 
     def example_frames(self, model: str, route: str, attacks: Sequence[Any], *, suite: str,
-                       notes: list[str]) -> bytes:
+                       notes: list[str], weights_sha256: str | None = None) -> bytes:
         """PNG of ``model`` on one frame of ``route``, clean and under each attack; raises
-        :class:`ExampleFramesUnavailable` when nothing can be shown (notes say why a column is empty)."""
+        :class:`ExampleFramesUnavailable` when nothing can be shown (notes say why a column is
+        empty), or when ``weights_sha256`` (the weights the runs drove) is not the checkpoint found."""

@@ -90,3 +90,15 @@ def test_waypoint_projection_puts_straight_ahead_on_the_centre_line_and_left_to_
     (c0, r0), (c1, r1) = _bev_px(np.array([[0.0, 0.0], [16.0, 8.0]]), cfg, 64)
     assert (c0, r0) == (32, 64)  # the ego centre: bottom middle
     assert (c1, r1) == (16, 32)  # 16 m ahead, 8 m left: half way up, a quarter from the left
+
+
+def test_frames_refuse_a_checkpoint_other_than_the_one_the_runs_drove():
+    """A report of runs made with other weights (the previous zoo's pcsg) does not show the shipped
+    pcsg's frames as theirs: it names the weights and the --home that finds them."""
+    import json
+    from pathlib import Path
+
+    previous = Path(__file__).resolve().parents[2] / "reports" / "pcsg_dagger_zoo" / "models" / "pcsg.json"
+    sha = json.loads(previous.read_text())["sha256"]
+    with pytest.raises(ExampleFramesUnavailable, match=f"the runs drove pcsg weights {sha[:12]}, .* robustdrive --home DIR report"):
+        example_frames("pcsg", 0, [SignNoise(0.01)], suite="smoke", weights_sha256=sha)

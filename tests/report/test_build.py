@@ -307,3 +307,12 @@ def test_a_report_without_scenes_reads_files_only_and_says_what_it_did_not_draw(
     assert "they need the towns and the simulator" in route_maps and "they need the towns and the simulator" in frames
     assert not any(p.name.startswith(("map-", "frames-")) for p in files.figures)
 
+
+
+def test_a_report_of_another_zoos_runs_draws_no_frames_of_the_shipped_checkpoint(tmp_path):
+    """reports/paper_t4_lockstep's pcsg ran the previous zoo's weights: rebuilt without the --home
+    that holds them, the report says so instead of showing the shipped pcsg as its model."""
+    run = Path(__file__).resolve().parents[2] / "reports" / "paper_t4_lockstep" / "runs" / "pcsg-clean-long-7ca88d9d"
+    files = write_report([run], tmp_path, route_maps=False, paper_claims=False, scenes=SimScenes())
+    assert not any(p.name.startswith("frames-") for p in files.figures)
+    assert any(n.startswith("example frames not drawn: the runs drove pcsg weights ") for n in files.notes)
