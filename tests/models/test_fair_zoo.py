@@ -1,5 +1,5 @@
-"""The fair zoo's checkpoints (reports/fair_zoo/models): each model trained on DAgger rounds that it
-drove itself, as its card and the committed round cards and manifests record."""
+"""The fair zoo's checkpoints (reports/fair_zoo/models, shipped in models/): each model trained on
+DAgger rounds that it drove itself, as its card and the committed round cards and manifests record."""
 
 from __future__ import annotations
 
