@@ -1,13 +1,14 @@
 """Running a named grid (``robustdrive bench --grid NAME``): every cell of
 :mod:`robustdrive.bench.grids` evaluated into one resumable run directory, after training a zoo
-model that has no checkpoint yet (with the shipped recipe) and fitting a Dot sticker that is
-missing — the flow that trains, fits and drives, so it sits above bench, training and attacks."""
+model that has no checkpoint yet (as the shipped zoo was trained: on DAgger rounds it drives
+itself) and fitting a Dot sticker that is missing — the flow that trains, fits and drives, so it sits above bench, training and attacks."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from robustdrive.bench.evaluate import Evaluation, evaluate
 from robustdrive.bench.grids import REPS, Cell, cell_run, grid_cells
@@ -36,8 +37,8 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
              workers: int | None = None, address: str | None = None, train_missing: bool = True,
              data: str = "data/train", progress: bool = True, log: Callable[[str], None] = print) -> GridResult:
     """Run every cell of grid ``name`` into ``out`` (see the module docstring). A model without a
-    checkpoint is trained first with the zoo's recipe when ``train_missing`` (on ``data``), and
-    skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite; ``suite``,
+    checkpoint is trained first as the zoo was when ``train_missing`` (:func:`train_like_zoo`, round 0
+    on ``data``), and skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite; ``suite``,
     ``models``, ``attacks`` and ``tables`` narrow the grid (:func:`grid_cells`)."""
     from robustdrive.models import load_model
     from robustdrive.models.zoo import MissingCheckpointError
@@ -60,7 +61,7 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
                 result.skipped.append((cell, missing[cell.model]))
                 log(f"[{i}/{len(cells)}] skip {cell.model}: no checkpoint (rerun without --no-train to train it)")
                 continue
-            train_like_zoo(cell.model, data, progress=progress, log=log)
+            train_like_zoo(cell.model, data, executor=executor, workers=workers, address=address, progress=progress, log=log)
         attack, routes, run_dir, _ = cell_run(cell, out, seed, max_routes, lambda m, fit: sticker_for(m, fit=fit, progress=progress))
         log(f"[{i}/{len(cells)}] {cell.table}: {cell.model} {attack.tag if attack else 'clean'} on {cell.suite} -> {run_dir}")
         result.runs.append(evaluate(cell.model, cell.suite, attack=attack, routes=routes, reps=reps, seed=seed,
@@ -83,21 +84,27 @@ def refuse_stale_stickers(cells: list[Cell]) -> None:
                                 f"{reason}. Fit them for these checkpoints first: {refit}", reason, refit)
 
 
-def train_like_zoo(model: str, data: str, *, progress: bool = True, log: Callable[[str], None] = print) -> None:
-    """Train ``model`` into the zoo with the recipe of the shipped ``pcsg`` card (same data, with
-    its aggregated DAgger directories, epochs, batch, learning rate and seed), as the paper trains
-    its ablation rows."""
-    from robustdrive.models.zoo import read_card
-    from robustdrive.training.trainer import TrainConfig, train
+def train_like_zoo(model: str, data: str, *, executor: str = "process", workers: int | None = None,
+                   address: str | None = None, progress: bool = True, log: Callable[[str], None] = print,
+                   **schedule: Any) -> Path:
+    """Train ``model`` as the shipped zoo is trained: ``robustdrive dagger`` (round 0 on the expert's
+    ``data``, then the zoo's rounds that the model drives itself, each training its shipped card's
+    epochs, or the pcsg recipe's for a row without one, as the paper trains its ablation rows), the
+    schedule under ``runs/dagger/<model>`` (rerunning resumes it), published into the zoo that trained
+    models go to: ``$ROBUSTDRIVE_HOME`` when set, else the working directory (``models/`` and the
+    rounds' provenance in ``dagger/``). ``schedule``: other :class:`~robustdrive.pipelines.dagger.DaggerConfig` fields than the
+    zoo's (``rounds``, ``epochs``, ...). The published weights."""
+    import os
+
+    from robustdrive.config import HOME_ENV
+    from robustdrive.pipelines.dagger import DaggerConfig, publish, run_dagger
 
     if not (Path(data) / "manifest.json").exists():
         raise ValueError(f"{model} has no checkpoint and there is no training data in {data}; collect it with: "
                          f"robustdrive collect --suite train --frames 14400 --shard-frames 300 --out {data}")
-    recipe = (read_card("pcsg") or {}).get("training", {}).get("config", {})
-    cfg = TrainConfig(model=model, data=data, extra_data=tuple(recipe.get("extra_data", ())),
-                      epochs=int(recipe.get("epochs", 8)), batch=int(recipe.get("batch", 32)),
-                      lr=float(recipe.get("lr", 1e-3)), seed=int(recipe.get("seed", 0)),
-                      val_fraction=float(recipe.get("val_fraction", 0.2)), threads=1)
-    log(f"training {model}: {cfg}")
-    train(cfg, progress=progress, command=f"robustdrive train --model {model} --data {data} --epochs {cfg.epochs} --batch "
-                                          f"{cfg.batch} --lr {cfg.lr} --out models --seed {cfg.seed} --val-fraction {cfg.val_fraction} --threads 1")
+    cfg = DaggerConfig(model=model, data=str(data), out=str(Path("runs") / "dagger" / model), **schedule)
+    zoo = Path(os.environ.get(HOME_ENV) or ".")
+    log(f"training {model} on DAgger rounds it drives ({', '.join(map(str, cfg.rounds))} frames) into {cfg.out}, "
+        f"published into {zoo / 'models'}")
+    result = run_dagger(cfg, executor=executor, workers=workers, address=address, progress=progress, log=log)
+    return publish(result, zoo)[0]

@@ -47,3 +47,25 @@ def test_a_grid_rerun_resumes_and_missing_models_are_skipped(tmp_path, monkeypat
     assert len(fewer.runs[0].results) == 1, "the returned results are the repetitions asked for"
     summary = pd.read_csv(first.run_dirs[0] / "summary.csv")
     assert summary.reps.tolist() == [2] and summary.episodes.tolist() == [2], "the run's files keep every repetition stored"
+
+
+def test_a_missing_row_is_trained_as_the_zoo_was_on_rounds_it_drove_itself(train_data, tmp_path, monkeypatch):
+    """bench's training of a model without a checkpoint (a lambda row) is its own DAgger schedule,
+    published into the home, not the pcsg card's data (whose rounds pcsg drove); here a tiny one."""
+    import json
+
+    from robustdrive.config import HOME_ENV
+    from robustdrive.models import load_model
+    from robustdrive.pipelines.grids import train_like_zoo
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv(HOME_ENV, str(tmp_path / "home"))
+    weights = train_like_zoo("pcsg_lambda2_0.03", train_data, executor="serial", progress=False, log=lambda _: None,
+                             rounds=(12,), shard_frames=12, epochs=1, batch=8)
+    assert weights == tmp_path / "home" / "models" / "pcsg_lambda2_0.03.safetensors"
+    card = json.loads(weights.with_suffix(".json").read_text())
+    (extra,) = card["data"]["extra"]
+    assert extra["driver"] == "runs/dagger/pcsg_lambda2_0.03/r0/pcsg_lambda2_0.03.safetensors", "round 1 driven by its own round 0"
+    assert card["config"]["lambda_speed"] == 0.03 and card["data"]["dir"] == str(train_data)
+    assert (tmp_path / "home" / "dagger" / "pcsg_lambda2_0.03" / "round1.manifest.json").is_file()
+    assert load_model("pcsg_lambda2_0.03").name == "pcsg_lambda2_0.03"
