@@ -1,7 +1,8 @@
 """Running a named grid (``robustdrive bench --grid NAME``): every cell of
 :mod:`robustdrive.bench.grids` evaluated into one resumable run directory, after training a zoo
 model that has no checkpoint yet (as the shipped zoo was trained: on DAgger rounds it drives
-itself) and fitting a Dot sticker that is missing — the flow that trains, fits and drives, so it sits above bench, training and attacks."""
+itself) and fitting a Dot sticker that is missing — the flow that trains, fits and drives, so it
+sits above bench, training and attacks."""
 
 from __future__ import annotations
 
@@ -37,9 +38,10 @@ def run_grid(name: str, out: str | Path, *, reps: int = REPS, seed: int = 0, max
              workers: int | None = None, address: str | None = None, train_missing: bool = True,
              data: str = "data/train", progress: bool = True, log: Callable[[str], None] = print) -> GridResult:
     """Run every cell of grid ``name`` into ``out`` (see the module docstring). A model without a
-    checkpoint is trained first as the zoo was when ``train_missing`` (:func:`train_like_zoo`, round 0
-    on ``data``), and skipped with a note otherwise; ``max_routes`` keeps the first routes of each suite; ``suite``,
-    ``models``, ``attacks`` and ``tables`` narrow the grid (:func:`grid_cells`)."""
+    checkpoint is trained first as the zoo was when ``train_missing`` (:func:`train_like_zoo`,
+    round 0 on ``data``), and skipped with a note otherwise; ``max_routes`` keeps the first routes
+    of each suite; ``suite``, ``models``, ``attacks`` and ``tables`` narrow the grid
+    (:func:`grid_cells`)."""
     from robustdrive.models import load_model
     from robustdrive.models.zoo import MissingCheckpointError
     from robustdrive.pipelines.dots import sticker_for
@@ -92,8 +94,9 @@ def train_like_zoo(model: str, data: str, *, executor: str = "process", workers:
     epochs, or the pcsg recipe's for a row without one, as the paper trains its ablation rows), the
     schedule under ``runs/dagger/<model>`` (rerunning resumes it), published into the zoo that trained
     models go to: ``$ROBUSTDRIVE_HOME`` when set, else the working directory (``models/`` and the
-    rounds' provenance in ``dagger/``). ``schedule``: other :class:`~robustdrive.pipelines.dagger.DaggerConfig` fields than the
-    zoo's (``rounds``, ``epochs``, ...). The published weights."""
+    rounds' provenance in ``dagger/``). ``schedule``: other
+    :class:`~robustdrive.pipelines.dagger.DaggerConfig` fields than the zoo's (``rounds``,
+    ``epochs``, ...). The published weights."""
     import os
 
     from robustdrive.config import HOME_ENV
